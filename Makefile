@@ -1,0 +1,32 @@
+# Two entry points for a fresh machine: `make demo` (main job) and `make test` (test suite).
+# Each creates .venv when missing and installs the project into it.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO_CONFIG ?= configs/sim/paper_model_tunnel.yaml
+DEMO_OUT ?= runs/paper_model_tunnel
+
+.PHONY: demo test lint setup clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml tools/ensure_system_deps.sh
+	bash tools/ensure_system_deps.sh
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/tunnelgraph simulate $(DEMO_CONFIG) --out $(DEMO_OUT)/survey --force
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -n 2 -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests tools
+	$(BIN)/ruff format --check src tests tools
+
+clean:
+	rm -rf $(VENV) runs

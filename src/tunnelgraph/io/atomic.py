@@ -1,0 +1,73 @@
+"""Atomic, byte-deterministic file writers.
+
+Every output is written to a temporary file in the destination folder and renamed into place,
+so an interrupted run never leaves a half-written file and never destroys an older complete one.
+NPZ archives are written with fixed zip timestamps so the same arrays give the same bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import zipfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def write_atomic(path: str | Path, writer: Callable[[IO[bytes]], None]) -> Path:
+    """Call `writer(fileobj)` on a temporary file beside `path`, then rename it to `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            writer(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """Write `data` to `path` atomically."""
+    return write_atomic(path, lambda f: f.write(data))
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write UTF-8 `text` to `path` atomically."""
+    return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """Serialise arrays as a deflate-compressed NPZ with fixed timestamps (deterministic bytes).
+
+    The result loads with `numpy.load`; entries are written in sorted key order.
+    """
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(arrays):
+            arr = np.asarray(arrays[name])
+            if arr.dtype == object:
+                raise TypeError(f"array {name!r} has dtype object; NPZ files must not need pickle")
+            entry = io.BytesIO()
+            np.lib.format.write_array(entry, np.ascontiguousarray(arr), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_EPOCH)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, entry.getvalue(), compresslevel=6)
+    return buf.getvalue()
+
+
+def write_npz_atomic(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Path:
+    """Write `arrays` as a deterministic NPZ file, atomically."""
+    return write_bytes_atomic(path, npz_bytes(arrays))
