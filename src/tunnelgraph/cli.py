@@ -1,0 +1,122 @@
+"""Command line: `tunnelgraph VERB CONFIG ...`. Thin: parse, load, call, report.
+
+Heavy imports happen inside the verbs so that `--help` is instant. Every TunnelgraphError
+becomes one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from .errors import TunnelgraphError
+
+log = logging.getLogger("tunnelgraph")
+
+LATER = {
+    "frontend": "light-section triangulation, 2D-3D registration, landmarks, telemetry priors",
+    "solve": "pose estimation with --method none | sequential | graph",
+    "evaluate": "checkpoint, direction and pose errors against ground truth",
+    "run": "simulate, front-end, solve, evaluate and report in one go",
+}
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .config import config_to_yaml, load_config
+    from .io.atomic import write_text_atomic
+    from .simulate import plan_timeline, simulate
+    from .survey import write_survey
+
+    cfg = load_config(args.config)
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise TunnelgraphError(f"{out}: already exists (use --force to replace it)")
+    sim_cfg = cfg.simulation
+    if args.seed is not None:
+        sim_cfg = sim_cfg.model_copy(update={"seed": args.seed})
+    if args.workers is not None:
+        sim_cfg = sim_cfg.model_copy(update={"workers": args.workers})
+    n = int(plan_timeline(sim_cfg).duration * sim_cfg.measurement_camera.fps) + 1
+    t0 = time.perf_counter()
+    with tqdm(total=n, unit="frame", desc="simulate", disable=args.quiet or None) as bar:
+        sim = simulate(sim_cfg, name=Path(args.config).stem, progress=bar.update)
+    write_survey(out, sim.survey, sim.truth, extra_files=sim.tlogs, force=args.force)
+    resolved = cfg.model_copy(update={"simulation": sim_cfg})
+    write_text_atomic(out / "ground_truth" / "config.resolved.yaml", config_to_yaml(resolved))
+    f = sim.survey.frames
+    log.info("wrote %s: %d frames, %d cycles, %d registration and %d measurement laser pixels, "
+             "%d landmark detections in %.1f s", out, f.n, len(sim.survey.cycles),
+             len(f.q_px), len(f.p_px), len(f.lm_id), time.perf_counter() - t0)
+    return 0
+
+
+def _cmd_dump_config(args: argparse.Namespace) -> int:
+    from .config import Config, config_to_yaml, load_config
+
+    cfg = load_config(args.config) if args.config else Config()
+    sys.stdout.write(config_to_yaml(cfg))
+    return 0
+
+
+def _cmd_later(args: argparse.Namespace) -> int:
+    raise TunnelgraphError(f"'{args.verb}' is not implemented yet ({LATER[args.verb]})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="tunnelgraph",
+        description="Joint factor-graph adjustment of two-UAV light-section tunnel surveys. "
+        "Every verb takes a YAML config; `tunnelgraph dump-config` prints every key with its "
+        "default.",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    s = sub.add_parser("simulate", help="simulate a survey (sensor level) into a survey folder",
+                       description="Simulate the two-UAV survey described by the config's "
+                       "`simulation` section and write a survey folder (manifest, frames.npz, "
+                       "telemetry logs, ground_truth/).")
+    s.add_argument("config", help="YAML config file")
+    s.add_argument("--out", required=True, help="survey folder to write")
+    s.add_argument("--force", action="store_true", help="replace an existing folder")
+    s.add_argument("--seed", type=int, help="override simulation.seed")
+    s.add_argument("--workers", type=int, help="override simulation.workers")
+    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_simulate)
+
+    d = sub.add_parser("dump-config", help="print a config with every default filled in",
+                       description="Print the resolved config (all keys, defaults filled) as "
+                       "YAML; without CONFIG, print the defaults.")
+    d.add_argument("config", nargs="?", help="YAML config file")
+    d.set_defaults(func=_cmd_dump_config)
+
+    for verb, what in LATER.items():
+        x = sub.add_parser(verb, help=f"(not yet) {what}", description=f"Not implemented yet: {what}.")
+        x.add_argument("config", nargs="?", help="YAML config file")
+        x.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        x.set_defaults(func=_cmd_later)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except TunnelgraphError as exc:
+        print(f"tunnelgraph: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tunnelgraph: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,375 @@
+"""Typed configuration: one pydantic model per stage, nested exactly like the YAML.
+
+`load_config(path)` reads YAML with `yaml.safe_load`, validates it (unknown keys are errors)
+and resolves relative paths against the config file's folder. Any problem becomes a
+`ConfigError` whose one-line message names the file, the key path and what was expected.
+Units: metres, seconds, degrees where a field name says `_deg`, radians nowhere in configs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import ConfigError
+
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+
+
+class Model(BaseModel):
+    """Base: unknown keys are errors, instances are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --- tunnel -------------------------------------------------------------------------------------
+
+
+class ProfileConfig(Model):
+    kind: Literal["horseshoe", "circular", "polyline"] = Field(
+        "horseshoe",
+        description="horseshoe: flat invert, vertical walls, semicircular crown; circular; "
+        "polyline: a design section read from `path`",
+    )
+    width: Pos = Field(8.8, description="horseshoe: clear width (m)")
+    height: Pos = Field(6.4, description="horseshoe: clear height above the invert (m)")
+    diameter: Pos = Field(8.0, description="circular: inner diameter (m)")
+    path: Path | None = Field(
+        None, description="polyline: file of whitespace 'x y' lines in metres, '#' comments"
+    )
+    samples: int = Field(7200, ge=360, description="angular samples of the polar surface model")
+
+    @model_validator(mode="after")
+    def _check(self) -> ProfileConfig:
+        if self.kind == "polyline" and self.path is None:
+            raise ValueError("kind 'polyline' needs 'path'")
+        if self.kind == "horseshoe" and self.height < self.width / 2:
+            raise ValueError("horseshoe needs height >= width / 2")
+        return self
+
+
+class AlignmentConfig(Model):
+    radius: float | None = Field(
+        None, description="horizontal curve radius (m), positive turning left; null = straight"
+    )
+    grade: float = Field(0.0, ge=-0.2, le=0.2, description="vertical grade, rise per metre")
+
+    @model_validator(mode="after")
+    def _check(self) -> AlignmentConfig:
+        if self.radius is not None and abs(self.radius) < 20.0:
+            raise ValueError("|radius| must be at least 20 m")
+        return self
+
+
+class DeformationConfig(Model):
+    chainage: float = Field(description="chainage of the bump centre (m)")
+    angle_deg: float = Field(description="polar angle about the profile centre (deg, 90 = crown)")
+    amplitude: float = Field(description="inward displacement of the lining (m); negative = out")
+    sigma_axial: Pos = Field(0.5, description="Gaussian width along the tunnel (m)")
+    sigma_arc: Pos = Field(0.5, description="Gaussian width along the lining (m)")
+
+
+class TunnelConfig(Model):
+    profile: ProfileConfig = Field(default_factory=ProfileConfig, description="cross-section")
+    alignment: AlignmentConfig = Field(default_factory=AlignmentConfig, description="alignment")
+    length: Pos = Field(30.0, description="surveyed length along the alignment (m)")
+    deformations: list[DeformationConfig] = Field(
+        default_factory=list, description="local bumps of the lining"
+    )
+
+
+# --- sensors ------------------------------------------------------------------------------------
+
+
+class SectorConfig(Model):
+    center_deg: float = Field(description="image azimuth of the sector centre (deg, 0 = +x)")
+    width_deg: Pos = Field(description="angular width (deg)")
+
+
+class MeasurementCameraConfig(Model):
+    width: int = Field(2880, gt=0, description="image width (px)")
+    height: int = Field(2880, gt=0, description="image height (px)")
+    fov_deg: float = Field(235.0, gt=60, le=270, description="full field of view (deg)")
+    k: tuple[float, float, float, float] = Field(
+        (0.012, -0.0025, 0.0, 0.0), description="Kannala-Brandt coefficients k1..k4"
+    )
+    fx: float | None = Field(None, gt=0, description="focal (px); null = fit FOV to image circle")
+    fps: Pos = Field(30.0, description="frame rate (Hz); both cameras run synchronously")
+    pixel_noise_px: NonNeg = Field(0.3, description="laser centre noise (px, 1 sigma)")
+    spurious_fraction: NonNeg = Field(0.01, description="spurious pixels per true laser pixel")
+    body_occlusion: list[SectorConfig] = Field(
+        default_factory=lambda: [
+            SectorConfig(center_deg=a, width_deg=6.0) for a in (45.0, 135.0, 225.0, 315.0)
+        ],
+        description="image sectors hidden by the UAV's arms and legs",
+    )
+    lever_arm_m: tuple[float, float, float] = Field(
+        (0.25, 0.0, 0.15), description="camera position in the UAV body frame FRD (m)"
+    )
+
+
+class OcclusionConfig(Model):
+    arcs_per_frame: NonNeg = Field(0.3, description="mean number of occluded ring arcs per frame")
+    min_deg: Pos = Field(3.0, description="shortest occluded arc (deg of ring)")
+    max_deg: Pos = Field(20.0, description="longest occluded arc (deg of ring)")
+
+
+class RegistrationCameraConfig(Model):
+    width: int = Field(2720, gt=0, description="image width (px)")
+    height: int = Field(1530, gt=0, description="image height (px)")
+    hfov_deg: float = Field(80.0, gt=10, lt=170, description="horizontal field of view (deg)")
+    dist: tuple[float, float, float, float, float] = Field(
+        (-0.09, 0.07, 0.0, 0.0, 0.0), description="OpenCV distortion k1, k2, p1, p2, k3"
+    )
+    fx: float | None = Field(None, gt=0, description="focal (px); null = from hfov_deg")
+    pixel_noise_px: NonNeg = Field(0.5, description="laser centre noise (px, 1 sigma)")
+    spurious_fraction: NonNeg = Field(0.03, description="spurious pixels per true laser pixel")
+    occlusion: OcclusionConfig = Field(default_factory=OcclusionConfig, description="occlusion")
+    pitch_deg: float = Field(3.0, ge=-45, le=45, description="camera pitch up on its gimbal (deg)")
+
+
+class BlinkConfig(Model):
+    period_s: NonNeg = Field(10.0, description="blink period (s); 0 = laser always on")
+    off_s: NonNeg = Field(0.2, description="time off per period (s)")
+
+
+class LaserConfig(Model):
+    offset_m: Pos = Field(
+        0.45, description="distance of the laser plane ahead of the fisheye centre (m)"
+    )
+    points_per_ring: int = Field(720, ge=16, description="laser points extracted per ring")
+    blink: BlinkConfig = Field(default_factory=BlinkConfig, description="laser blinking")
+
+
+class FisheyeErrorConfig(Model):
+    focal_rel: float = Field(0.001, description="relative error of the assumed focal length")
+    k1: float = Field(0.0, description="error of the assumed k1")
+    cx_px: float = Field(0.0, description="error of the assumed principal point x (px)")
+    cy_px: float = Field(0.0, description="error of the assumed principal point y (px)")
+
+
+class LaserErrorConfig(Model):
+    offset_m: float = Field(0.001, description="error of the assumed laser-plane offset (m)")
+    tilt_x_deg: float = Field(0.05, description="error of the assumed plane tilt about x (deg)")
+    tilt_y_deg: float = Field(0.05, description="error of the assumed plane tilt about y (deg)")
+
+
+class PinholeErrorConfig(Model):
+    focal_rel: float = Field(0.0, description="relative error of the assumed focal length")
+    k1: float = Field(0.0, description="error of the assumed k1")
+
+
+class CalibrationErrorConfig(Model):
+    measurement: FisheyeErrorConfig = Field(default_factory=FisheyeErrorConfig)
+    laser: LaserErrorConfig = Field(default_factory=LaserErrorConfig)
+    registration: PinholeErrorConfig = Field(default_factory=PinholeErrorConfig)
+
+
+# --- motion -------------------------------------------------------------------------------------
+
+
+class WanderConfig(Model):
+    position_sigma_m: NonNeg = Field(0.03, description="position wander, stationary 1 sigma (m)")
+    position_tau_s: Pos = Field(8.0, description="position wander time constant (s)")
+    roll_pitch_sigma_deg: NonNeg = Field(0.5, description="roll/pitch wander 1 sigma (deg)")
+    yaw_sigma_deg: NonNeg = Field(1.0, description="yaw wander 1 sigma (deg)")
+    attitude_tau_s: Pos = Field(10.0, description="attitude wander time constant (s)")
+    oscillation_m: NonNeg = Field(0.0, description="amplitude of a hover oscillation (m)")
+    oscillation_period_s: Pos = Field(4.0, description="period of the hover oscillation (s)")
+
+
+class MeasurementUavConfig(Model):
+    height_m: Pos = Field(3.0, description="flight height above the invert (m)")
+    lateral_m: float = Field(0.0, description="lateral offset, left positive (m)")
+    wander: WanderConfig = Field(default_factory=WanderConfig, description="manual-flight wander")
+
+
+class RegistrationUavConfig(Model):
+    standoff_m: Pos = Field(
+        5.0, description="hover distance behind the ring at the start of each cycle (m)"
+    )
+    height_m: Pos = Field(3.2, description="hover height above the invert (m)")
+    lateral_m: float = Field(0.0, description="lateral offset, left positive (m)")
+    drift: WanderConfig = Field(
+        default_factory=lambda: WanderConfig(
+            position_sigma_m=0.03,
+            position_tau_s=20.0,
+            roll_pitch_sigma_deg=0.1,
+            yaw_sigma_deg=0.15,
+            attitude_tau_s=15.0,
+            oscillation_m=0.01,
+            oscillation_period_s=4.0,
+        ),
+        description="hover drift: mean-reverting random walk plus oscillation",
+    )
+
+
+class FlightConfig(Model):
+    cycle_length_m: Pos = Field(6.0, description="distance flown per measurement cycle (m)")
+    start_chainage_m: float = Field(0.0, description="ring chainage at the first frame (m)")
+    mean_speed_mps: Pos = Field(0.1, description="mean speed of the measurement UAV (m/s)")
+    handoff_s: Pos = Field(10.0, description="time the registration UAV takes to move up (s)")
+    settle_s: NonNeg = Field(2.0, description="hover before and after each hand-off move (s)")
+    measurement: MeasurementUavConfig = Field(default_factory=MeasurementUavConfig)
+    registration: RegistrationUavConfig = Field(default_factory=RegistrationUavConfig)
+
+
+# --- landmarks, checkpoints, telemetry ----------------------------------------------------------
+
+
+class LandmarkConfig(Model):
+    dictionary: str = Field("DICT_4X4_50", description="OpenCV ArUco dictionary name")
+    size_m: Pos = Field(0.4, description="marker side length (m)")
+    per_cycle: int = Field(2, ge=0, le=8, description="markers per cycle")
+    ahead_m: Pos = Field(6.5, description="chainage ahead of each registration hover point (m)")
+    angles_deg: list[float] = Field(
+        default_factory=lambda: [-15.0, 195.0],
+        description="polar angles about the profile centre, cycled over the markers (deg)",
+    )
+    corner_noise_px: NonNeg = Field(0.3, description="corner detection noise (px, 1 sigma)")
+    min_side_px: Pos = Field(20.0, description="smallest detectable projected side (px)")
+    detection_rate: float = Field(0.98, ge=0, le=1, description="probability of a detection")
+
+
+class CheckpointConfig(Model):
+    start_m: float = Field(0.0, description="chainage of the first checkpoint section (m)")
+    spacing_m: Pos = Field(6.0, description="distance between checkpoint sections (m)")
+    count: int | None = Field(None, ge=1, description="number of sections; null = fill length")
+    angles_deg: list[float] = Field(
+        default_factory=lambda: [-10.0, 45.0, 135.0, 190.0],
+        description="polar angles of the markers in each section (deg)",
+    )
+
+
+class ClockOffsetConfig(Model):
+    measurement: float = Field(153.25, description="boot-clock time at camera time 0 (s)")
+    registration: float = Field(87.7, description="boot-clock time at camera time 0 (s)")
+
+
+class TelemetryConfig(Model):
+    attitude_hz: Pos = Field(25.0, description="ATTITUDE rate (Hz)")
+    position_hz: Pos = Field(10.0, description="LOCAL_POSITION_NED rate (Hz)")
+    distance_hz: Pos = Field(10.0, description="DISTANCE_SENSOR rate (Hz)")
+    system_time_hz: Pos = Field(2.0, description="SYSTEM_TIME rate (Hz)")
+    heartbeat_hz: Pos = Field(1.0, description="HEARTBEAT rate (Hz)")
+    clock_offset_s: ClockOffsetConfig = Field(default_factory=ClockOffsetConfig)
+    boot_unix_s: float = Field(1.7e9, description="unix time of the autopilots' boot (s)")
+    tunnel_heading_deg: float = Field(37.0, description="NED heading of the tunnel axis (deg)")
+    yaw_drift_deg_per_min: NonNeg = Field(0.5, description="yaw bias random walk (deg/sqrt-min)")
+    roll_pitch_noise_deg: NonNeg = Field(0.2, description="roll/pitch white noise (deg)")
+    roll_pitch_bias_deg: NonNeg = Field(0.3, description="constant roll/pitch bias bound (deg)")
+    flow_velocity_noise_mps: NonNeg = Field(0.02, description="optical-flow velocity noise (m/s)")
+    flow_scale_error: NonNeg = Field(0.02, description="optical-flow scale error bound")
+    range_noise_m: NonNeg = Field(0.01, description="rangefinder noise (m, 1 sigma)")
+    range_max_m: Pos = Field(12.0, description="rangefinder maximum distance (m)")
+
+
+class SimulationConfig(Model):
+    seed: int = Field(7, ge=0, description="seed of every random draw")
+    tunnel: TunnelConfig = Field(default_factory=TunnelConfig)
+    measurement_camera: MeasurementCameraConfig = Field(default_factory=MeasurementCameraConfig)
+    registration_camera: RegistrationCameraConfig = Field(
+        default_factory=RegistrationCameraConfig
+    )
+    laser: LaserConfig = Field(default_factory=LaserConfig)
+    calibration_error: CalibrationErrorConfig = Field(default_factory=CalibrationErrorConfig)
+    flight: FlightConfig = Field(default_factory=FlightConfig)
+    landmarks: LandmarkConfig = Field(default_factory=LandmarkConfig)
+    checkpoints: CheckpointConfig = Field(default_factory=CheckpointConfig)
+    telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    workers: int = Field(2, ge=1, le=64, description="processes for ray casting (same bytes)")
+
+
+class Config(Model):
+    """A tunnelgraph config file. Later stages add their sections here."""
+
+    simulation: SimulationConfig = Field(
+        default_factory=SimulationConfig, description="the simulated survey"
+    )
+    survey: Path | None = Field(
+        None, description="an existing survey folder to process instead of simulating"
+    )
+
+
+# --- loading ------------------------------------------------------------------------------------
+
+
+def _fmt_loc(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def format_validation_error(source: str, exc: ValidationError) -> str:
+    """One line: `source: key.path: message (got value)` plus a count of further errors."""
+    errs = exc.errors(include_url=False)
+    e = errs[0]
+    loc = _fmt_loc(tuple(p for p in e["loc"] if not str(p).startswith("function-")))
+    msg = e["msg"].removeprefix("Value error, ")
+    if e["type"] == "extra_forbidden":
+        msg = "unknown key (check the spelling; `tunnelgraph dump-config` lists every key)"
+    got = e.get("input")
+    got_txt = "" if e["type"] in ("missing", "extra_forbidden") or isinstance(got, dict) else (
+        f" (got {got!r})"
+    )
+    more = f" (and {len(errs) - 1} more error{'s' if len(errs) > 2 else ''})" if len(errs) > 1 else ""
+    return f"{source}: {loc}: {msg}{got_txt}{more}"
+
+
+def _resolve_paths(data: Any, base: Path) -> Any:
+    """Resolve the config's relative path fields against `base` (the config file's folder)."""
+    if isinstance(data, dict):
+        out = {}
+        for k, v in data.items():
+            if k in ("path", "survey") and isinstance(v, str) and not Path(v).is_absolute():
+                out[k] = str((base / v).resolve())
+            else:
+                out[k] = _resolve_paths(v, base)
+        return out
+    if isinstance(data, list):
+        return [_resolve_paths(v, base) for v in data]
+    return data
+
+
+def parse_config(data: Any, source: str = "<config>", base: Path | None = None) -> Config:
+    """Validate a parsed YAML mapping into a `Config`; relative paths resolve against `base`."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: (top level): expected a mapping of keys, got {type(data).__name__}")
+    if base is not None:
+        data = _resolve_paths(data, base)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(source, exc)) from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a YAML config file; raises ConfigError with a one-line message."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config file ({exc})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{path}: {where}not valid YAML ({problem})") from None
+    return parse_config(data, source=str(path), base=path.parent.resolve())
+
+
+def config_to_yaml(config: BaseModel) -> str:
+    """The resolved config (defaults filled in) as YAML text, in declaration order."""
+    data = config.model_dump(mode="json")
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)

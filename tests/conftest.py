@@ -1,0 +1,32 @@
+"""Shared fixtures: project paths, the shared real-data folder, a cached tiny simulation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def shared_file(*parts: str) -> Path:
+    """A file of ../shared/data, or skip the test with a clear reason when it is absent."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.is_file():
+        pytest.skip(f"real third-party data not available: {p} (see ../shared/data/README.md)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    from tunnelgraph.config import load_config
+
+    return load_config(ROOT / "configs" / "sim" / "tiny.yaml")
+
+
+@pytest.fixture(scope="session")
+def tiny_sim(tiny_config):
+    from tunnelgraph.simulate import simulate
+
+    return simulate(tiny_config.simulation, name="tiny")

@@ -1,0 +1,33 @@
+import numpy as np
+
+from tunnelgraph import geometry as geo
+
+
+def test_rpy_round_trip_and_mavlink_order():
+    rng = np.random.default_rng(0)
+    rpy = rng.uniform([-1, -1.4, -3], [1, 1.4, 3], (100, 3))
+    R = geo.rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])
+    assert np.allclose(geo.matrix_to_rpy(R), rpy, atol=1e-12)
+    # Yaw alone turns the x axis towards y (ZYX intrinsic, as MAVLink ATTITUDE).
+    assert np.allclose(geo.rpy_to_matrix(0, 0, np.pi / 2) @ [1, 0, 0], [0, 1, 0])
+
+
+def test_pose_inverse_and_transform():
+    rng = np.random.default_rng(1)
+    R = geo.exp_so3(rng.normal(size=(10, 3)))
+    T = geo.make_pose(R, rng.normal(size=(10, 3)))
+    assert np.allclose(T @ geo.invert_pose(T), np.eye(4), atol=1e-12)
+    pts = rng.normal(size=(10, 5, 3))
+    back = geo.transform_points(geo.invert_pose(T), geo.transform_points(T, pts))
+    assert np.allclose(back, pts, atol=1e-12)
+
+
+def test_so3_exp_log():
+    rng = np.random.default_rng(2)
+    w = rng.normal(size=(50, 3))
+    w *= (rng.uniform(0, 3.0, 50) / np.linalg.norm(w, axis=1))[:, None]
+    R = geo.exp_so3(w)
+    assert np.allclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-12)
+    assert np.allclose(geo.log_so3(R), w, atol=1e-9)
+    assert np.allclose(geo.rotation_angle(R), np.linalg.norm(w, axis=1), atol=1e-9)
+    assert np.allclose(geo.exp_so3(np.zeros(3)), np.eye(3))
