@@ -47,8 +47,9 @@ def test_fisheye_matches_opencv_in_front():
     rng = np.random.default_rng(1)
     pts = rng.uniform([-3, -3, 0.5], [3, 3, 5], (200, 3))
     K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
-    ref, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
-                                       np.array(cam.k))
+    ref, _ = cv2.fisheye.projectPoints(
+        pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.array(cam.k)
+    )
     uv, _ = cam.project(pts)
     assert np.abs(uv - ref.reshape(-1, 2)).max() < 1e-6
 
@@ -63,7 +64,9 @@ def test_pinhole_matches_opencv_and_inverts():
     assert np.abs(uv - ref.reshape(-1, 2)).max() < 1e-6
     inside = ok
     rays = cam.unproject(uv[inside])
-    assert np.abs(rays - pts[inside] / np.linalg.norm(pts[inside], axis=1, keepdims=True)).max() < 1e-9
+    assert (
+        np.abs(rays - pts[inside] / np.linalg.norm(pts[inside], axis=1, keepdims=True)).max() < 1e-9
+    )
 
 
 def test_pinhole_rejects_behind_and_folded_points():

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from conftest import shared_file
 from tunnelgraph.errors import TunnelgraphError
 from tunnelgraph.tunnel import (
     Alignment,
@@ -14,6 +13,8 @@ from tunnelgraph.tunnel import (
     profile_from_polyline,
     read_profile_file,
 )
+
+from conftest import shared_file
 
 
 def horseshoe():

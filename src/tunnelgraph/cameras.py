@@ -21,7 +21,8 @@ Mask = NDArray[np.bool_]
 
 @dataclass(frozen=True)
 class FisheyeCamera:
-    """OpenCV fisheye model: theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8),
+    """OpenCV fisheye model:
+    theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8),
     pixel = (fx theta_d x / r + cx, fy theta_d y / r + cy) with theta the angle from the axis.
 
     Angles are computed with atan2, so fields of view beyond 180 deg (the SP360's 235 deg) work.
@@ -106,11 +107,14 @@ class PinholeCamera:
         Points beyond it are rejected by `project` so that a distortion polynomial folding back
         can never place an out-of-view point inside the image.
         """
-        corners = np.array([[0, 0], [self.width - 1, 0], [0, self.height - 1],
-                            [self.width - 1, self.height - 1]], dtype=float)
+        corners = np.array(
+            [[0, 0], [self.width - 1, 0], [0, self.height - 1], [self.width - 1, self.height - 1]],
+            dtype=float,
+        )
         xn = self.undistort_normalized(
-            np.stack([(corners[:, 0] - self.cx) / self.fx, (corners[:, 1] - self.cy) / self.fy],
-                     axis=1)
+            np.stack(
+                [(corners[:, 0] - self.cx) / self.fx, (corners[:, 1] - self.cy) / self.fy], axis=1
+            )
         )
         r_img = float(np.hypot(xn[:, 0], xn[:, 1]).max()) * 1.05
         k1, k2, _, _, k3 = self.dist

@@ -50,9 +50,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     resolved = cfg.model_copy(update={"simulation": sim_cfg})
     write_text_atomic(out / "ground_truth" / "config.resolved.yaml", config_to_yaml(resolved))
     f = sim.survey.frames
-    log.info("wrote %s: %d frames, %d cycles, %d registration and %d measurement laser pixels, "
-             "%d landmark detections in %.1f s", out, f.n, len(sim.survey.cycles),
-             len(f.q_px), len(f.p_px), len(f.lm_id), time.perf_counter() - t0)
+    log.info(
+        "wrote %s: %d frames, %d cycles, %d registration and %d measurement laser pixels, "
+        "%d landmark detections in %.1f s",
+        out,
+        f.n,
+        len(sim.survey.cycles),
+        len(f.q_px),
+        len(f.p_px),
+        len(f.lm_id),
+        time.perf_counter() - t0,
+    )
     return 0
 
 
@@ -78,10 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    s = sub.add_parser("simulate", help="simulate a survey (sensor level) into a survey folder",
-                       description="Simulate the two-UAV survey described by the config's "
-                       "`simulation` section and write a survey folder (manifest, frames.npz, "
-                       "telemetry logs, ground_truth/).")
+    s = sub.add_parser(
+        "simulate",
+        help="simulate a survey (sensor level) into a survey folder",
+        description="Simulate the two-UAV survey described by the config's "
+        "`simulation` section and write a survey folder (manifest, frames.npz, "
+        "telemetry logs, ground_truth/).",
+    )
     s.add_argument("config", help="YAML config file")
     s.add_argument("--out", required=True, help="survey folder to write")
     s.add_argument("--force", action="store_true", help="replace an existing folder")
@@ -90,14 +101,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
 
-    d = sub.add_parser("dump-config", help="print a config with every default filled in",
-                       description="Print the resolved config (all keys, defaults filled) as "
-                       "YAML; without CONFIG, print the defaults.")
+    d = sub.add_parser(
+        "dump-config",
+        help="print a config with every default filled in",
+        description="Print the resolved config (all keys, defaults filled) as "
+        "YAML; without CONFIG, print the defaults.",
+    )
     d.add_argument("config", nargs="?", help="YAML config file")
     d.set_defaults(func=_cmd_dump_config)
 
     for verb, what in LATER.items():
-        x = sub.add_parser(verb, help=f"(not yet) {what}", description=f"Not implemented yet: {what}.")
+        x = sub.add_parser(
+            verb, help=f"(not yet) {what}", description=f"Not implemented yet: {what}."
+        )
         x.add_argument("config", nargs="?", help="YAML config file")
         x.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
         x.set_defaults(func=_cmd_later)
@@ -106,8 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return int(args.func(args))
     except TunnelgraphError as exc:

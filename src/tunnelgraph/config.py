@@ -272,9 +272,7 @@ class SimulationConfig(Model):
     seed: int = Field(7, ge=0, description="seed of every random draw")
     tunnel: TunnelConfig = Field(default_factory=TunnelConfig)
     measurement_camera: MeasurementCameraConfig = Field(default_factory=MeasurementCameraConfig)
-    registration_camera: RegistrationCameraConfig = Field(
-        default_factory=RegistrationCameraConfig
-    )
+    registration_camera: RegistrationCameraConfig = Field(default_factory=RegistrationCameraConfig)
     laser: LaserConfig = Field(default_factory=LaserConfig)
     calibration_error: CalibrationErrorConfig = Field(default_factory=CalibrationErrorConfig)
     flight: FlightConfig = Field(default_factory=FlightConfig)
@@ -314,10 +312,14 @@ def format_validation_error(source: str, exc: ValidationError) -> str:
     if e["type"] == "extra_forbidden":
         msg = "unknown key (check the spelling; `tunnelgraph dump-config` lists every key)"
     got = e.get("input")
-    got_txt = "" if e["type"] in ("missing", "extra_forbidden") or isinstance(got, dict) else (
-        f" (got {got!r})"
+    got_txt = (
+        ""
+        if e["type"] in ("missing", "extra_forbidden") or isinstance(got, dict)
+        else (f" (got {got!r})")
     )
-    more = f" (and {len(errs) - 1} more error{'s' if len(errs) > 2 else ''})" if len(errs) > 1 else ""
+    more = (
+        f" (and {len(errs) - 1} more error{'s' if len(errs) > 2 else ''})" if len(errs) > 1 else ""
+    )
     return f"{source}: {loc}: {msg}{got_txt}{more}"
 
 
@@ -341,7 +343,9 @@ def parse_config(data: Any, source: str = "<config>", base: Path | None = None) 
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: (top level): expected a mapping of keys, got {type(data).__name__}")
+        raise ConfigError(
+            f"{source}: (top level): expected a mapping of keys, got {type(data).__name__}"
+        )
     if base is not None:
         data = _resolve_paths(data, base)
     try:

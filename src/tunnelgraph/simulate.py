@@ -71,12 +71,17 @@ def build_tunnel(cfg: SimulationConfig) -> Tunnel:
     p = cfg.tunnel.profile
     if p.kind == "horseshoe":
         prof = profile_from_polyline(
-            horseshoe_points(p.width, p.height, p.samples), p.samples, center=(0.0, p.height - p.width / 2),
+            horseshoe_points(p.width, p.height, p.samples),
+            p.samples,
+            center=(0.0, p.height - p.width / 2),
             name="horseshoe",
         )
     elif p.kind == "circular":
         prof = profile_from_polyline(
-            circle_points(p.diameter, p.samples), p.samples, center=(0.0, p.diameter / 2), name="circular"
+            circle_points(p.diameter, p.samples),
+            p.samples,
+            center=(0.0, p.diameter / 2),
+            name="circular",
         )
     else:
         assert p.path is not None
@@ -99,16 +104,25 @@ def build_cameras(
     p_true = FisheyeCamera(m.width, m.height, fx, fx, cx, cy, m.k, m.fov_deg)
     e = cfg.calibration_error.measurement
     k_as = (m.k[0] + e.k1, m.k[1], m.k[2], m.k[3])
-    p_as = FisheyeCamera(m.width, m.height, fx * (1 + e.focal_rel), fx * (1 + e.focal_rel),
-                         cx + e.cx_px, cy + e.cy_px, k_as, m.fov_deg)
+    p_as = FisheyeCamera(
+        m.width,
+        m.height,
+        fx * (1 + e.focal_rel),
+        fx * (1 + e.focal_rel),
+        cx + e.cx_px,
+        cy + e.cy_px,
+        k_as,
+        m.fov_deg,
+    )
     r = cfg.registration_camera
     fq = r.fx or pinhole_focal_for_hfov(r.width, r.hfov_deg)
     qcx, qcy = (r.width - 1) / 2.0, (r.height - 1) / 2.0
     q_true = PinholeCamera(r.width, r.height, fq, fq, qcx, qcy, r.dist)
     eq = cfg.calibration_error.registration
     dist_as = (r.dist[0] + eq.k1, *r.dist[1:])
-    q_as = PinholeCamera(r.width, r.height, fq * (1 + eq.focal_rel), fq * (1 + eq.focal_rel),
-                         qcx, qcy, dist_as)  # type: ignore[arg-type]
+    q_as = PinholeCamera(
+        r.width, r.height, fq * (1 + eq.focal_rel), fq * (1 + eq.focal_rel), qcx, qcy, dist_as
+    )  # type: ignore[arg-type]
     return p_true, p_as, q_true, q_as
 
 
@@ -150,8 +164,14 @@ class Wander:
 
     @staticmethod
     def draw(
-        rng: np.random.Generator, dims: int, sigma: Array | float, tau: float,
-        osc_amp: float = 0.0, osc_period: float = 1.0, k: int = 24, f_max: float = 1.0,
+        rng: np.random.Generator,
+        dims: int,
+        sigma: Array | float,
+        tau: float,
+        osc_amp: float = 0.0,
+        osc_period: float = 1.0,
+        k: int = 24,
+        f_max: float = 1.0,
     ) -> Wander:
         sigma = np.broadcast_to(np.asarray(sigma, dtype=float), (dims,))
         # Inverse CDF of the Lorentzian |f| spectrum 1 / (1 + (2 pi f tau)^2), truncated at f_max.
@@ -241,7 +261,12 @@ class Motion:
 
 
 def _body_pose(
-    tunnel: Tunnel, heading_ned: float, s: Array, u: Array, v: Array, yaw_world: Array,
+    tunnel: Tunnel,
+    heading_ned: float,
+    s: Array,
+    u: Array,
+    v: Array,
+    yaw_world: Array,
     rpy_wander: Array,
 ) -> Array:
     """wTb from section coordinates, world heading of the nose and attitude wander (rad)."""
@@ -262,8 +287,9 @@ def build_motion(cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline) -> Motion:
     cyc_start_s = s0 + np.concatenate([[0.0], np.cumsum(tl.cycle_lengths)])  # ring chainage
 
     def wander(w: WanderConfig) -> tuple[Wander, Wander]:
-        pos = Wander.draw(rng, 3, w.position_sigma_m, w.position_tau_s, w.oscillation_m,
-                          w.oscillation_period_s)
+        pos = Wander.draw(
+            rng, 3, w.position_sigma_m, w.position_tau_s, w.oscillation_m, w.oscillation_period_s
+        )
         sig = np.deg2rad([w.roll_pitch_sigma_deg, w.roll_pitch_sigma_deg, w.yaw_sigma_deg])
         att = Wander.draw(rng, 3, sig, w.attitude_tau_s)
         return pos, att
@@ -275,7 +301,9 @@ def build_motion(cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline) -> Motion:
         s = np.full(t.shape, cyc_start_s[0])
         for c in range(len(tl.cycle_starts)):
             frac = (t - tl.move_starts[c]) / (tl.move_ends[c] - tl.move_starts[c])
-            s = np.where(t >= tl.move_starts[c], cyc_start_s[c] + tl.cycle_lengths[c] * _smoothstep(frac), s)
+            s = np.where(
+                t >= tl.move_starts[c], cyc_start_s[c] + tl.cycle_lengths[c] * _smoothstep(frac), s
+            )
         return s
 
     def measurement(t: Array) -> Array:
@@ -283,8 +311,15 @@ def build_motion(cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline) -> Motion:
         w = m_pos(t)
         s = ring_chainage(t) - ring_ahead + w[:, 0]
         yaw = tunnel.alignment.heading(s)
-        return _body_pose(tunnel, heading, s, fl.measurement.lateral_m + w[:, 1],
-                          fl.measurement.height_m + w[:, 2], yaw, m_att(t))
+        return _body_pose(
+            tunnel,
+            heading,
+            s,
+            fl.measurement.lateral_m + w[:, 1],
+            fl.measurement.height_m + w[:, 2],
+            yaw,
+            m_att(t),
+        )
 
     stations = cyc_start_s[:-1] - fl.registration.standoff_m  # hover chainage per cycle
     aims = cyc_start_s[:-1] + 0.5 * tl.cycle_lengths  # ring chainage the camera points at
@@ -299,14 +334,23 @@ def build_motion(cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline) -> Motion:
         s = np.full(t.shape, stations[0])
         aim = np.full(t.shape, aims[0])
         for c in range(len(tl.handoff_starts)):
-            frac = _smoothstep((t - tl.handoff_starts[c]) / (tl.handoff_ends[c] - tl.handoff_starts[c]))
+            frac = _smoothstep(
+                (t - tl.handoff_starts[c]) / (tl.handoff_ends[c] - tl.handoff_starts[c])
+            )
             moving = t >= tl.handoff_starts[c]
             s = np.where(moving, stations[c] + frac * (stations[c + 1] - stations[c]), s)
             aim = np.where(moving, aims[c] + frac * (aims[c + 1] - aims[c]), aim)
         w = r_pos(t)
         yaw = aim_yaw(s, aim)
-        return _body_pose(tunnel, heading, s + w[:, 0], fl.registration.lateral_m + w[:, 1],
-                          fl.registration.height_m + w[:, 2], yaw, r_att(t))
+        return _body_pose(
+            tunnel,
+            heading,
+            s + w[:, 0],
+            fl.registration.lateral_m + w[:, 1],
+            fl.registration.height_m + w[:, 2],
+            yaw,
+            r_att(t),
+        )
 
     return Motion(measurement, registration)
 
@@ -403,7 +447,9 @@ def simulate_chunk(job: ChunkJob) -> tuple[list[Array], list[Array], list[Array]
             uv = uv[ok] + rng.normal(0.0, job.p_noise, (int(ok.sum()), 2))
         else:
             uv = np.zeros((0, 2))
-        spur = _spurious(rng, job.p_spurious * m, pc.width, pc.height, 0.5 * min(pc.width, pc.height))
+        spur = _spurious(
+            rng, job.p_spurious * m, pc.width, pc.height, 0.5 * min(pc.width, pc.height)
+        )
         p_out.append(_raster_sort(np.vstack([uv, spur])))
         # Registration camera: the same light seen from behind, with its own sampling.
         qc = job.q_cam
@@ -431,7 +477,9 @@ def simulate_chunk(job: ChunkJob) -> tuple[list[Array], list[Array], list[Array]
 # --- landmarks and checkpoints -----------------------------------------------------------------
 
 
-def place_landmarks(cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline) -> tuple[Array, Array, Array]:
+def place_landmarks(
+    cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline
+) -> tuple[Array, Array, Array]:
     """(ids, wTm (L,4,4), corners (L,4,3)) of the AR landmarks, `per_cycle` ahead of each hover."""
     lm = cfg.landmarks
     fl = cfg.flight
@@ -452,8 +500,13 @@ def place_landmarks(cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline) -> tupl
 
 
 def observe_landmarks(
-    cfg: SimulationConfig, tunnel: Tunnel, q_cam: PinholeCamera, wTq: Array,
-    ids: Array, wTm: Array, corners: Array,
+    cfg: SimulationConfig,
+    tunnel: Tunnel,
+    q_cam: PinholeCamera,
+    wTq: Array,
+    ids: Array,
+    wTm: Array,
+    corners: Array,
 ) -> tuple[Array, Array, Array]:
     """ArUco detections (frame, id, corner pixels (K,4,2)) in the registration camera.
 
@@ -506,8 +559,13 @@ def _body_rates(wTb: Callable[[Array], Array], t: Array, h: float = 1e-3) -> Arr
 
 
 def simulate_telemetry(
-    cfg: SimulationConfig, tunnel: Tunnel, wTb: Callable[[Array], Array], duration: float,
-    clock_offset: float, system_id: int, stream: int,
+    cfg: SimulationConfig,
+    tunnel: Tunnel,
+    wTb: Callable[[Array], Array],
+    duration: float,
+    clock_offset: float,
+    system_id: int,
+    stream: int,
 ) -> TelemetryLog:
     """One UAV's autopilot log: attitude with yaw drift, optical-flow odometry, rangefinder.
 
@@ -557,17 +615,30 @@ def simulate_telemetry(
     dist = cast_rays(tunnel, Td[:, :3, 3], Td[:, :3, 2], step=0.25)
     dist = dist + rng.normal(0, tc.range_noise_m, dist.shape)
     dist = np.where(np.isfinite(dist), dist, tc.range_max_m + 1.0)
-    height_est = np.interp(tp, td, np.minimum(dist, tc.range_max_m)) * np.cos(
-        np.interp(tp, ta, rpy[:, 0])) * np.cos(np.interp(tp, ta, rpy[:, 1]))
+    height_est = (
+        np.interp(tp, td, np.minimum(dist, tc.range_max_m))
+        * np.cos(np.interp(tp, ta, rpy[:, 0]))
+        * np.cos(np.interp(tp, ta, rpy[:, 1]))
+    )
     pos[:, 2] = -height_est
     vel = v_n_est.copy()
     vel[:, 2] = np.gradient(pos[:, 2], dt)
     return TelemetryLog(
-        system_id=system_id, component_id=1, boot_unix_s=tc.boot_unix_s,
-        attitude_t=ta, attitude_rpy=rpy, attitude_rates=rates,
-        position_t=tp, position_ned=pos, velocity_ned=vel,
-        distance_t=td, distance_m=dist, distance_min_m=0.1, distance_max_m=tc.range_max_m,
-        system_time_t=grid(tc.system_time_hz), heartbeat_t=grid(tc.heartbeat_hz),
+        system_id=system_id,
+        component_id=1,
+        boot_unix_s=tc.boot_unix_s,
+        attitude_t=ta,
+        attitude_rpy=rpy,
+        attitude_rates=rates,
+        position_t=tp,
+        position_ned=pos,
+        velocity_ned=vel,
+        distance_t=td,
+        distance_m=dist,
+        distance_min_m=0.1,
+        distance_max_m=tc.range_max_m,
+        system_time_t=grid(tc.system_time_hz),
+        heartbeat_t=grid(tc.heartbeat_hz),
     )
 
 
@@ -585,7 +656,9 @@ class SimulatedSurvey:
 
 
 def simulate(
-    cfg: SimulationConfig, name: str = "simulated", progress: Callable[[int], None] | None = None,
+    cfg: SimulationConfig,
+    name: str = "simulated",
+    progress: Callable[[int], None] | None = None,
 ) -> SimulatedSurvey:
     """Simulate a full survey from the config (deterministic for `cfg.seed`)."""
     tunnel = build_tunnel(cfg)
@@ -601,23 +674,43 @@ def simulate(
     wTbr = motion.registration(times)
     wTp = wTbm @ bTp
     wTq = wTbr @ bTq
-    if not np.all(tunnel.inside(wTp[:, :3, 3]) > 0.2) or not np.all(tunnel.inside(wTq[:, :3, 3]) > 0.2):
-        raise TunnelgraphError("simulation: a UAV flies within 0.2 m of the lining; "
-                               "check flight heights, offsets and the profile")
+    if not np.all(tunnel.inside(wTp[:, :3, 3]) > 0.2) or not np.all(
+        tunnel.inside(wTq[:, :3, 3]) > 0.2
+    ):
+        raise TunnelgraphError(
+            "simulation: a UAV flies within 0.2 m of the lining; "
+            "check flight heights, offsets and the profile"
+        )
     bl = cfg.laser.blink
     laser_on = np.ones(times.shape, dtype=bool)
     if bl.period_s > 0 and bl.off_s > 0:
         laser_on = np.mod(times, bl.period_s) >= bl.off_s
 
     mc, rc = cfg.measurement_camera, cfg.registration_camera
-    sectors = np.array([[np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2]
-                        for s in mc.body_occlusion]).reshape(-1, 2)
+    sectors = np.array(
+        [[np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2] for s in mc.body_occlusion]
+    ).reshape(-1, 2)
     jobs = [
-        ChunkJob(k, cfg.seed, tunnel, p_true, q_true, laser_true, wTp[a:a + CHUNK],
-                 wTq[a:a + CHUNK], laser_on[a:a + CHUNK], cfg.laser.points_per_ring,
-                 mc.pixel_noise_px, rc.pixel_noise_px, mc.spurious_fraction,
-                 rc.spurious_fraction, sectors, rc.occlusion.arcs_per_frame,
-                 np.deg2rad(rc.occlusion.min_deg), np.deg2rad(rc.occlusion.max_deg))
+        ChunkJob(
+            k,
+            cfg.seed,
+            tunnel,
+            p_true,
+            q_true,
+            laser_true,
+            wTp[a : a + CHUNK],
+            wTq[a : a + CHUNK],
+            laser_on[a : a + CHUNK],
+            cfg.laser.points_per_ring,
+            mc.pixel_noise_px,
+            rc.pixel_noise_px,
+            mc.spurious_fraction,
+            rc.spurious_fraction,
+            sectors,
+            rc.occlusion.arcs_per_frame,
+            np.deg2rad(rc.occlusion.min_deg),
+            np.deg2rad(rc.occlusion.max_deg),
+        )
         for k, a in enumerate(range(0, len(times), CHUNK))
     ]
     p_list: list[Array] = []
@@ -652,41 +745,84 @@ def simulate(
 
     q_px, q_off = ragged(q_list)
     p_px, p_off = ragged(p_list)
-    frames = Frames(time=times, cycle=cycle, section=section, handoff=handoff,
-                    laser_on=laser_on, q_px=q_px, q_offsets=q_off, p_px=p_px, p_offsets=p_off,
-                    lm_frame=lm_f, lm_id=lm_id, lm_corners=lm_c)
+    frames = Frames(
+        time=times,
+        cycle=cycle,
+        section=section,
+        handoff=handoff,
+        laser_on=laser_on,
+        q_px=q_px,
+        q_offsets=q_off,
+        p_px=p_px,
+        p_offsets=p_off,
+        lm_frame=lm_f,
+        lm_id=lm_id,
+        lm_corners=lm_c,
+    )
     cycles = []
     for c in range(1, int(cycle.max()) + 1):
         idx = np.flatnonzero((cycle == c) & ~handoff)
         ho = np.flatnonzero((cycle == c) & handoff)
-        cycles.append(CycleInfo(c, int(idx[0]), int(idx[-1]),
-                                int(ho[0]) if ho.size else -1, int(ho[-1]) if ho.size else -1))
+        cycles.append(
+            CycleInfo(
+                c,
+                int(idx[0]),
+                int(idx[-1]),
+                int(ho[0]) if ho.size else -1,
+                int(ho[-1]) if ho.size else -1,
+            )
+        )
     offsets = cfg.telemetry.clock_offset_s
     tlogs = {
-        "telemetry/measurement.tlog": tlog_bytes(simulate_telemetry(
-            cfg, tunnel, motion.measurement, tl.duration, offsets.measurement, 1, 0)),
-        "telemetry/registration.tlog": tlog_bytes(simulate_telemetry(
-            cfg, tunnel, motion.registration, tl.duration, offsets.registration, 2, 1)),
+        "telemetry/measurement.tlog": tlog_bytes(
+            simulate_telemetry(
+                cfg, tunnel, motion.measurement, tl.duration, offsets.measurement, 1, 0
+            )
+        ),
+        "telemetry/registration.tlog": tlog_bytes(
+            simulate_telemetry(
+                cfg, tunnel, motion.registration, tl.duration, offsets.registration, 2, 1
+            )
+        ),
     }
     survey = Survey(
-        root=Path("."), name=name, fps=fps, measurement_camera=p_as,
-        registration_camera=q_as, laser=laser_as, bTp=bTp, bTq=bTq,
-        landmark_dictionary=cfg.landmarks.dictionary, landmark_size=cfg.landmarks.size_m,
-        cycles=tuple(cycles), frames=frames,
-        telemetry={"measurement": Path("telemetry/measurement.tlog"),
-                   "registration": Path("telemetry/registration.tlog")},
+        root=Path("."),
+        name=name,
+        fps=fps,
+        measurement_camera=p_as,
+        registration_camera=q_as,
+        laser=laser_as,
+        bTp=bTp,
+        bTq=bTq,
+        landmark_dictionary=cfg.landmarks.dictionary,
+        landmark_size=cfg.landmarks.size_m,
+        cycles=tuple(cycles),
+        frames=frames,
+        telemetry={
+            "measurement": Path("telemetry/measurement.tlog"),
+            "registration": Path("telemetry/registration.tlog"),
+        },
         telemetry_clock_offset_s={"measurement": None, "registration": None},
     )
     b = tunnel.bumps
     truth = Truth(
-        wTp=wTp, wTq=wTq, measurement_camera=p_true, registration_camera=q_true,
-        laser=laser_true, landmark_ids=ids, landmark_wTm=wTm, landmark_corners=corners,
-        checkpoint_chainage=ck_s, checkpoint_points=ck_pts,
+        wTp=wTp,
+        wTq=wTq,
+        measurement_camera=p_true,
+        registration_camera=q_true,
+        laser=laser_true,
+        landmark_ids=ids,
+        landmark_wTm=wTm,
+        landmark_corners=corners,
+        checkpoint_chainage=ck_s,
+        checkpoint_points=ck_pts,
         profile_center=(tunnel.profile.center_u, tunnel.profile.center_v),
-        profile_rho=tunnel.profile.rho, alignment_radius=tunnel.alignment.radius,
+        profile_rho=tunnel.profile.rho,
+        alignment_radius=tunnel.alignment.radius,
         alignment_grade=tunnel.alignment.grade,
-        bumps=np.array([[x.chainage, x.angle, x.amplitude, x.sigma_axial, x.sigma_arc]
-                        for x in b]).reshape(-1, 5),
+        bumps=np.array(
+            [[x.chainage, x.angle, x.amplitude, x.sigma_axial, x.sigma_arc] for x in b]
+        ).reshape(-1, 5),
         clock_offset_s={"measurement": offsets.measurement, "registration": offsets.registration},
         tunnel_heading_rad=float(np.deg2rad(cfg.telemetry.tunnel_heading_deg)),
     )

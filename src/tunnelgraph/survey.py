@@ -146,8 +146,17 @@ class Truth:
     tunnel_heading_rad: float
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        keys = ("wTp", "wTq", "landmark_ids", "landmark_wTm", "landmark_corners",
-                "checkpoint_chainage", "checkpoint_points", "profile_rho", "bumps")
+        keys = (
+            "wTp",
+            "wTq",
+            "landmark_ids",
+            "landmark_wTm",
+            "landmark_corners",
+            "checkpoint_chainage",
+            "checkpoint_points",
+            "profile_rho",
+            "bumps",
+        )
         return {k: getattr(self, k) for k in keys}
 
 
@@ -155,11 +164,21 @@ class Truth:
 
 
 def _camera_dict(cam: FisheyeCamera | PinholeCamera) -> dict[str, Any]:
-    base = {"width": cam.width, "height": cam.height, "fx": float(cam.fx), "fy": float(cam.fy),
-            "cx": float(cam.cx), "cy": float(cam.cy)}
+    base = {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": float(cam.fx),
+        "fy": float(cam.fy),
+        "cx": float(cam.cx),
+        "cy": float(cam.cy),
+    }
     if isinstance(cam, FisheyeCamera):
-        return {"model": "opencv_fisheye", **base, "k": [float(x) for x in cam.k],
-                "fov_deg": float(cam.fov_deg)}
+        return {
+            "model": "opencv_fisheye",
+            **base,
+            "k": [float(x) for x in cam.k],
+            "fov_deg": float(cam.fov_deg),
+        }
     return {"model": "opencv_pinhole", **base, "dist": [float(x) for x in cam.dist]}
 
 
@@ -183,19 +202,29 @@ def manifest_dict(s: Survey) -> dict[str, Any]:
             "measurement": _camera_dict(s.measurement_camera),
             "registration": _camera_dict(s.registration_camera),
         },
-        "laser_plane": {"frame": "measurement camera", "normal": list(s.laser.normal),
-                        "offset": float(s.laser.offset)},
+        "laser_plane": {
+            "frame": "measurement camera",
+            "normal": list(s.laser.normal),
+            "offset": float(s.laser.offset),
+        },
         "extrinsics": {"bTp": _pose_list(s.bTp), "bTq": _pose_list(s.bTq)},
         "landmarks": {"dictionary": s.landmark_dictionary, "marker_size": float(s.landmark_size)},
         "cycles": [
-            {"index": c.index, "first_frame": c.first_frame, "last_frame": c.last_frame,
-             "handoff_first": c.handoff_first, "handoff_last": c.handoff_last}
+            {
+                "index": c.index,
+                "first_frame": c.first_frame,
+                "last_frame": c.last_frame,
+                "handoff_first": c.handoff_first,
+                "handoff_last": c.handoff_last,
+            }
             for c in s.cycles
         ],
         "files": {
             "frames": FRAMES,
-            "telemetry": {k: os.path.relpath(v, s.root) if Path(v).is_absolute() else str(v)
-                          for k, v in s.telemetry.items()},
+            "telemetry": {
+                k: os.path.relpath(v, s.root) if Path(v).is_absolute() else str(v)
+                for k, v in s.telemetry.items()
+            },
         },
         "telemetry_clock_offset_s": dict(s.telemetry_clock_offset_s),
     }
@@ -320,7 +349,9 @@ def _check_frames(src: str, arrays: dict[str, np.ndarray], cycles: tuple[CycleIn
         a = arrays[name]
         if a.dtype.kind not in (kind, "u" if kind == "i" else kind):
             raise fail(name, f"expected dtype kind '{kind}', got {a.dtype}")
-        if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape, strict=True)):
+        if a.ndim != len(shape) or any(
+            s is not None and s != d for s, d in zip(shape, a.shape, strict=True)
+        ):
             want = "x".join("N" if s is None else str(s) for s in shape)
             raise fail(name, f"expected shape ({want}), got {a.shape}")
         if kind == "f" and not np.all(np.isfinite(a)):
@@ -354,8 +385,11 @@ def _check_frames(src: str, arrays: dict[str, np.ndarray], cycles: tuple[CycleIn
     for c in cycles:
         rng = slice(c.first_frame, c.last_frame + 1)
         if np.any(cyc[rng] != c.index) or np.any(arrays["handoff"][rng]):
-            raise fail("cycle", f"frames {c.first_frame}..{c.last_frame} must be non-hand-off "
-                       f"frames of cycle {c.index} as the manifest says")
+            raise fail(
+                "cycle",
+                f"frames {c.first_frame}..{c.last_frame} must be non-hand-off "
+                f"frames of cycle {c.index} as the manifest says",
+            )
         if not np.array_equal(sec[rng], np.arange(1, c.last_frame - c.first_frame + 2)):
             raise fail("section", f"cycle {c.index}: sections must run 1..S over its frames")
     return Frames(
@@ -410,7 +444,9 @@ def load_survey(root: str | Path) -> Survey:
     r = _Reader(str(mpath), data)
     version = r.get("format_version", int)
     if version != FORMAT_VERSION:
-        raise r.fail("format_version", f"unsupported version {version} (this reads {FORMAT_VERSION})")
+        raise r.fail(
+            "format_version", f"unsupported version {version} (this reads {FORMAT_VERSION})"
+        )
     units = r.get("units", dict)
     if units != {"length": "m", "angle": "rad", "time": "s"}:
         raise r.fail("units", f"must be {{length: m, angle: rad, time: s}}, got {units}")
@@ -428,7 +464,8 @@ def load_survey(root: str | Path) -> Survey:
         key = f"cycles[{i}]"
         sub = _Reader(str(mpath), {key: cycles_raw[i]})
         c = CycleInfo(
-            index=sub.get(f"{key}.index", int), first_frame=sub.get(f"{key}.first_frame", int),
+            index=sub.get(f"{key}.index", int),
+            first_frame=sub.get(f"{key}.first_frame", int),
             last_frame=sub.get(f"{key}.last_frame", int),
             handoff_first=sub.get(f"{key}.handoff_first", int),
             handoff_last=sub.get(f"{key}.handoff_last", int),
@@ -446,8 +483,10 @@ def load_survey(root: str | Path) -> Survey:
     frames_name = r.get("files.frames", str)
     frames = _check_frames(str(root / frames_name), _read_npz(root / frames_name), tuple(cycles))
     if cycles[-1].last_frame >= frames.n:
-        raise r.fail(f"cycles[{len(cycles) - 1}].last_frame",
-                     f"frame {cycles[-1].last_frame} beyond the {frames.n} frames")
+        raise r.fail(
+            f"cycles[{len(cycles) - 1}].last_frame",
+            f"frame {cycles[-1].last_frame} beyond the {frames.n} frames",
+        )
     tele: dict[str, Path] = {}
     tele_raw = r.get("files.telemetry", dict, optional=True) or {}
     for name, rel in tele_raw.items():
@@ -460,11 +499,20 @@ def load_survey(root: str | Path) -> Survey:
     offsets_raw = r.get("telemetry_clock_offset_s", dict, optional=True) or {}
     offsets = {k: (None if v is None else float(v)) for k, v in offsets_raw.items()}
     return Survey(
-        root=root, name=str(data.get("name", root.name)), fps=fps, measurement_camera=meas,  # type: ignore[arg-type]
-        registration_camera=reg, laser=laser,  # type: ignore[arg-type]
-        bTp=r.pose("extrinsics.bTp"), bTq=r.pose("extrinsics.bTq"),
-        landmark_dictionary=r.get("landmarks.dictionary", str), landmark_size=size,
-        cycles=tuple(cycles), frames=frames, telemetry=tele, telemetry_clock_offset_s=offsets,
+        root=root,
+        name=str(data.get("name", root.name)),
+        fps=fps,
+        measurement_camera=meas,  # type: ignore[arg-type]
+        registration_camera=reg,
+        laser=laser,  # type: ignore[arg-type]
+        bTp=r.pose("extrinsics.bTp"),
+        bTq=r.pose("extrinsics.bTq"),
+        landmark_dictionary=r.get("landmarks.dictionary", str),
+        landmark_size=size,
+        cycles=tuple(cycles),
+        frames=frames,
+        telemetry=tele,
+        telemetry_clock_offset_s=offsets,
     )
 
 
@@ -472,8 +520,10 @@ def truth_dict(t: Truth) -> dict[str, Any]:
     """Scalar part of the ground truth, written to truth.yaml."""
     return {
         "note": "simulator ground truth; solvers must not read this folder",
-        "cameras": {"measurement": _camera_dict(t.measurement_camera),
-                    "registration": _camera_dict(t.registration_camera)},
+        "cameras": {
+            "measurement": _camera_dict(t.measurement_camera),
+            "registration": _camera_dict(t.registration_camera),
+        },
         "laser_plane": {"normal": list(t.laser.normal), "offset": float(t.laser.offset)},
         "profile_center": [float(x) for x in t.profile_center],
         "alignment": {"radius": t.alignment_radius, "grade": float(t.alignment_grade)},
@@ -500,9 +550,20 @@ def load_truth(root: str | Path) -> Truth:
         alignment_grade=float(align.get("grade", 0.0)),
         clock_offset_s={k: float(v) for k, v in r.get("clock_offset_s", dict).items()},
         tunnel_heading_rad=r.get("tunnel_heading_rad", float),
-        **{k: arrays[k] for k in ("wTp", "wTq", "landmark_ids", "landmark_wTm",
-                                  "landmark_corners", "checkpoint_chainage",
-                                  "checkpoint_points", "profile_rho", "bumps")},
+        **{
+            k: arrays[k]
+            for k in (
+                "wTp",
+                "wTq",
+                "landmark_ids",
+                "landmark_wTm",
+                "landmark_corners",
+                "checkpoint_chainage",
+                "checkpoint_points",
+                "profile_rho",
+                "bumps",
+            )
+        },
     )
 
 

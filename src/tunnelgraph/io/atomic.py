@@ -51,6 +51,8 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     """Serialise arrays as a deflate-compressed NPZ with fixed timestamps (deterministic bytes).
 
+    Level 1 compression: noisy float pixels barely compress, and level 6 costs 4x the time.
+
     The result loads with `numpy.load`; entries are written in sorted key order.
     """
     buf = io.BytesIO()
@@ -64,7 +66,7 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_EPOCH)
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
-            zf.writestr(info, entry.getvalue(), compresslevel=6)
+            zf.writestr(info, entry.getvalue(), compresslevel=1)
     return buf.getvalue()
 
 

@@ -1,0 +1,89 @@
+simulation:
+  seed: 3
+  tunnel:
+    profile: {kind: horseshoe, width: 8.8, height: 6.4, diameter: 8.0, path: null, samples: 7200}
+    alignment: {radius: null, grade: 0.0}
+    length: 3.0
+    deformations: []
+  measurement_camera:
+    width: 720
+    height: 720
+    fov_deg: 235.0
+    k: [0.012, -0.0025, 0.0, 0.0]
+    fx: null
+    fps: 30.0
+    pixel_noise_px: 0.3
+    spurious_fraction: 0.01
+    body_occlusion:
+    - {center_deg: 45.0, width_deg: 6.0}
+    - {center_deg: 135.0, width_deg: 6.0}
+    - {center_deg: 225.0, width_deg: 6.0}
+    - {center_deg: 315.0, width_deg: 6.0}
+    lever_arm_m: [0.25, 0.0, 0.15]
+  registration_camera:
+    width: 680
+    height: 383
+    hfov_deg: 80.0
+    dist: [-0.09, 0.07, 0.0, 0.0, 0.0]
+    fx: null
+    pixel_noise_px: 0.5
+    spurious_fraction: 0.03
+    occlusion: {arcs_per_frame: 0.3, min_deg: 3.0, max_deg: 20.0}
+    pitch_deg: 3.0
+  laser:
+    offset_m: 0.45
+    points_per_ring: 90
+    blink: {period_s: 4.0, off_s: 0.2}
+  calibration_error:
+    measurement: {focal_rel: 0.001, k1: 0.0, cx_px: 0.0, cy_px: 0.0}
+    laser: {offset_m: 0.001, tilt_x_deg: 0.05, tilt_y_deg: 0.05}
+    registration: {focal_rel: 0.0, k1: 0.0}
+  flight:
+    cycle_length_m: 1.5
+    start_chainage_m: 0.0
+    mean_speed_mps: 0.5
+    handoff_s: 2.0
+    settle_s: 0.5
+    measurement:
+      height_m: 3.0
+      lateral_m: 0.0
+      wander: {position_sigma_m: 0.03, position_tau_s: 8.0, roll_pitch_sigma_deg: 0.5, yaw_sigma_deg: 1.0,
+        attitude_tau_s: 10.0, oscillation_m: 0.0, oscillation_period_s: 4.0}
+    registration:
+      standoff_m: 5.0
+      height_m: 3.2
+      lateral_m: 0.0
+      drift: {position_sigma_m: 0.03, position_tau_s: 20.0, roll_pitch_sigma_deg: 0.1, yaw_sigma_deg: 0.15,
+        attitude_tau_s: 15.0, oscillation_m: 0.01, oscillation_period_s: 4.0}
+  landmarks:
+    dictionary: DICT_4X4_50
+    size_m: 0.4
+    per_cycle: 2
+    ahead_m: 6.5
+    angles_deg: [-15.0, 195.0]
+    corner_noise_px: 0.3
+    min_side_px: 6.0
+    detection_rate: 0.98
+  checkpoints:
+    start_m: 0.0
+    spacing_m: 1.5
+    count: null
+    angles_deg: [-10.0, 45.0, 135.0, 190.0]
+  telemetry:
+    attitude_hz: 25.0
+    position_hz: 10.0
+    distance_hz: 10.0
+    system_time_hz: 2.0
+    heartbeat_hz: 1.0
+    clock_offset_s: {measurement: 153.25, registration: 87.7}
+    boot_unix_s: 1700000000.0
+    tunnel_heading_deg: 37.0
+    yaw_drift_deg_per_min: 0.5
+    roll_pitch_noise_deg: 0.2
+    roll_pitch_bias_deg: 0.3
+    flow_velocity_noise_mps: 0.02
+    flow_scale_error: 0.02
+    range_noise_m: 0.01
+    range_max_m: 12.0
+  workers: 1
+survey: null
