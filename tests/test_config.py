@@ -60,6 +60,8 @@ def write(tmp_path: Path, text: str) -> Path:
         ("- a\n- b\n", "(top level): expected a mapping"),
         ("simulation: {seed: [1\n", "not valid YAML"),
         ("simulation: {tunnel: {alignment: {radius: 5}}}", "|radius| must be at least 20 m"),
+        ("simulation: {landmarks: {dictionary: DICT_9X9_5}}", "unknown ArUco dictionary"),
+        ("simulation: {tunnel: {length: 300}}", "DICT_4X4_50 has 50 ids but 50 cycles x 2"),
     ],
 )
 def test_config_errors_name_file_and_key(tmp_path, text, expected):

@@ -244,3 +244,20 @@ def test_design_profile_from_file(tmp_path):
     tunnel = build_tunnel(cfg)
     assert tunnel.profile.width == pytest.approx(15.4, abs=0.1)
     assert len(sim.survey.frames.p_px) > 1000
+
+
+def test_fisheye_body_occlusion_hides_its_sectors():
+    cfg = tiny(
+        measurement_camera={
+            "spurious_fraction": 0.0,
+            "pixel_noise_px": 0.0,
+            "body_occlusion": [{"center_deg": 90.0, "width_deg": 30.0}],
+        }
+    )
+    sim = simulate(cfg)
+    p_cam = build_cameras(cfg)[0]
+    px = sim.survey.frames.p_px.astype(float)
+    az = np.degrees(np.arctan2(px[:, 1] - p_cam.cy, px[:, 0] - p_cam.cx))
+    assert len(px) > 1000
+    assert not np.any(np.abs(az - 90.0) < 14.9)
+    assert np.any(np.abs(az - 90.0) < 20.0)

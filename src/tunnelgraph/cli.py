@@ -29,7 +29,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from .config import config_to_yaml, load_config
-    from .io.atomic import write_text_atomic
     from .simulate import plan_timeline, simulate
     from .survey import write_survey
 
@@ -46,9 +45,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with tqdm(total=n, unit="frame", desc="simulate", disable=args.quiet or None) as bar:
         sim = simulate(sim_cfg, name=Path(args.config).stem, progress=bar.update)
-    write_survey(out, sim.survey, sim.truth, extra_files=sim.tlogs, force=args.force)
     resolved = cfg.model_copy(update={"simulation": sim_cfg})
-    write_text_atomic(out / "ground_truth" / "config.resolved.yaml", config_to_yaml(resolved))
+    extra = dict(sim.tlogs)
+    extra["ground_truth/config.resolved.yaml"] = config_to_yaml(resolved).encode()
+    write_survey(out, sim.survey, sim.truth, extra_files=extra, force=args.force)
     f = sim.survey.frames
     log.info(
         "wrote %s: %d frames, %d cycles, %d registration and %d measurement laser pixels, "

@@ -220,6 +220,26 @@ class FlightConfig(Model):
 
 # --- landmarks, checkpoints, telemetry ----------------------------------------------------------
 
+ARUCO_SPECIAL = {
+    "DICT_ARUCO_ORIGINAL": 1024,
+    "DICT_ARUCO_MIP_36h12": 250,
+    "DICT_APRILTAG_16h5": 30,
+    "DICT_APRILTAG_25h9": 35,
+    "DICT_APRILTAG_36h10": 2320,
+    "DICT_APRILTAG_36h11": 587,
+}
+
+
+def aruco_dictionary_size(name: str) -> int | None:
+    """Number of ids of an OpenCV ArUco dictionary from its name (DICT_4X4_50 -> 50), or None."""
+    if name in ARUCO_SPECIAL:
+        return ARUCO_SPECIAL[name]
+    parts = name.split("_")
+    if len(parts) == 3 and parts[0] == "DICT" and parts[1] in ("4X4", "5X5", "6X6", "7X7"):
+        if parts[2] in ("50", "100", "250", "1000"):
+            return int(parts[2])
+    return None
+
 
 class LandmarkConfig(Model):
     dictionary: str = Field("DICT_4X4_50", description="OpenCV ArUco dictionary name")
@@ -233,6 +253,12 @@ class LandmarkConfig(Model):
     corner_noise_px: NonNeg = Field(0.3, description="corner detection noise (px, 1 sigma)")
     min_side_px: Pos = Field(20.0, description="smallest detectable projected side (px)")
     detection_rate: float = Field(0.98, ge=0, le=1, description="probability of a detection")
+
+    @model_validator(mode="after")
+    def _check(self) -> LandmarkConfig:
+        if aruco_dictionary_size(self.dictionary) is None:
+            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r} (e.g. DICT_4X4_50)")
+        return self
 
 
 class CheckpointConfig(Model):
@@ -280,6 +306,18 @@ class SimulationConfig(Model):
     checkpoints: CheckpointConfig = Field(default_factory=CheckpointConfig)
     telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
     workers: int = Field(2, ge=1, le=64, description="processes for ray casting (same bytes)")
+
+    @model_validator(mode="after")
+    def _check(self) -> SimulationConfig:
+        cycles = int(-(-self.tunnel.length // self.flight.cycle_length_m))
+        need = cycles * self.landmarks.per_cycle
+        have = aruco_dictionary_size(self.landmarks.dictionary) or 0
+        if need > have:
+            raise ValueError(
+                f"landmarks.dictionary {self.landmarks.dictionary} has {have} ids but "
+                f"{cycles} cycles x {self.landmarks.per_cycle} markers need {need}"
+            )
+        return self
 
 
 class Config(Model):

@@ -28,6 +28,7 @@ import yaml
 from numpy.typing import NDArray
 
 from .cameras import FisheyeCamera, PinholeCamera
+from .config import aruco_dictionary_size
 from .errors import SurveyFormatError
 from .io.atomic import npz_bytes, write_bytes_atomic
 
@@ -297,11 +298,13 @@ def _camera_from(r: _Reader, key: str, model: str) -> FisheyeCamera | PinholeCam
     if got != model:
         raise r.fail(f"{key}.model", f"expected '{model}', got '{got}'")
     w, h = r.get(f"{key}.width", int), r.get(f"{key}.height", int)
-    if w <= 0 or h <= 0:
-        raise r.fail(f"{key}.width", "image size must be positive")
+    for name, size in (("width", w), ("height", h)):
+        if size <= 0:
+            raise r.fail(f"{key}.{name}", "image size must be positive")
     fx, fy = r.get(f"{key}.fx", float), r.get(f"{key}.fy", float)
-    if fx <= 0 or fy <= 0:
-        raise r.fail(f"{key}.fx", "focal lengths must be positive")
+    for name, focal in (("fx", fx), ("fy", fy)):
+        if focal <= 0:
+            raise r.fail(f"{key}.{name}", "focal lengths must be positive")
     cx, cy = r.get(f"{key}.cx", float), r.get(f"{key}.cy", float)
     if model == "opencv_fisheye":
         k = tuple(r.vector(f"{key}.k", 4))
@@ -339,7 +342,9 @@ _FRAME_SPEC: dict[str, tuple[str, tuple[int | None, ...]]] = {
 }
 
 
-def _check_frames(src: str, arrays: dict[str, np.ndarray], cycles: tuple[CycleInfo, ...]) -> Frames:
+def _check_frames(
+    src: str, arrays: dict[str, np.ndarray], cycles: tuple[CycleInfo, ...], manifest: str
+) -> Frames:
     def fail(key: str, what: str) -> SurveyFormatError:
         return SurveyFormatError(f"{src}: {key}: {what}")
 
@@ -382,6 +387,22 @@ def _check_frames(src: str, arrays: dict[str, np.ndarray], cycles: tuple[CycleIn
     if k and arrays["lm_id"].min() < 0:
         raise fail("lm_id", "marker ids must be non-negative")
     cyc, sec = arrays["cycle"], arrays["section"]
+    if cycles[-1].last_frame >= n:
+        raise SurveyFormatError(
+            f"{manifest}: cycles[{len(cycles) - 1}].last_frame: frame {cycles[-1].last_frame} "
+            f"beyond the {n} frames of {src}"
+        )
+    expect_handoff = np.zeros(n, dtype=bool)
+    for c in cycles:
+        if c.handoff_first >= 0:
+            expect_handoff[c.handoff_first : c.handoff_last + 1] = True
+    wrong = np.flatnonzero(arrays["handoff"] != expect_handoff)
+    if wrong.size:
+        raise fail(
+            "handoff",
+            f"frame {wrong[0]}: flag disagrees with the manifest's hand-off "
+            "ranges (cycles[i].handoff_first..handoff_last)",
+        )
     for c in cycles:
         rng = slice(c.first_frame, c.last_frame + 1)
         if np.any(cyc[rng] != c.index) or np.any(arrays["handoff"][rng]):
@@ -425,11 +446,15 @@ def _read_yaml(path: Path) -> Any:
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            arrays = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise SurveyFormatError(f"{path}: file not found") from None
     except Exception as exc:  # zipfile/numpy raise many types on corrupt archives
         raise SurveyFormatError(f"{path}: not a readable NPZ archive ({exc})") from None
+    for k, v in arrays.items():
+        if not isinstance(v, np.ndarray):  # np.load hands back raw bytes for non-.npy members
+            raise SurveyFormatError(f"{path}: {k}: member is not a NumPy .npy array")
+    return arrays
 
 
 def load_survey(root: str | Path) -> Survey:
@@ -472,21 +497,33 @@ def load_survey(root: str | Path) -> Survey:
         )
         if c.index != i + 1:
             raise r.fail(f"{key}.index", f"cycles must be numbered 1, 2, ... (expected {i + 1})")
-        if c.last_frame < c.first_frame or c.first_frame < 0:
+        if c.first_frame < 0:
+            raise r.fail(f"{key}.first_frame", "must be >= 0")
+        if c.last_frame < c.first_frame:
             raise r.fail(f"{key}.last_frame", "must satisfy 0 <= first_frame <= last_frame")
-        if cycles and c.first_frame <= cycles[-1].last_frame:
+        prev_last = cycles[-1].last_frame if cycles else -1
+        if c.first_frame <= prev_last:
             raise r.fail(f"{key}.first_frame", "cycles must not overlap and must be in order")
+        if (c.handoff_first, c.handoff_last) != (-1, -1):
+            if not prev_last < c.handoff_first <= c.handoff_last:
+                raise r.fail(
+                    f"{key}.handoff_first",
+                    f"must satisfy {prev_last} (previous cycle's last frame) < "
+                    "handoff_first <= handoff_last, or both -1 for no hand-off",
+                )
+            if c.handoff_last >= c.first_frame:
+                raise r.fail(f"{key}.handoff_last", "must be before first_frame")
         cycles.append(c)
+    dictionary = r.get("landmarks.dictionary", str)
+    if aruco_dictionary_size(dictionary) is None:
+        raise r.fail("landmarks.dictionary", f"unknown OpenCV ArUco dictionary '{dictionary}'")
     size = r.get("landmarks.marker_size", float)
     if size <= 0:
         raise r.fail("landmarks.marker_size", "must be positive")
     frames_name = r.get("files.frames", str)
-    frames = _check_frames(str(root / frames_name), _read_npz(root / frames_name), tuple(cycles))
-    if cycles[-1].last_frame >= frames.n:
-        raise r.fail(
-            f"cycles[{len(cycles) - 1}].last_frame",
-            f"frame {cycles[-1].last_frame} beyond the {frames.n} frames",
-        )
+    frames = _check_frames(
+        str(root / frames_name), _read_npz(root / frames_name), tuple(cycles), str(mpath)
+    )
     tele: dict[str, Path] = {}
     tele_raw = r.get("files.telemetry", dict, optional=True) or {}
     for name, rel in tele_raw.items():
@@ -497,7 +534,13 @@ def load_survey(root: str | Path) -> Survey:
             raise r.fail(f"files.telemetry.{name}", f"file {p} not found")
         tele[name] = p
     offsets_raw = r.get("telemetry_clock_offset_s", dict, optional=True) or {}
-    offsets = {k: (None if v is None else float(v)) for k, v in offsets_raw.items()}
+    offsets: dict[str, float | None] = {}
+    for name, v in offsets_raw.items():
+        if name not in ("measurement", "registration"):
+            raise r.fail(
+                f"telemetry_clock_offset_s.{name}", "expected 'measurement' or 'registration'"
+            )
+        offsets[name] = None if v is None else r.get(f"telemetry_clock_offset_s.{name}", float)
     return Survey(
         root=root,
         name=str(data.get("name", root.name)),
@@ -507,7 +550,7 @@ def load_survey(root: str | Path) -> Survey:
         laser=laser,  # type: ignore[arg-type]
         bTp=r.pose("extrinsics.bTp"),
         bTq=r.pose("extrinsics.bTq"),
-        landmark_dictionary=r.get("landmarks.dictionary", str),
+        landmark_dictionary=dictionary,
         landmark_size=size,
         cycles=tuple(cycles),
         frames=frames,
