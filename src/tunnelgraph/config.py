@@ -190,7 +190,9 @@ class MeasurementUavConfig(Model):
 
 class RegistrationUavConfig(Model):
     standoff_m: Pos = Field(
-        5.0, description="hover distance behind the ring at the start of each cycle (m)"
+        7.0,
+        description="hover distance behind the ring at the start of each cycle (m); at 80 deg "
+        "HFOV the walls of an 8.8 m tunnel enter the image from about 5.5 m",
     )
     height_m: Pos = Field(3.2, description="hover height above the invert (m)")
     lateral_m: float = Field(0.0, description="lateral offset, left positive (m)")

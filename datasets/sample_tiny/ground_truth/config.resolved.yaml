@@ -50,7 +50,7 @@ simulation:
       wander: {position_sigma_m: 0.03, position_tau_s: 8.0, roll_pitch_sigma_deg: 0.5, yaw_sigma_deg: 1.0,
         attitude_tau_s: 10.0, oscillation_m: 0.0, oscillation_period_s: 4.0}
     registration:
-      standoff_m: 5.0
+      standoff_m: 7.0
       height_m: 3.2
       lateral_m: 0.0
       drift: {position_sigma_m: 0.03, position_tau_s: 20.0, roll_pitch_sigma_deg: 0.1, yaw_sigma_deg: 0.15,

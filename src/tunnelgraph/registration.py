@@ -1,0 +1,329 @@
+"""2D-3D registration of a cross-section to the registration camera's laser rays (paper eq. 4).
+
+Given the registration camera's laser rays `q_xy` (N, 2) on its normalised image plane z = 1 and
+the cross-section `p_y` (M, 3) in the measurement-camera frame, find qTp (registration camera <-
+measurement camera) without point correspondences.
+
+Method: robust projective ICP, *data to model, point to line*. The cross-section is a closed
+curve (points sorted by ring angle); each observed ray is matched to the nearest segment of the
+projected curve and its signed distance along the segment normal is the residual. Matching from
+the data side matters: the camera sees only part of the ring (field of view, occlusion), so every
+observation has a partner on the model, but not the other way round. Spurious rays and rays in
+gaps of the model (the fisheye's occluded sectors) are down-weighted by a Cauchy loss.
+Gauss-Newton on SE(3) with a right perturbation T Exp(xi), xi = (omega, v) - GTSAM's Pose3
+tangent convention, so the covariance can go straight into a BetweenFactorPose3.
+Covariance: s^2 (J^T W J)^-1 at the optimum, with s^2 the weighted residual variance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from . import geometry as geo
+
+Array = NDArray[np.float64]
+
+OK = "ok"
+TOO_FEW = "too_few_points"
+NOT_CONVERGED = "not_converged"
+POOR_FIT = "poor_fit"
+AMBIGUOUS = "ambiguous"
+BEHIND = "behind_camera"
+
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    """Parameters of the 2D-3D registration (pixels are registration-camera pixels)."""
+
+    focal_px: float = 1620.0  # converts pixel thresholds to the normalised plane
+    robust_scale_px: float = 3.0  # Cauchy scale
+    max_iterations: int = 40
+    anneal: tuple[float, ...] = (10.0, 3.0, 1.0)  # robust-scale multipliers, wide to final
+    max_rays: int = 400  # observed rays used (evenly subsampled); the paper used N = 100
+    tol: float = 1e-5  # stop when the update's norm (rad, m) falls below this
+    min_points: int = 40  # fewer observed rays: flagged, no pose
+    min_inlier_ratio: float = 0.4  # residual below 3 scales
+    max_rms_px: float = 6.0
+    max_gap_factor: float = 4.0  # model segments longer than this x median spacing are gaps
+    max_rot_sigma_deg: float = 1.0  # larger marginal sigmas: flagged ambiguous
+    max_trans_sigma_m: float = 0.5
+    min_coverage: float = 0.25  # fraction of the ring (36 bins of 10 deg) matched by inliers
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """qTp, its 6x6 covariance in the tangent space at qTp (rotation first, GTSAM order), and
+    quality figures. `ok` is False when `status` names a failure; the pose is then unusable."""
+
+    qTp: Array
+    cov: Array
+    status: str
+    n_obs: int
+    n_inliers: int
+    rms_px: float
+    iterations: int
+    cost: float
+    coverage: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == OK
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.n_inliers / self.n_obs if self.n_obs else 0.0
+
+
+def _model_segments(
+    p_y: Array, phi: Array, gap_factor: float
+) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Closed polyline of the ring (sorted by phi): vertices a, next vertices b, valid flags."""
+    a = p_y
+    b = np.roll(p_y, -1, axis=0)
+    dphi = np.mod(np.roll(phi, -1) - phi, 2 * np.pi)
+    med = np.median(dphi) if dphi.size else 0.0
+    return a, b, dphi <= gap_factor * max(med, 1e-9)
+
+
+def _project(X: Array) -> Array:
+    return X[:, :2] / X[:, 2:3]
+
+
+def _residuals(
+    T: Array, q_xy: Array, a: Array, b: Array, seg_ok: NDArray[np.bool_]
+) -> tuple[Array, Array, Array] | None:
+    """Signed point-to-segment distances on z = 1, their normals and the 3D foot points (P)."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = a @ R.T + t
+    if np.any(A[:, 2] <= 1e-3):
+        return None
+    pa = _project(A)
+    pb = np.roll(pa, -1, axis=0)
+    tree = cKDTree(pa)
+    _, k = tree.query(q_xy)
+    best_d = np.full(q_xy.shape[0], np.inf)
+    best_n = np.zeros((q_xy.shape[0], 2))
+    best_foot = np.zeros((q_xy.shape[0], 3))
+    m = a.shape[0]
+    for seg in (k, (k - 1) % m):  # the two segments at the nearest vertex
+        s0, s1 = pa[seg], pb[seg]
+        e = s1 - s0
+        L2 = np.maximum(np.einsum("ij,ij->i", e, e), 1e-18)
+        lam = np.clip(np.einsum("ij,ij->i", q_xy - s0, e) / L2, 0.0, 1.0)
+        foot2 = s0 + lam[:, None] * e
+        d = np.linalg.norm(q_xy - foot2, axis=1)
+        d = np.where(seg_ok[seg], d, np.inf)
+        better = d < best_d
+        nrm = np.stack([-e[:, 1], e[:, 0]], axis=1) / np.sqrt(L2)[:, None]
+        best_d = np.where(better, d, best_d)
+        best_n = np.where(better[:, None], nrm, best_n)
+        foot3 = a[seg] + lam[:, None] * (b[seg] - a[seg])
+        best_foot = np.where(better[:, None], foot3, best_foot)
+    valid = np.isfinite(best_d)
+    # Rays whose nearest segments are both gaps: fall back to the nearest vertex.
+    best_foot[~valid] = a[k[~valid]]
+    diff = q_xy[~valid] - pa[k[~valid]]
+    dn = np.linalg.norm(diff, axis=1)
+    best_n[~valid] = diff / np.maximum(dn, 1e-18)[:, None]
+    X = best_foot @ R.T + t
+    r = np.einsum("ij,ij->i", best_n, q_xy - _project(X))
+    return r, best_n, best_foot
+
+
+def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
+    """d r / d xi (N, 6) for r = n . (x_obs - pi(T Exp(xi) p)), xi = (omega, v)."""
+    R, t = T[:3, :3], T[:3, 3]
+    X = foot @ R.T + t
+    z = X[:, 2]
+    # d pi / d X (N, 2, 3)
+    dpi = np.zeros((X.shape[0], 2, 3))
+    dpi[:, 0, 0] = 1 / z
+    dpi[:, 1, 1] = 1 / z
+    dpi[:, 0, 2] = -X[:, 0] / z**2
+    dpi[:, 1, 2] = -X[:, 1] / z**2
+    # d X / d xi = [-R [p]x, R]
+    dX = np.concatenate([-R[None] @ geo.skew(foot), np.broadcast_to(R, (X.shape[0], 3, 3))], axis=2)
+    return -np.einsum("ni,nij,njk->nk", nrm, dpi, dX)
+
+
+def register(
+    q_xy: Array,
+    p_y: Array,
+    phi: Array,
+    init_qTp: Array,
+    settings: RegistrationSettings = RegistrationSettings(),
+    anneal: tuple[float, ...] | None = None,
+) -> RegistrationResult:
+    """Robust point-to-line projective ICP from `init_qTp`; see the module docstring.
+
+    q_xy: (N, 2) registration-camera rays on z = 1; p_y: (M, 3) cross-section points in P,
+    sorted by their ring angle `phi` (M,) rad. `anneal`: robust-scale multipliers, wide to
+    final (default `settings.anneal`; tracking from the previous frame needs only (1.0,)).
+    """
+    q_xy = np.asarray(q_xy, dtype=float)
+    n = q_xy.shape[0]
+    T = np.array(init_qTp, dtype=float)
+    nan6 = np.full((6, 6), np.nan)
+    if n < settings.min_points or p_y.shape[0] < 8:
+        return RegistrationResult(T, nan6, TOO_FEW, n, 0, np.nan, 0, np.nan)
+    if q_xy.shape[0] > settings.max_rays:  # even subsample (rays come in scan order)
+        q_xy = q_xy[np.linspace(0, q_xy.shape[0] - 1, settings.max_rays).astype(int)]
+    a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
+    c = settings.robust_scale_px / settings.focal_px
+    total_it = 0
+    status = NOT_CONVERGED
+    # Graduated robust scale: wide first (large basin), then the final scale.
+    for mult in settings.anneal if anneal is None else anneal:
+        c = mult * settings.robust_scale_px / settings.focal_px
+        T, status, it = _lm(T, q_xy, a, b, seg_ok, c, settings)
+        total_it += it
+        if status == BEHIND:
+            return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, total_it, np.nan)
+    it = total_it
+    res = _residuals(T, q_xy, a, b, seg_ok)
+    if res is None:
+        return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, it, np.nan)
+    r, nrm, foot = res
+    cost = float(np.sum(np.log1p((r / c) ** 2)))
+    # Which part of the ring the inliers cover: short arcs leave the pose ambiguous.
+    foot_phi = np.arctan2(foot[:, 1], foot[:, 0])
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    J = _jacobian(T, foot, nrm)
+    H = J.T @ (w[:, None] * J)
+    n = q_xy.shape[0]
+    inl = np.abs(r) < 3 * c
+    n_inl = int(inl.sum())
+    rms_px = float(np.sqrt(np.mean(r[inl] ** 2)) * settings.focal_px) if n_inl else np.inf
+    s2 = float(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0))
+    try:
+        cov = s2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        cov = nan6
+    bins = np.unique(np.floor((foot_phi[inl] + np.pi) / (2 * np.pi) * 36).astype(int))
+    coverage = bins.size / 36.0
+    if status == OK:
+        sig = np.sqrt(np.clip(np.diag(cov), 0, None)) if np.all(np.isfinite(cov)) else None
+        if n_inl / n < settings.min_inlier_ratio or rms_px > settings.max_rms_px:
+            status = POOR_FIT
+        elif (
+            sig is None
+            or coverage < settings.min_coverage
+            or np.degrees(sig[:3].max()) > settings.max_rot_sigma_deg
+            or sig[3:].max() > settings.max_trans_sigma_m
+        ):
+            status = AMBIGUOUS
+    return RegistrationResult(T, cov, status, n, n_inl, rms_px, it, cost, coverage)
+
+
+def _lm(
+    T: Array,
+    q_xy: Array,
+    a: Array,
+    b: Array,
+    seg_ok: NDArray[np.bool_],
+    c: float,
+    settings: RegistrationSettings,
+) -> tuple[Array, str, int]:
+    """Levenberg-Marquardt on the Cauchy cost at scale c; accepts only cost-lowering steps."""
+
+    def evaluate(T: Array) -> tuple[float, Array, Array, Array] | None:
+        res = _residuals(T, q_xy, a, b, seg_ok)
+        if res is None:
+            return None
+        r, nrm, foot = res
+        return float(np.sum(np.log1p((r / c) ** 2))), r, nrm, foot
+
+    cur = evaluate(T)
+    if cur is None:
+        return T, BEHIND, 0
+    lam, status, it = 1e-4, NOT_CONVERGED, 0
+    for it in range(1, settings.max_iterations + 1):
+        cost, r, nrm, foot = cur
+        w = 1.0 / (1.0 + (r / c) ** 2)  # Cauchy IRLS weights
+        J = _jacobian(T, foot, nrm)
+        H = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r)
+        accepted = False
+        while lam <= 1e6:
+            try:
+                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
+            except np.linalg.LinAlgError:
+                break
+            T_new = T @ geo.make_pose(
+                geo.exp_so3(step[:3]), _so3_left_jacobian(step[:3]) @ step[3:]
+            )
+            new = evaluate(T_new)
+            if new is not None and new[0] <= cost:
+                T, cur, accepted = T_new, new, True
+                lam = max(lam / 3.0, 1e-9)
+                break
+            lam *= 10.0
+        if not accepted:
+            return T, OK, it  # no step lowers the cost: a (local) minimum
+        if np.linalg.norm(step) < settings.tol or cost - cur[0] < 1e-7 * max(cost, 1.0):
+            return T, OK, it
+    return T, status, it
+
+
+def _so3_left_jacobian(omega: Array) -> Array:
+    """Left Jacobian of SO(3), so that Exp((omega, v)) = (Exp(omega), J(omega) v) on SE(3)."""
+    th = float(np.linalg.norm(omega))
+    K = geo.skew(omega)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * K
+    return np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+
+
+def robust_cost(
+    q_xy: Array, p_y: Array, phi: Array, qTp: Array, settings: RegistrationSettings
+) -> float:
+    """Mean Cauchy cost of the data-to-model residuals at a pose (for initial search)."""
+    a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
+    res = _residuals(qTp, q_xy, a, b, seg_ok)
+    if res is None:
+        return np.inf
+    c = settings.robust_scale_px / settings.focal_px * 5.0
+    return float(np.mean(np.log1p((res[0] / c) ** 2)))
+
+
+def initial_guess(
+    q_xy: Array,
+    p_y: Array,
+    phi: Array,
+    settings: RegistrationSettings = RegistrationSettings(),
+    qRp: Array | None = None,
+    starts: int = 4,
+) -> RegistrationResult:
+    """Global registration when no previous pose exists.
+
+    Grid search over the measurement camera's position in front of the registration camera
+    (depth 2-16 m, offsets +-1.5 m) with the nominal relative rotation `qRp` (from the UAVs'
+    camera mounts; default identity: both cameras look along the tunnel); the `starts` best
+    distinct candidates are refined with `register` and the lowest final cost wins.
+    """
+    R0 = np.eye(3) if qRp is None else np.asarray(qRp)
+    sub = q_xy[:: max(1, q_xy.shape[0] // 150)]
+    cands = []
+    for z in np.arange(2.0, 16.01, 0.5):
+        for x in np.arange(-1.5, 1.51, 0.5):
+            for y in np.arange(-1.5, 1.51, 0.5):
+                T = geo.make_pose(R0, [x, y, z])
+                cands.append((robust_cost(sub, p_y, phi, T, settings), T))
+    cands.sort(key=lambda c: c[0])
+    best: RegistrationResult | None = None
+    tried: list[Array] = []
+    for _, T in cands:
+        if any(np.linalg.norm(T[:3, 3] - u) < 1.0 for u in tried):
+            continue
+        tried.append(T[:3, 3])
+        res = register(q_xy, p_y, phi, T, settings)
+        if res.status != BEHIND and (best is None or res.cost < best.cost):
+            best = res
+        if len(tried) >= starts:
+            break
+    assert best is not None
+    return best
