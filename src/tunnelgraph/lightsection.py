@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import median_filter
+from scipy.signal import savgol_filter
 
 from .cameras import FisheyeCamera
 from .survey import LaserPlane
@@ -29,6 +30,7 @@ class LightSectionSettings:
     min_ray_plane_cos: float = 1e-3  # reject rays (nearly) parallel to the laser plane
     median_window: int = 15  # neighbours along the ring for the running median
     max_radius_dev_m: float = 0.15  # allowed deviation from the running median radius (m)
+    smooth_window: int = 9  # Savitzky-Golay window along the ring (points); 0 = off
 
 
 @dataclass(frozen=True)
@@ -93,4 +95,41 @@ def cross_section(
     idx, pts, phi = idx[order], pts[order], phi[order]
     radius = np.hypot(pts @ e1, pts @ e2)
     keep = ring_inliers(phi, radius, settings)
-    return CrossSection(pts[keep], idx[keep].astype(np.int64), phi[keep], int(px.shape[0]))
+    pts, idx, phi, radius = pts[keep], idx[keep], phi[keep], radius[keep]
+    if settings.smooth_window > 2 and radius.size > 2 * settings.smooth_window:
+        pts = smooth_ring(pts, phi, plane, settings.smooth_window)
+    return CrossSection(pts, idx.astype(np.int64), phi, int(px.shape[0]))
+
+
+def smooth_ring(pts: Array, phi: Array, plane: LaserPlane, window: int, gap: float = 4.0) -> Array:
+    """Denoise a cross-section along the ring: quadratic Savitzky-Golay fit of the in-plane
+    coordinates over `window` neighbouring points, run separately on each stretch between gaps
+    (a gap: a step in ring angle over `gap` x the median step). Quadratic local fits keep
+    straight walls and circular arches unbiased; corners are rounded only over the window."""
+    n_vec, e1, e2 = plane_basis(plane)
+    uv = np.stack([pts @ e1, pts @ e2], axis=1)
+    dphi = np.diff(phi)
+    cuts = np.flatnonzero(dphi > gap * np.median(dphi)) + 1
+    closed = (2 * np.pi - (phi[-1] - phi[0])) <= gap * np.median(dphi)
+    w = window if window % 2 else window + 1
+    out = uv.copy()
+    if closed and cuts.size == 0:
+        # One closed loop: pad circularly.
+        pad = np.concatenate([uv[-w:], uv, uv[:w]])
+        out = savgol_filter(pad, w, 2, axis=0)[w:-w]
+    else:
+        if closed:  # join the stretch across -pi/pi
+            roll = cuts[-1]
+            uv_r = np.roll(uv, -roll, axis=0)
+            cuts_r = np.concatenate([cuts[:-1] + (uv.shape[0] - roll), [uv.shape[0] - roll]])
+            cuts_r = np.sort(np.mod(cuts_r, uv.shape[0]))
+            cuts_r = cuts_r[cuts_r > 0]
+        else:
+            roll, uv_r, cuts_r = 0, uv, cuts
+        parts = np.split(np.arange(uv.shape[0]), cuts_r)
+        sm = uv_r.copy()
+        for p in parts:
+            if p.size >= w:
+                sm[p] = savgol_filter(uv_r[p], w, 2, axis=0, mode="interp")
+        out = np.roll(sm, roll, axis=0)
+    return plane.offset * n_vec + out[:, :1] * e1 + out[:, 1:] * e2

@@ -607,8 +607,10 @@ def simulate_telemetry(
     v_b_meas = v_b * scale + rng.normal(0, tc.flow_velocity_noise_mps, v_b.shape)
     yaw_err = np.interp(tp, ta, yaw_bias)
     v_n_est = np.einsum("nij,nj->ni", geo.rot_z(yaw_err) @ nRb_p, v_b_meas)
-    pos = np.cumsum(v_n_est * dt, axis=0)
-    pos -= pos[0]
+    # Trapezoidal integration: position at sample k uses the velocities up to k only.
+    pos = np.concatenate(
+        [np.zeros((1, 3)), np.cumsum(0.5 * (v_n_est[1:] + v_n_est[:-1]) * dt, axis=0)]
+    )
     # Rangefinder: along the body's down axis to the lining.
     td = grid(tc.distance_hz)
     Td = wTb(td - clock_offset)
