@@ -18,7 +18,6 @@ from .errors import TunnelgraphError
 log = logging.getLogger("tunnelgraph")
 
 LATER = {
-    "frontend": "light-section triangulation, 2D-3D registration, landmarks, telemetry priors",
     "solve": "pose estimation with --method none | sequential | graph",
     "evaluate": "checkpoint, direction and pose errors against ground truth",
     "run": "simulate, front-end, solve, evaluate and report in one go",
@@ -60,6 +59,47 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         len(f.p_px),
         len(f.lm_id),
         time.perf_counter() - t0,
+    )
+    return 0
+
+
+def _cmd_frontend(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .config import config_to_yaml, load_config
+    from .frontend import run_frontend, settings_from_config
+    from .io.measurements import write_measurements
+    from .survey import load_survey
+
+    cfg = load_config(args.config)
+    root = Path(args.survey) if args.survey else cfg.survey
+    if root is None:
+        raise TunnelgraphError(f"{args.config}: survey: no survey folder (give --survey DIR)")
+    out = Path(root) / "frontend" / "measurements.npz"
+    if out.exists() and not args.force:
+        raise TunnelgraphError(f"{out}: already exists (use --force to recompute)")
+    survey = load_survey(root)
+    fe_cfg = (
+        cfg.frontend
+        if args.workers is None
+        else cfg.frontend.model_copy(update={"workers": args.workers})
+    )
+    settings = settings_from_config(fe_cfg)
+    passes = 2 if settings.stabilize else 1
+    with tqdm(
+        total=survey.frames.n * passes, unit="frame", desc="frontend", disable=args.quiet or None
+    ) as bar:
+        m = run_frontend(survey, settings, progress=bar.update)
+    resolved = cfg.model_copy(update={"frontend": fe_cfg, "survey": Path(root)})
+    write_measurements(root, m, config_to_yaml(resolved))
+    ok = float(m.raw.ok.mean())
+    log.info(
+        "wrote %s: %d frames, %.1f %% registered, %d landmark observations in %.1f s",
+        out,
+        survey.frames.n,
+        100 * ok,
+        len(m.landmarks.id),
+        m.seconds["total"],
     )
     return 0
 
@@ -109,6 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("config", nargs="?", help="YAML config file")
     d.set_defaults(func=_cmd_dump_config)
+
+    fe = sub.add_parser(
+        "frontend",
+        help="triangulate, register, stabilise, travel directions, telemetry priors",
+        description="Run the front-end on a survey and write "
+        "SURVEY/frontend/measurements.npz (+ summary.yaml).",
+    )
+    fe.add_argument("config", help="YAML config file (its `frontend` section)")
+    fe.add_argument("--survey", help="survey folder (default: the config's `survey`)")
+    fe.add_argument("--force", action="store_true", help="recompute existing measurements")
+    fe.add_argument("--workers", type=int, help="override frontend.workers")
+    fe.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    fe.set_defaults(func=_cmd_frontend)
 
     for verb, what in LATER.items():
         x = sub.add_parser(

@@ -322,8 +322,94 @@ class SimulationConfig(Model):
         return self
 
 
+# --- front-end ----------------------------------------------------------------------------------
+
+
+class LightSectionConfig(Model):
+    max_range_m: Pos = Field(30.0, description="reject triangulated points farther than this (m)")
+    median_window: int = Field(15, ge=3, description="running-median window along the ring")
+    max_radius_dev_m: Pos = Field(0.15, description="spurious-point test: deviation (m)")
+    smooth_window: int = Field(9, ge=0, description="Savitzky-Golay window (points); 0 = off")
+
+
+class RegistrationConfig(Model):
+    robust_scale_px: Pos = Field(3.0, description="Cauchy scale of the ray residuals (px)")
+    max_iterations: int = Field(40, ge=1, description="Levenberg-Marquardt iterations per stage")
+    tol: Pos = Field(1e-5, description="stop when the update's norm is below this (rad, m)")
+    max_rays: int = Field(400, ge=20, description="rays used per frame (evenly subsampled)")
+    min_points: int = Field(40, ge=6, description="fewer rays: flagged too_few_points")
+    min_inlier_ratio: float = Field(0.4, ge=0, le=1, description="flag poor_fit below this")
+    max_rms_px: Pos = Field(6.0, description="flag poor_fit above this inlier RMS (px)")
+    max_rot_sigma_deg: Pos = Field(1.0, description="flag ambiguous above this sigma (deg)")
+    max_trans_sigma_m: Pos = Field(0.5, description="flag ambiguous above this sigma (m)")
+    min_coverage: float = Field(
+        0.25, ge=0, le=1, description="flag ambiguous below this ring fraction matched by inliers"
+    )
+
+
+class TrackingConfig(Model):
+    chunk_frames: int = Field(512, ge=16, description="frames per parallel work unit")
+    max_jump_m: Pos = Field(0.3, description="flag a pose moved more than this from the last")
+    max_jump_deg: Pos = Field(5.0, description="flag a pose rotated more than this from the last")
+    reinit_after: int = Field(
+        15, ge=1, description="frames without a good pose before a global re-initialisation"
+    )
+
+
+class StabilizationConfig(Model):
+    enabled: bool = Field(True, description="also register on landmark-stabilised rays")
+    about: Literal["origin", "landmark"] = Field(
+        "origin", description="eq. 5 scaling centre: origin (as the paper writes) or landmark 1"
+    )
+    max_ref_delay: int = Field(
+        0, ge=0, description="frames the landmark reference may lag section 1 (paper: 0)"
+    )
+
+
+class DirectionConfig(Model):
+    ell_m: Pos = Field(0.1, description="distance between the paired sections (paper: 100 mm)")
+    window_m: Pos = Field(1.0, description="window L on each side of a joint (paper: 1000 mm)")
+    m_points: int = Field(1000, ge=10, description="data points M per section (paper: 1000)")
+    n_points: int = Field(100, ge=10, description="GMM centroids N per section (paper: 100)")
+    k: int = Field(3, ge=1, description="k-nearest-neighbour outlier removal (paper: 3)")
+    max_angle_rad: Pos = Field(0.3, description="inlier angle to the neighbours' mean (paper)")
+    w: float = Field(0.0, ge=0, lt=1, description="CPD uniform outlier weight")
+    max_pairs_per_window: int = Field(100, ge=4, description="sections used per window (stride)")
+
+
+class FrontendClockConfig(Model):
+    measurement: float | None = Field(
+        None, description="boot-clock time at camera time 0 (s); null: manifest, else estimated"
+    )
+    registration: float | None = Field(None, description="as above, registration UAV")
+    search_s: tuple[float, float] = Field((-300.0, 300.0), description="offsets searched (s)")
+
+
+class FrontendTelemetryConfig(Model):
+    enabled: bool = Field(True, description="compute telemetry priors when logs exist")
+    clock_offset_s: FrontendClockConfig = Field(default_factory=FrontendClockConfig)
+    roll_pitch_noise_deg: NonNeg = Field(0.2, description="attitude white noise (deg)")
+    roll_pitch_bias_deg: NonNeg = Field(0.3, description="attitude bias bound (deg)")
+    yaw_drift_deg_per_min: NonNeg = Field(0.5, description="yaw random walk (deg/sqrt-min)")
+    flow_velocity_noise_mps: NonNeg = Field(0.02, description="optical-flow velocity noise")
+    flow_scale_error: NonNeg = Field(0.02, description="optical-flow scale error bound")
+    range_noise_m: NonNeg = Field(0.01, description="rangefinder noise (m)")
+
+
+class FrontendConfig(Model):
+    lightsection: LightSectionConfig = Field(default_factory=LightSectionConfig)
+    registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    stabilization: StabilizationConfig = Field(default_factory=StabilizationConfig)
+    direction: DirectionConfig = Field(default_factory=DirectionConfig)
+    telemetry: FrontendTelemetryConfig = Field(default_factory=FrontendTelemetryConfig)
+    workers: int = Field(2, ge=1, le=64, description="processes for the per-frame work")
+
+
 class Config(Model):
     """A tunnelgraph config file. Later stages add their sections here."""
+
+    frontend: FrontendConfig = Field(default_factory=FrontendConfig, description="front-end")
 
     simulation: SimulationConfig = Field(
         default_factory=SimulationConfig, description="the simulated survey"

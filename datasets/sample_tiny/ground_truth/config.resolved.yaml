@@ -6,8 +6,8 @@ simulation:
     length: 3.0
     deformations: []
   measurement_camera:
-    width: 720
-    height: 720
+    width: 1440
+    height: 1440
     fov_deg: 235.0
     k: [0.012, -0.0025, 0.0, 0.0]
     fx: null
@@ -21,8 +21,8 @@ simulation:
     - {center_deg: 315.0, width_deg: 6.0}
     lever_arm_m: [0.25, 0.0, 0.15]
   registration_camera:
-    width: 680
-    height: 383
+    width: 1360
+    height: 765
     hfov_deg: 80.0
     dist: [-0.09, 0.07, 0.0, 0.0, 0.0]
     fx: null
@@ -32,7 +32,7 @@ simulation:
     pitch_deg: 3.0
   laser:
     offset_m: 0.45
-    points_per_ring: 90
+    points_per_ring: 240
     blink: {period_s: 4.0, off_s: 0.2}
   calibration_error:
     measurement: {focal_rel: 0.001, k1: 0.0, cx_px: 0.0, cy_px: 0.0}
@@ -62,7 +62,7 @@ simulation:
     ahead_m: 6.5
     angles_deg: [-15.0, 195.0]
     corner_noise_px: 0.3
-    min_side_px: 6.0
+    min_side_px: 10.0
     detection_rate: 0.98
   checkpoints:
     start_m: 0.0

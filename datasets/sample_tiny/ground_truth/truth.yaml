@@ -2,22 +2,22 @@ note: simulator ground truth; solvers must not read this folder
 cameras:
   measurement:
     model: opencv_fisheye
-    width: 720
-    height: 720
-    fx: 174.4542982462744
-    fy: 174.4542982462744
-    cx: 359.5
-    cy: 359.5
+    width: 1440
+    height: 1440
+    fx: 348.9085964925488
+    fy: 348.9085964925488
+    cx: 719.5
+    cy: 719.5
     k: [0.012, -0.0025, 0.0, 0.0]
     fov_deg: 235.0
   registration:
     model: opencv_pinhole
-    width: 680
-    height: 383
-    fx: 405.19622148203143
-    fy: 405.19622148203143
-    cx: 339.5
-    cy: 191.0
+    width: 1360
+    height: 765
+    fx: 810.3924429640629
+    fy: 810.3924429640629
+    cx: 679.5
+    cy: 382.0
     dist: [-0.09, 0.07, 0.0, 0.0, 0.0]
 laser_plane:
   normal: [0.0, 0.0, 1.0]
