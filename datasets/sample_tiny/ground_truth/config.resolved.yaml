@@ -1,3 +1,24 @@
+frontend:
+  lightsection: {max_range_m: 30.0, median_window: 15, max_radius_dev_m: 0.15, smooth_window: 9}
+  registration: {robust_scale_px: 3.0, max_iterations: 40, tol: 1.0e-05, max_rays: 400, min_points: 40,
+    min_inlier_ratio: 0.4, max_rms_px: 6.0, max_rot_sigma_deg: 1.0, max_trans_sigma_m: 0.5, min_coverage: 0.25}
+  tracking: {chunk_frames: 512, max_jump_m: 0.3, max_jump_deg: 5.0, reinit_after: 15}
+  stabilization: {enabled: true, about: origin, max_ref_delay: 0}
+  direction: {ell_m: 0.1, window_m: 1.0, m_points: 1000, n_points: 100, k: 3, max_angle_rad: 0.3, w: 0.0,
+    max_pairs_per_window: 100}
+  telemetry:
+    enabled: true
+    clock_offset_s:
+      measurement: null
+      registration: null
+      search_s: [-300.0, 300.0]
+    roll_pitch_noise_deg: 0.2
+    roll_pitch_bias_deg: 0.3
+    yaw_drift_deg_per_min: 0.5
+    flow_velocity_noise_mps: 0.02
+    flow_scale_error: 0.02
+    range_noise_m: 0.01
+  workers: 2
 simulation:
   seed: 3
   tunnel:
