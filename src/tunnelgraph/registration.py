@@ -13,10 +13,15 @@ gaps of the model (the fisheye's occluded sectors) are down-weighted by a Cauchy
 Gauss-Newton on SE(3) with a right perturbation T Exp(xi), xi = (omega, v) - GTSAM's Pose3
 tangent convention, so the covariance can go straight into a BetweenFactorPose3.
 Covariance: s^2 (J^T W J)^-1 at the optimum, with s^2 the weighted residual variance.
+
+`method="model_to_data"` (experimental) swaps the roles: every projected model point is
+compared with the local line (PCA of its nearest rays) of the observed curve; it tracks with less
+drift but is biased where the model extends past the observed arcs, so it is not the default.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +47,8 @@ class RegistrationSettings:
     focal_px: float = 1620.0  # converts pixel thresholds to the normalised plane
     robust_scale_px: float = 3.0  # Cauchy scale
     max_iterations: int = 40
+    method: str = "data_to_model"  # or "model_to_data" (experimental, see the note)
+    data_neighbours: int = 8  # rays used to fit each observed ray's local line (model_to_data)
     anneal: tuple[float, ...] = (10.0, 3.0, 1.0)  # robust-scale multipliers, wide to final
     max_rays: int = 400  # observed rays used (evenly subsampled); the paper used N = 100
     tol: float = 1e-5  # stop when the update's norm (rad, m) falls below this
@@ -87,6 +94,45 @@ def _model_segments(
     dphi = np.mod(np.roll(phi, -1) - phi, 2 * np.pi)
     med = np.median(dphi) if dphi.size else 0.0
     return a, b, dphi <= gap_factor * max(med, 1e-9)
+
+
+@dataclass(frozen=True)
+class DataCurve:
+    """The observed laser curve on z = 1 with a local line (normal) at every ray."""
+
+    xy: Array  # (N, 2)
+    normal: Array  # (N, 2) unit
+    tree: cKDTree
+    lo: Array  # (2,) bounding box of the rays (the model is only compared inside it)
+    hi: Array
+
+
+def data_curve(q_xy: Array, k: int) -> DataCurve:
+    """Fit a line through each ray's k nearest neighbours (PCA) to get the curve's normals."""
+    tree = cKDTree(q_xy)
+    k = min(k, q_xy.shape[0])
+    _, nb = tree.query(q_xy, k=k)
+    pts = q_xy[nb]  # (N, k, 2)
+    c = pts - pts.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", c, c)
+    _, vec = np.linalg.eigh(cov)
+    normal = vec[:, :, 0]  # smallest eigenvalue: across the curve
+    return DataCurve(q_xy, normal, tree, q_xy.min(axis=0), q_xy.max(axis=0))
+
+
+def _residuals_m2d(T: Array, data: DataCurve, p_y: Array) -> tuple[Array, Array, Array] | None:
+    """Model-to-data: each model point's distance to the local line of its nearest ray."""
+    R, t = T[:3, :3], T[:3, 3]
+    X = p_y @ R.T + t
+    if np.any(X[:, 2] <= 1e-3):
+        return None
+    pm = _project(X)
+    inside = np.all((pm >= data.lo) & (pm <= data.hi), axis=1)
+    pm, foot = pm[inside], p_y[inside]
+    _, k = data.tree.query(pm)
+    nrm = data.normal[k]
+    r = np.einsum("ij,ij->i", nrm, data.xy[k] - pm)
+    return r, nrm, foot
 
 
 def _project(X: Array) -> Array:
@@ -172,21 +218,33 @@ def register(
         return RegistrationResult(T, nan6, TOO_FEW, n, 0, np.nan, 0, np.nan)
     if q_xy.shape[0] > settings.max_rays:  # even subsample (rays come in scan order)
         q_xy = q_xy[np.linspace(0, q_xy.shape[0] - 1, settings.max_rays).astype(int)]
-    a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
+    if settings.method == "model_to_data":
+        curve = data_curve(q_xy, settings.data_neighbours)
+
+        def resid(T: Array) -> tuple[Array, Array, Array] | None:
+            return _residuals_m2d(T, curve, p_y)
+    else:
+        a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
+
+        def resid(T: Array) -> tuple[Array, Array, Array] | None:
+            return _residuals(T, q_xy, a, b, seg_ok)
+
     c = settings.robust_scale_px / settings.focal_px
     total_it = 0
     status = NOT_CONVERGED
     # Graduated robust scale: wide first (large basin), then the final scale.
     for mult in settings.anneal if anneal is None else anneal:
         c = mult * settings.robust_scale_px / settings.focal_px
-        T, status, it = _lm(T, q_xy, a, b, seg_ok, c, settings)
+        T, status, it = _lm(T, resid, c, settings)
         total_it += it
         if status == BEHIND:
             return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, total_it, np.nan)
     it = total_it
-    res = _residuals(T, q_xy, a, b, seg_ok)
-    if res is None:
-        return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, it, np.nan)
+    res = resid(T)
+    if res is None or res[0].size < 6:
+        return RegistrationResult(
+            T, nan6, BEHIND if res is None else TOO_FEW, n, 0, np.nan, it, np.nan
+        )
     r, nrm, foot = res
     cost = float(np.sum(np.log1p((r / c) ** 2)))
     # Which part of the ring the inliers cover: short arcs leave the pose ambiguous.
@@ -194,7 +252,7 @@ def register(
     w = 1.0 / (1.0 + (r / c) ** 2)
     J = _jacobian(T, foot, nrm)
     H = J.T @ (w[:, None] * J)
-    n = q_xy.shape[0]
+    n = r.shape[0]
     inl = np.abs(r) < 3 * c
     n_inl = int(inl.sum())
     rms_px = float(np.sqrt(np.mean(r[inl] ** 2)) * settings.focal_px) if n_inl else np.inf
@@ -221,17 +279,14 @@ def register(
 
 def _lm(
     T: Array,
-    q_xy: Array,
-    a: Array,
-    b: Array,
-    seg_ok: NDArray[np.bool_],
+    resid: Callable[[Array], tuple[Array, Array, Array] | None],
     c: float,
     settings: RegistrationSettings,
 ) -> tuple[Array, str, int]:
     """Levenberg-Marquardt on the Cauchy cost at scale c; accepts only cost-lowering steps."""
 
     def evaluate(T: Array) -> tuple[float, Array, Array, Array] | None:
-        res = _residuals(T, q_xy, a, b, seg_ok)
+        res = resid(T)
         if res is None:
             return None
         r, nrm, foot = res
@@ -281,7 +336,8 @@ def _so3_left_jacobian(omega: Array) -> Array:
 def robust_cost(
     q_xy: Array, p_y: Array, phi: Array, qTp: Array, settings: RegistrationSettings
 ) -> float:
-    """Mean Cauchy cost of the data-to-model residuals at a pose (for initial search)."""
+    """Mean Cauchy cost (at 5x the robust scale) of the data-to-model residuals at a pose; used
+    by the initial search whatever the refinement method (every ray must find the model)."""
     a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
     res = _residuals(qTp, q_xy, a, b, seg_ok)
     if res is None:
