@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml tools/ensure_system_deps.sh
 
 demo: $(STAMP)
 	$(BIN)/tunnelgraph simulate $(DEMO_CONFIG) --out $(DEMO_OUT)/survey --force
+	$(BIN)/tunnelgraph frontend $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
