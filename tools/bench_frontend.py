@@ -31,7 +31,7 @@ def sim_config(standoff: float, q_noise: float, p_noise: float, focal_rel: float
                 "tunnel": {"length": 6.0},
                 "registration_camera": {"pixel_noise_px": q_noise},
                 "measurement_camera": {"pixel_noise_px": p_noise},
-                "calibration_error": {"measurement": {"focal_rel": focal_rel}},
+                "calibration_error": {"measurement": {"focal_rel": focal_rel}, "laser": laser},
                 "flight": {"registration": {"standoff_m": standoff}},
             }
         }
@@ -59,6 +59,11 @@ def run_registration(sim, stride: int):
             d = geo.invert_pose(true) @ res.qTp
             d0 = geo.invert_pose(true) @ ref.qTp
             sig = np.sqrt(np.clip(np.diag(res.cov), 0, None)) if res.ok else np.full(6, np.nan)
+            # Where the cross-section lands (what the point cloud sees), not the camera pose:
+            # mean distance between the section placed with the estimate and with the truth.
+            place = np.linalg.norm(
+                geo.transform_points(res.qTp, cs.p_y) - geo.transform_points(true, cs.p_y), axis=1
+            ).mean()
             rows.append(
                 (
                     np.linalg.norm(true[:3, 3]),
@@ -96,9 +101,9 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     speeds = []
-    for qn, pn, fe in settings:
+    for qn, pn, fe, laser_err in settings:
         for standoff in (2.0, 7.0):
-            sim = simulate(sim_config(standoff, qn, pn, fe, seed=11))
+            sim = simulate(sim_config(standoff, qn, pn, fe, seed=11, laser_err=laser_err))
             rows, fps = run_registration(sim, stride=4)
             speeds.append(fps)
             for lo, hi in ((1, 4), (4, 6), (6, 8), (8, 10), (10, 13.5)):
