@@ -23,7 +23,10 @@ from tunnelgraph.registration import RegistrationSettings, register
 from tunnelgraph.simulate import simulate
 
 
-def sim_config(standoff: float, q_noise: float, p_noise: float, focal_rel: float, seed: int):
+def sim_config(
+    standoff: float, q_noise: float, p_noise: float, focal_rel: float, seed: int, laser_err: bool
+):
+    laser = {} if laser_err else {"offset_m": 0.0, "tilt_x_deg": 0.0, "tilt_y_deg": 0.0}
     return parse_config(
         {
             "simulation": {
@@ -43,15 +46,17 @@ def run_registration(sim, stride: int):
     f, qc = s.frames, s.registration_camera
     st = RegistrationSettings(focal_px=qc.fx)
     ls = LightSectionSettings()
-    rows, prev, n, t0 = [], None, 0, time.perf_counter()
+    rows, prev, n, busy = [], None, 0, 0.0
     for i in range(f.n):
         if not f.laser_on[i] or f.handoff[i]:
             prev = None
             continue
+        true = geo.invert_pose(t.wTq[i]) @ t.wTp[i]
+        t0 = time.perf_counter()  # the whole per-frame front-end work: triangulate + register
         cs = cross_section(f.p_pixels(i), s.measurement_camera, s.laser, ls)
         q = qc.normalized(f.q_pixels(i))
-        true = geo.invert_pose(t.wTq[i]) @ t.wTp[i]
         res = register(q, cs.p_y, cs.phi, true if prev is None else prev, st, anneal=(1.0,))
+        busy += time.perf_counter() - t0
         n += 1
         prev = res.qTp if res.ok else None
         if i % stride == 0:
@@ -74,9 +79,10 @@ def run_registration(sim, stride: int):
                     np.linalg.norm(d0[:3, 3]),
                     np.degrees(np.linalg.norm(sig[:3])),
                     np.linalg.norm(sig[3:]),
+                    place,
                 )
             )
-    fps = n / (time.perf_counter() - t0 - 0.0)
+    fps = n / busy
     return np.array(rows, dtype=float), fps
 
 
