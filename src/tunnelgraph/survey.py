@@ -37,6 +37,17 @@ MANIFEST = "survey.yaml"
 FRAMES = "frames.npz"
 TRUTH_NPZ = "ground_truth/truth.npz"
 TRUTH_YAML = "ground_truth/truth.yaml"
+TRUTH_ARRAYS = (
+    "wTp",
+    "wTq",
+    "landmark_ids",
+    "landmark_wTm",
+    "landmark_corners",
+    "checkpoint_chainage",
+    "checkpoint_points",
+    "profile_rho",
+    "bumps",
+)
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -147,18 +158,7 @@ class Truth:
     tunnel_heading_rad: float
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        keys = (
-            "wTp",
-            "wTq",
-            "landmark_ids",
-            "landmark_wTm",
-            "landmark_corners",
-            "checkpoint_chainage",
-            "checkpoint_points",
-            "profile_rho",
-            "bumps",
-        )
-        return {k: getattr(self, k) for k in keys}
+        return {k: getattr(self, k) for k in TRUTH_ARRAYS}
 
 
 # --- manifest <-> objects -------------------------------------------------------------------
@@ -593,20 +593,7 @@ def load_truth(root: str | Path) -> Truth:
         alignment_grade=float(align.get("grade", 0.0)),
         clock_offset_s={k: float(v) for k, v in r.get("clock_offset_s", dict).items()},
         tunnel_heading_rad=r.get("tunnel_heading_rad", float),
-        **{
-            k: arrays[k]
-            for k in (
-                "wTp",
-                "wTq",
-                "landmark_ids",
-                "landmark_wTm",
-                "landmark_corners",
-                "checkpoint_chainage",
-                "checkpoint_points",
-                "profile_rho",
-                "bumps",
-            )
-        },
+        **{k: arrays[k] for k in TRUTH_ARRAYS},
     )
 
 
