@@ -583,6 +583,9 @@ def load_truth(root: str | Path) -> Truth:
     data = _read_yaml(ypath)
     r = _Reader(str(ypath), data)
     arrays = _read_npz(root / TRUTH_NPZ)
+    missing = [k for k in TRUTH_ARRAYS if k not in arrays]
+    if missing:
+        raise SurveyFormatError(f"{root / TRUTH_NPZ}: {missing[0]}: missing array")
     align = r.get("alignment", dict)
     return Truth(
         measurement_camera=_camera_from(r, "cameras.measurement", "opencv_fisheye"),  # type: ignore[arg-type]
