@@ -90,22 +90,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer settings (a smoke run)")
     args = ap.parse_args()
+    # (registration px noise, measurement px noise, focal error, laser-plane error on); the
+    # laser-plane error is the default 1 mm offset and 0.05 deg tilts.
     settings = [
-        (0.5, 0.3, 0.001),
-        (0.5, 0.0, 0.0),
-        (0.25, 0.3, 0.0),
-        (1.0, 0.3, 0.0),
-        (0.5, 0.3, 0.0),
+        (0.5, 0.3, 0.001, True),
+        (0.5, 0.3, 0.0, True),
+        (0.5, 0.0, 0.0, True),
+        (0.5, 0.0, 0.0, False),
+        (1.0, 0.3, 0.001, True),
     ]
     if args.quick:
         settings = settings[:1]
     print("## 2D-3D registration vs distance and noise (one core; errors are means)\n")
     print(
-        "| reg px noise | meas px noise | focal err | distance m | frames ok | rot deg tracked "
-        "| rot deg truth-init | trans mm tracked | trans mm truth-init | sigma rot deg | "
-        "sigma trans mm |"
+        "| reg px noise | meas px noise | calibration error | distance m | frames ok | rot deg "
+        "tracked | rot deg truth-init | trans mm tracked | trans mm truth-init | sigma rot deg | "
+        "sigma trans mm | section placement mm |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     speeds = []
     for qn, pn, fe, laser_err in settings:
         for standoff in (2.0, 7.0):
@@ -118,11 +120,12 @@ def main() -> None:
                     continue
                 ok = m & (rows[:, 1] > 0)
                 mean = rows[ok].mean(axis=0) if ok.any() else np.full(rows.shape[1], np.nan)
+                calib = f"focal {fe}" + (", laser 1 mm/0.05 deg" if laser_err else ", laser exact")
                 print(
-                    f"| {qn} | {pn} | {fe} | {lo}-{hi} (standoff {standoff:g}) | "
+                    f"| {qn} | {pn} | {calib} | {lo}-{hi} (standoff {standoff:g}) | "
                     f"{ok.sum()}/{m.sum()} | {mean[2]:.3f} | {mean[4]:.3f} | "
                     f"{1000 * mean[3]:.1f} | {1000 * mean[5]:.1f} | {mean[6]:.3f} | "
-                    f"{1000 * mean[7]:.1f} |"
+                    f"{1000 * mean[7]:.1f} | {1000 * mean[8]:.1f} |"
                 )
     print(
         f"\nregistration speed, one core, tracked: {np.mean(speeds):.0f} frames/s "
