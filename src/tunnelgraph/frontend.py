@@ -383,12 +383,22 @@ def _stabilization(
     return out, ok, s_r, t_r
 
 
-def _camera_speed(survey: Survey, res: FrontendResult) -> Array:
-    """|d qt / dt| (m/s) from the registrations, NaN where a frame failed."""
+def _camera_speed(survey: Survey, res: FrontendResult, window_s: float = 1.0) -> Array:
+    """|d qt / dt| (m/s) from the registrations, NaN where a frame failed.
+
+    Per-frame registration noise (~1 cm) differentiated at 30 Hz would swamp a 0.1 m/s flight,
+    so the positions are averaged over `window_s` first (failed frames interpolated over)."""
+    from scipy.ndimage import uniform_filter1d
+
     f = survey.frames
-    t = np.where(res.ok[:, None], res.qTp[:, :3, 3], np.nan)
-    v = np.gradient(t, f.time, axis=0)
-    return np.linalg.norm(v, axis=1)
+    ok = res.ok
+    if ok.sum() < 2:
+        return np.full(f.n, np.nan)
+    t = np.stack([np.interp(f.time, f.time[ok], res.qTp[ok, k, 3]) for k in range(3)], axis=1)
+    w = max(3, int(round(window_s * survey.fps)) | 1)
+    t = uniform_filter1d(t, size=w, axis=0, mode="nearest")
+    v = np.linalg.norm(np.gradient(t, f.time, axis=0), axis=1)
+    return np.where(ok, v, np.nan)
 
 
 def _telemetry(
