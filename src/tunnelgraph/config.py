@@ -338,7 +338,7 @@ class RegistrationConfig(Model):
         "or every section point to the observed curve (experimental)")
     robust_scale_px: Pos = Field(3.0, description="Cauchy scale of the ray residuals (px)")
     max_iterations: int = Field(40, ge=1, description="Levenberg-Marquardt iterations per stage")
-    tol: Pos = Field(1e-5, description="stop when the update's norm is below this (rad, m)")
+    tol: Pos = Field(1e-4, description="stop when the update's norm is below this (rad, m)")
     max_rays: int = Field(400, ge=20, description="rays used per frame (evenly subsampled)")
     min_points: int = Field(40, ge=6, description="fewer rays: flagged too_few_points")
     min_inlier_ratio: float = Field(0.4, ge=0, le=1, description="flag poor_fit below this")

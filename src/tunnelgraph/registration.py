@@ -51,7 +51,7 @@ class RegistrationSettings:
     data_neighbours: int = 8  # rays used to fit each observed ray's local line (model_to_data)
     anneal: tuple[float, ...] = (10.0, 3.0, 1.0)  # robust-scale multipliers, wide to final
     max_rays: int = 400  # observed rays used (evenly subsampled); the paper used N = 100
-    tol: float = 1e-5  # stop when the update's norm (rad, m) falls below this
+    tol: float = 1e-4  # stop when the update's norm (rad, m) falls below this
     min_points: int = 40  # fewer observed rays: flagged, no pose
     min_inlier_ratio: float = 0.4  # residual below 3 scales
     max_rms_px: float = 6.0

@@ -1,6 +1,6 @@
 frontend:
   lightsection: {max_range_m: 30.0, median_window: 15, max_radius_dev_m: 0.15, smooth_window: 9}
-  registration: {method: data_to_model, robust_scale_px: 3.0, max_iterations: 40, tol: 1.0e-05, max_rays: 400,
+  registration: {method: data_to_model, robust_scale_px: 3.0, max_iterations: 40, tol: 0.0001, max_rays: 400,
     min_points: 40, min_inlier_ratio: 0.4, max_rms_px: 6.0, max_rot_sigma_deg: 1.0, max_trans_sigma_m: 0.5,
     min_coverage: 0.25}
   tracking: {chunk_frames: 512, max_jump_m: 0.3, max_jump_deg: 5.0, reinit_after: 15}
