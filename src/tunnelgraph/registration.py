@@ -147,37 +147,33 @@ def _residuals(
     A = a @ R.T + t
     if np.any(A[:, 2] <= 1e-3):
         return None
-    pa = _project(A)
-    pb = np.roll(pa, -1, axis=0)
-    tree = cKDTree(pa)
-    _, k = tree.query(q_xy)
-    best_d = np.full(q_xy.shape[0], np.inf)
-    best_n = np.zeros((q_xy.shape[0], 2))
-    best_foot = np.zeros((q_xy.shape[0], 3))
-    m = a.shape[0]
-    for seg in (k, (k - 1) % m):  # the two segments at the nearest vertex
-        s0, s1 = pa[seg], pb[seg]
-        e = s1 - s0
-        L2 = np.maximum(np.einsum("ij,ij->i", e, e), 1e-18)
-        lam = np.clip(np.einsum("ij,ij->i", q_xy - s0, e) / L2, 0.0, 1.0)
-        foot2 = s0 + lam[:, None] * e
-        d = np.linalg.norm(q_xy - foot2, axis=1)
-        d = np.where(seg_ok[seg], d, np.inf)
-        better = d < best_d
-        nrm = np.stack([-e[:, 1], e[:, 0]], axis=1) / np.sqrt(L2)[:, None]
-        best_d = np.where(better, d, best_d)
-        best_n = np.where(better[:, None], nrm, best_n)
-        foot3 = a[seg] + lam[:, None] * (b[seg] - a[seg])
-        best_foot = np.where(better[:, None], foot3, best_foot)
-    valid = np.isfinite(best_d)
+    pa = A[:, :2] / A[:, 2:3]
+    m, n = a.shape[0], q_xy.shape[0]
+    _, k = cKDTree(pa, balanced_tree=False, compact_nodes=False).query(q_xy)
+    # The two segments at the nearest vertex: (k-1, k) and (k, k+1), done in one pass.
+    seg = np.stack([k, (k - 1) % m], axis=1)  # (N, 2) segment start indices
+    nxt = (seg + 1) % m
+    ex, ey = pa[nxt, 0] - pa[seg, 0], pa[nxt, 1] - pa[seg, 1]  # (N, 2) each
+    rx, ry = q_xy[:, 0:1] - pa[seg, 0], q_xy[:, 1:2] - pa[seg, 1]
+    L2 = np.maximum(ex * ex + ey * ey, 1e-18)
+    lam = np.clip((rx * ex + ry * ey) / L2, 0.0, 1.0)
+    dx, dy = rx - lam * ex, ry - lam * ey
+    d2 = np.where(seg_ok[seg], dx * dx + dy * dy, np.inf)
+    j = (d2[:, 1] < d2[:, 0]).astype(np.intp)
+    rows = np.arange(n)
+    best, lam_b = seg[rows, j], lam[rows, j]
+    inv = 1.0 / np.sqrt(L2[rows, j])
+    nrm = np.stack([-ey[rows, j] * inv, ex[rows, j] * inv], axis=1)
+    foot = a[best] + lam_b[:, None] * (b[best] - a[best])
     # Rays whose nearest segments are both gaps: fall back to the nearest vertex.
-    best_foot[~valid] = a[k[~valid]]
-    diff = q_xy[~valid] - pa[k[~valid]]
-    dn = np.linalg.norm(diff, axis=1)
-    best_n[~valid] = diff / np.maximum(dn, 1e-18)[:, None]
-    X = best_foot @ R.T + t
-    r = np.einsum("ij,ij->i", best_n, q_xy - _project(X))
-    return r, best_n, best_foot
+    gap = ~np.isfinite(d2[rows, j])
+    if np.any(gap):
+        foot[gap] = a[k[gap]]
+        dv = q_xy[gap] - pa[k[gap]]
+        nrm[gap] = dv / np.maximum(np.linalg.norm(dv, axis=1), 1e-18)[:, None]
+    X = foot @ R.T + t
+    r = nrm[:, 0] * (q_xy[:, 0] - X[:, 0] / X[:, 2]) + nrm[:, 1] * (q_xy[:, 1] - X[:, 1] / X[:, 2])
+    return r, nrm, foot
 
 
 def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
