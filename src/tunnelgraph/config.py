@@ -334,8 +334,10 @@ class LightSectionConfig(Model):
 
 class RegistrationConfig(Model):
     method: Literal["data_to_model", "model_to_data"] = Field(
-        "data_to_model", description="residuals: every ray to the projected section (default) "
-        "or every section point to the observed curve (experimental)")
+        "data_to_model",
+        description="residuals: every ray to the projected section (default) "
+        "or every section point to the observed curve (experimental)",
+    )
     robust_scale_px: Pos = Field(3.0, description="Cauchy scale of the ray residuals (px)")
     max_iterations: int = Field(40, ge=1, description="Levenberg-Marquardt iterations per stage")
     tol: Pos = Field(1e-4, description="stop when the update's norm is below this (rad, m)")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -162,7 +162,6 @@ class FrontendResult:
     rms_px: NDArray[np.float32]
     iterations: NDArray[np.int32]
     coverage: NDArray[np.float32]
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def ok(self) -> NDArray[np.bool_]:

@@ -231,12 +231,11 @@ def register(
     # Graduated robust scale: wide first (large basin), then the final scale.
     for mult in settings.anneal if anneal is None else anneal:
         c = mult * settings.robust_scale_px / settings.focal_px
-        T, status, it = _lm(T, resid, c, settings)
+        T, status, it, res = _lm(T, resid, c, settings)
         total_it += it
         if status == BEHIND:
             return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, total_it, np.nan)
     it = total_it
-    res = resid(T)
     if res is None or res[0].size < 6:
         return RegistrationResult(
             T, nan6, BEHIND if res is None else TOO_FEW, n, 0, np.nan, it, np.nan
@@ -278,8 +277,10 @@ def _lm(
     resid: Callable[[Array], tuple[Array, Array, Array] | None],
     c: float,
     settings: RegistrationSettings,
-) -> tuple[Array, str, int]:
-    """Levenberg-Marquardt on the Cauchy cost at scale c; accepts only cost-lowering steps."""
+) -> tuple[Array, str, int, tuple[Array, Array, Array] | None]:
+    """Levenberg-Marquardt on the Cauchy cost at scale c; accepts only cost-lowering steps.
+
+    Returns the pose, status, iterations and the residuals (r, normals, feet) at the pose."""
 
     def evaluate(T: Array) -> tuple[float, Array, Array, Array] | None:
         res = resid(T)
@@ -290,7 +291,7 @@ def _lm(
 
     cur = evaluate(T)
     if cur is None:
-        return T, BEHIND, 0
+        return T, BEHIND, 0, None
     lam, status, it = 1e-4, NOT_CONVERGED, 0
     for it in range(1, settings.max_iterations + 1):
         cost, r, nrm, foot = cur
@@ -314,10 +315,10 @@ def _lm(
                 break
             lam *= 10.0
         if not accepted:
-            return T, OK, it  # no step lowers the cost: a (local) minimum
+            return T, OK, it, cur[1:]  # no step lowers the cost: a (local) minimum
         if np.linalg.norm(step) < settings.tol or cost - cur[0] < 1e-7 * max(cost, 1.0):
-            return T, OK, it
-    return T, status, it
+            return T, OK, it, cur[1:]
+    return T, status, it, cur[1:]
 
 
 def _so3_left_jacobian(omega: Array) -> Array:
@@ -329,16 +330,14 @@ def _so3_left_jacobian(omega: Array) -> Array:
     return np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
 
 
-def robust_cost(
-    q_xy: Array, p_y: Array, phi: Array, qTp: Array, settings: RegistrationSettings
+def _robust_cost(
+    q_xy: Array, segments: tuple[Array, Array, NDArray[np.bool_]], qTp: Array, c: float
 ) -> float:
-    """Mean Cauchy cost (at 5x the robust scale) of the data-to-model residuals at a pose; used
-    by the initial search whatever the refinement method (every ray must find the model)."""
-    a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
-    res = _residuals(qTp, q_xy, a, b, seg_ok)
+    """Mean Cauchy cost at scale c of the data-to-model residuals at a pose (initial search:
+    whatever the refinement method, every ray must find the model)."""
+    res = _residuals(qTp, q_xy, *segments)
     if res is None:
         return np.inf
-    c = settings.robust_scale_px / settings.focal_px * 5.0
     return float(np.mean(np.log1p((res[0] / c) ** 2)))
 
 
@@ -359,12 +358,14 @@ def initial_guess(
     """
     R0 = np.eye(3) if qRp is None else np.asarray(qRp)
     sub = q_xy[:: max(1, q_xy.shape[0] // 150)]
+    segments = _model_segments(p_y, phi, settings.max_gap_factor)
+    c = 5.0 * settings.robust_scale_px / settings.focal_px
     cands = []
     for z in np.arange(2.0, 16.01, 0.5):
         for x in np.arange(-1.5, 1.51, 0.5):
             for y in np.arange(-1.5, 1.51, 0.5):
                 T = geo.make_pose(R0, [x, y, z])
-                cands.append((robust_cost(sub, p_y, phi, T, settings), T))
+                cands.append((_robust_cost(sub, segments, T, c), T))
     cands.sort(key=lambda c: c[0])
     best: RegistrationResult | None = None
     tried: list[Array] = []
