@@ -30,3 +30,21 @@ def tiny_sim(tiny_config):
     from tunnelgraph.simulate import simulate
 
     return simulate(tiny_config.simulation, name="tiny")
+
+
+SAMPLE = ROOT / "datasets" / "sample_tiny"
+
+
+@pytest.fixture(scope="session")
+def sample_measured(tmp_path_factory):
+    """A copy of the committed sample survey with front-end measurements (CLI, 2 workers)."""
+    import shutil
+
+    from tunnelgraph.cli import main
+
+    root = tmp_path_factory.mktemp("fe") / "survey"
+    shutil.copytree(SAMPLE, root)
+    cfg = tmp_path_factory.mktemp("cfg") / "c.yaml"
+    cfg.write_text("frontend: {workers: 2}\n")
+    assert main(["frontend", str(cfg), "--survey", str(root), "-q"]) == 0
+    return root

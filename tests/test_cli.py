@@ -69,7 +69,7 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path):
 
 
 def test_unimplemented_verbs_say_so(tmp_path):
-    r = run_cli("solve", "x.yaml")
+    r = run_cli("run", "x.yaml")
     assert r.returncode == 2 and "not implemented yet" in r.stderr
 
 

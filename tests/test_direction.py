@@ -28,6 +28,7 @@ from tunnelgraph.direction import (
     section_pairs,
     subsample,
     subsample_indices,
+    travel_axis,
     window_inlier_angles,
     window_sections,
 )
@@ -414,7 +415,7 @@ def test_cycle_input_validation_and_mask():
 
 
 def test_window_statistics_match_restricted_run():
-    p_y, wTp = straight_run(np.arange(0.0, 2.0, 0.02))
+    p_y, wTp = straight_run(np.arange(0.0, 2.0, 0.023))
     pos, valid = wTp[:, :3, 3], np.ones(len(p_y), bool)
     cd = cycle_directions(p_y, wTp, valid, DENSE)
     for at in ("begin", "end"):
@@ -428,3 +429,22 @@ def test_window_statistics_match_restricted_run():
     begin = window_sections(pos, valid, 1.0, "begin")
     assert begin[0] == 0 and np.linalg.norm(pos[begin[-1]] - pos[0]) <= 1.0
     assert np.linalg.norm(pos[begin[-1] + 1] - pos[0]) > 1.0
+
+
+def test_along_track_pairs_ignore_lateral_jitter():
+    """Straight-line distances of noisy positions reach ell before the camera has advanced
+    ell; along the line of travel they do not."""
+    rng = np.random.default_rng(5)
+    x = np.arange(0.0, 1.0, 0.01)
+    pos = np.stack([x, rng.normal(0, 0.03, x.size), rng.normal(0, 0.03, x.size)], axis=1)
+    axis = travel_axis(pos)
+    assert np.degrees(np.arccos(axis @ [1.0, 0.0, 0.0])) < 3.0
+    adv = lambda p: pos[p[:, 1], 0] - pos[p[:, 0], 0]  # noqa: E731
+    eu = section_pairs(pos, 0.1)
+    al = section_pairs(pos, 0.1, along=[1.0, 0.0, 0.0])
+    assert np.median(adv(eu)) <= 0.08 and adv(eu).min() < 0.03  # jitter counts as advance
+    assert np.all(adv(al) >= 0.1 - 1e-12) and np.all(adv(al) < 0.12)
+    with pytest.raises(TunnelgraphError):
+        section_pairs(pos, 0.1, along=[0.0, 0.0, 0.0])
+    with pytest.raises(TunnelgraphError):
+        travel_axis(pos[:1])

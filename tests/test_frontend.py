@@ -10,21 +10,10 @@ from tunnelgraph.frontend import STATUS_CODES, run_frontend, settings_from_confi
 from tunnelgraph.io.measurements import direction_windows, load_measurement_arrays, load_results
 from tunnelgraph.survey import load_survey, load_truth
 
-from conftest import ROOT
-
-SAMPLE = ROOT / "datasets" / "sample_tiny"
-
 
 @pytest.fixture(scope="module")
-def measured(tmp_path_factory):
-    import shutil
-
-    root = tmp_path_factory.mktemp("fe") / "survey"
-    shutil.copytree(SAMPLE, root)
-    cfg = tmp_path_factory.mktemp("cfg") / "c.yaml"
-    cfg.write_text("frontend: {workers: 2}\n")
-    assert main(["frontend", str(cfg), "--survey", str(root), "-q"]) == 0
-    return root
+def measured(sample_measured):
+    return sample_measured
 
 
 def test_outputs_exist_and_load(measured):

@@ -18,8 +18,6 @@ from .errors import TunnelgraphError
 log = logging.getLogger("tunnelgraph")
 
 LATER = {
-    "solve": "pose estimation with --method none | sequential | graph",
-    "evaluate": "checkpoint, direction and pose errors against ground truth",
     "run": "simulate, front-end, solve, evaluate and report in one go",
 }
 
@@ -104,6 +102,49 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     return 0
 
 
+def _survey_root(args: argparse.Namespace, cfg_survey: Path | None) -> Path:
+    root = Path(args.survey) if args.survey else cfg_survey
+    if root is None:
+        raise TunnelgraphError(f"{args.config}: survey: no survey folder (give --survey DIR)")
+    return root
+
+
+def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
+    ck = m["checkpoint_error_mm"]
+    parts = [
+        f"{a} {ck[a]['mean']:.0f} ± {ck[a]['std']:.0f}"
+        for a in ("lateral", "vertical", "axial")
+        if ck[a]["mean"] is not None
+    ]
+    return f"{m['method']}: checkpoint error (mm) " + ", ".join(parts)
+
+
+def _cmd_solve(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .pipeline import solve_survey
+
+    cfg = load_config(args.config)
+    root = _survey_root(args, cfg.survey)
+    out = Path(args.out)
+    if (out / "poses.npz").exists() and not args.force:
+        raise TunnelgraphError(f"{out}: already holds a solution (use --force to replace it)")
+    metrics = solve_survey(cfg, root, args.method, out)
+    if metrics:
+        log.info("%s", _summary_line(metrics))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .config import Config, load_config
+    from .pipeline import evaluate_folder
+
+    cfg = load_config(args.config) if args.config else Config()
+    root = _survey_root(args, cfg.survey)
+    metrics = evaluate_folder(cfg, root, args.result)
+    log.info("%s", _summary_line(metrics))
+    return 0
+
+
 def _cmd_dump_config(args: argparse.Namespace) -> int:
     from .config import Config, config_to_yaml, load_config
 
@@ -162,6 +203,31 @@ def build_parser() -> argparse.ArgumentParser:
     fe.add_argument("--workers", type=int, help="override frontend.workers")
     fe.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     fe.set_defaults(func=_cmd_frontend)
+
+    so = sub.add_parser(
+        "solve",
+        help="estimate every cross-section pose with one method",
+        description="Solve the survey with --method none (chaining, eq. 1/3) or sequential "
+        "(the paper's correction, eq. 5-10) and write poses (NPZ, TUM), the merged cloud (PLY), "
+        "the resolved config and, with ground truth, metrics.json.",
+    )
+    so.add_argument("config", help="YAML config file (its `solve` section)")
+    so.add_argument("--survey", help="survey folder with front-end measurements")
+    so.add_argument("--method", required=True, choices=("none", "sequential"))
+    so.add_argument("--out", required=True, help="result folder to write")
+    so.add_argument("--force", action="store_true", help="replace an existing result")
+    so.set_defaults(func=_cmd_solve)
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="errors of a result against the survey's ground truth",
+        description="Evaluate a result folder against the survey's ground truth and write "
+        "metrics.json and pose_errors.csv into it.",
+    )
+    ev.add_argument("config", nargs="?", help="YAML config file (its `evaluation` section)")
+    ev.add_argument("--survey", help="survey folder (default: the config's `survey`)")
+    ev.add_argument("--result", required=True, help="result folder written by `solve`")
+    ev.set_defaults(func=_cmd_evaluate)
 
     for verb, what in LATER.items():
         x = sub.add_parser(

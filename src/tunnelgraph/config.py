@@ -373,6 +373,10 @@ class StabilizationConfig(Model):
 
 class DirectionConfig(Model):
     ell_m: Pos = Field(0.1, description="distance between the paired sections (paper: 100 mm)")
+    pair_distance: Literal["along_track", "euclidean"] = Field(
+        "along_track",
+        description="ell measured along the window's line of travel or as straight-line distance",
+    )
     window_m: Pos = Field(1.0, description="window L on each side of a joint (paper: 1000 mm)")
     m_points: int = Field(1000, ge=10, description="data points M per section (paper: 1000)")
     n_points: int = Field(100, ge=10, description="GMM centroids N per section (paper: 100)")
@@ -411,10 +415,58 @@ class FrontendConfig(Model):
     workers: int = Field(2, ge=1, le=64, description="processes for the per-frame work")
 
 
+# --- back-ends and evaluation ---------------------------------------------------------------------
+
+
+class SequentialConfig(Model):
+    """The paper's sequential correction and its ablation switches."""
+
+    stabilization: bool = Field(
+        True, description="use the registrations on landmark-stabilised rays (eq. 5-7)"
+    )
+    pose_adjustment: bool = Field(
+        True, description="rotate each cycle so the joint travel directions agree (eq. 9, 10)"
+    )
+    joint_translation: Literal["cpd", "none"] = Field(
+        "cpd",
+        description="translation fix after the rotation: 3D-3D registration of the two joint "
+        "sections (paper) or none (keep the rotation about the Q_c origin)",
+    )
+
+
+class OutputConfig(Model):
+    cloud: bool = Field(True, description="write the merged point cloud (PLY)")
+    cloud_every: int = Field(1, ge=1, description="write every n-th cross-section to the cloud")
+
+
+class SolveConfig(Model):
+    methods: list[Literal["none", "sequential"]] = Field(
+        ["none", "sequential"], min_length=1, description="methods `run` solves with"
+    )
+    sequential: SequentialConfig = Field(default_factory=SequentialConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+
+class EvaluationConfig(Model):
+    relative_length_m: Pos = Field(
+        6.0, description="chainage distance of the relative pose error (one cycle, m)"
+    )
+    max_checkpoint_distance_m: Pos = Field(
+        0.05, description="flag a checkpoint whose nearest estimated ring plane is farther (m)"
+    )
+    cloud_points: int = Field(
+        200_000, ge=1000, description="merged-cloud points sampled for the surface distance"
+    )
+
+
 class Config(Model):
     """A tunnelgraph config file. Later stages add their sections here."""
 
     frontend: FrontendConfig = Field(default_factory=FrontendConfig, description="front-end")
+    solve: SolveConfig = Field(default_factory=SolveConfig, description="back-ends")
+    evaluation: EvaluationConfig = Field(
+        default_factory=EvaluationConfig, description="evaluation against ground truth"
+    )
 
     simulation: SimulationConfig = Field(
         default_factory=SimulationConfig, description="the simulated survey"

@@ -254,12 +254,33 @@ def subsample(points: ArrayLike, n: int) -> Array:
     return p[subsample_indices(p, n)]
 
 
-def section_pairs(positions: ArrayLike, ell: float = 0.1) -> IntArray:
+def travel_axis(positions: ArrayLike) -> Array:
+    """Unit principal direction (3,) of positions (S, 3), pointing from the first to the last.
+
+    Over a joint window (L = 1 m of travel) the spread along the flight line dwarfs the
+    registration noise and hover drift (centimetres), so this is the line of travel."""
+    pos = np.asarray(positions, dtype=float)
+    if pos.ndim != 2 or pos.shape[0] < 2 or not np.all(np.isfinite(pos)):
+        raise TunnelgraphError("travel_axis needs (S >= 2, 3) finite positions")
+    u = np.linalg.svd(pos - pos.mean(axis=0), full_matrices=False)[2][0]
+    return -u if (pos[-1] - pos[0]) @ u < 0 else u
+
+
+def section_pairs(
+    positions: ArrayLike, ell: float = 0.1, along: ArrayLike | None = None
+) -> IntArray:
     """(S', 2) index pairs (s, s'): for each section s, the first later s' at least `ell` away.
 
     positions: (S, 3) registered camera positions (translations of qTp, m) of one cycle, in frame
-    order. ell: pair distance (m, paper: 100 mm). Sections with no such later section are
-    skipped. Indices refer to rows of `positions`.
+    order. ell: pair distance (m, paper: 100 mm). along: optional (3,) direction; when given,
+    the distance is the advance along it (travelled distance on the flight line) instead of the
+    straight-line distance. Sections with no such later section are skipped. Indices refer to
+    rows of `positions`.
+
+    Why `along`: the straight-line distance between two noisy registered positions reaches ell
+    early when their lateral error (~1-2 cm per frame here) adds to the advance, which pairs
+    sections only a few centimetres apart and inflates the angle of d (measured on the paper
+    survey: Table I spread 20.4 -> 14.7 deg, raw registrations).
     """
     pos = np.asarray(positions, dtype=float)
     if pos.ndim != 2 or pos.shape[1] != _D:
@@ -269,6 +290,17 @@ def section_pairs(positions: ArrayLike, ell: float = 0.1) -> IntArray:
     if not ell > 0.0:
         raise TunnelgraphError(f"ell must be positive, got {ell}")
     S = pos.shape[0]
+    if along is not None:
+        u = np.asarray(along, dtype=float)
+        if u.shape != (_D,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) == 0:
+            raise TunnelgraphError(f"along must be a finite non-zero (3,) vector, got {u}")
+        a = pos @ (u / np.linalg.norm(u))
+        out_a = []
+        for s in range(S - 1):
+            far = np.nonzero(a[s + 1 :] - a[s] >= ell)[0]
+            if far.size:
+                out_a.append((s, s + 1 + int(far[0])))
+        return np.asarray(out_a, dtype=np.int64).reshape(-1, 2)
     out: list[tuple[int, int]] = []
     chunk = 64
     for s in range(S - 1):
@@ -373,11 +405,14 @@ class DirectionSettings:
     each ring happens to be sampled: on synthetic rings (exact poses, 720 points, 3 mm noise) the
     angle of d to its mean is 0.59 +- 0.28 deg, above the paper's Table I (tools/bench_cpd.py).
     n_points = 300 gives 0.45 +- 0.27 deg (0.55 vs 1.33 deg with 5 % outliers) at ~3x the cost.
+    pair_distance: "along_track" (default) measures ell as the advance along the window's line of
+    travel (`travel_axis`), "euclidean" as the straight-line distance of registered positions.
     min_pairs: a window with fewer ell-pairs is returned empty and flagged.
     min_points: valid sections with fewer points are treated as invalid (logged).
     """
 
     ell_m: float = 0.1
+    pair_distance: str = "along_track"  # "along_track" | "euclidean"
     window_m: float = 1.0
     m_points: int = 1000
     n_points: int = 100
@@ -517,7 +552,11 @@ def cycle_directions(
         ok &= sub
     use = np.nonzero(ok)[0]
     pos = T[:, :3, 3]
-    local = section_pairs(pos[use], cfg.ell_m) if use.size >= 2 else np.zeros((0, 2), np.int64)
+    if use.size >= 2:
+        along = travel_axis(pos[use]) if cfg.pair_distance == "along_track" else None
+        local = section_pairs(pos[use], cfg.ell_m, along)
+    else:
+        local = np.zeros((0, 2), np.int64)
     pairs = use[local] if local.size else np.zeros((0, 2), dtype=np.int64)
 
     cache: dict[tuple[int, int], Array] = {}

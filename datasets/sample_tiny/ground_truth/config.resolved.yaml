@@ -5,8 +5,8 @@ frontend:
     min_coverage: 0.25}
   tracking: {chunk_frames: 512, max_jump_m: 0.3, max_jump_deg: 5.0, reinit_after: 15}
   stabilization: {enabled: true, about: origin, max_ref_delay: 0}
-  direction: {ell_m: 0.1, window_m: 1.0, m_points: 1000, n_points: 100, k: 3, max_angle_rad: 0.3, w: 0.0,
-    max_pairs_per_window: 100}
+  direction: {ell_m: 0.1, pair_distance: along_track, window_m: 1.0, m_points: 1000, n_points: 100, k: 3,
+    max_angle_rad: 0.3, w: 0.0, max_pairs_per_window: 100}
   telemetry:
     enabled: true
     clock_offset_s:
@@ -20,6 +20,11 @@ frontend:
     flow_scale_error: 0.02
     range_noise_m: 0.01
   workers: 2
+solve:
+  methods: [none, sequential]
+  sequential: {stabilization: true, pose_adjustment: true, joint_translation: cpd}
+  output: {cloud: true, cloud_every: 1}
+evaluation: {relative_length_m: 6.0, max_checkpoint_distance_m: 0.05, cloud_points: 200000}
 simulation:
   seed: 3
   tunnel:

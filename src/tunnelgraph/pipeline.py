@@ -1,0 +1,142 @@
+"""Stage runners with their IO: read a survey's files, call the pure stages, write results.
+
+The CLI verbs (and later `run`) are thin wrappers around these.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Config, config_to_yaml
+from .errors import SurveyFormatError
+from .evaluate import EvaluationSettings, evaluate, merged_cloud
+from .io.measurements import direction_windows, load_measurement_arrays, load_results
+from .io.results import load_solution, write_metrics, write_solution
+from .sequential import SequentialSettings, Solution
+from .solve import SolveInput, solve
+from .survey import TRUTH_NPZ, Survey, Truth, load_survey, load_truth
+
+log = logging.getLogger(__name__)
+
+
+def sequential_settings(cfg: Config) -> SequentialSettings:
+    s = cfg.solve.sequential
+    return SequentialSettings(s.stabilization, s.pose_adjustment, s.joint_translation)
+
+
+def evaluation_settings(cfg: Config) -> EvaluationSettings:
+    e = cfg.evaluation
+    return EvaluationSettings(e.relative_length_m, e.max_checkpoint_distance_m, e.cloud_points)
+
+
+def load_solve_input(survey: Survey) -> SolveInput:
+    """The front-end's registrations and travel-direction windows of a survey."""
+    z = load_measurement_arrays(survey.root)
+    raw, stab = load_results(survey.root)
+    n = survey.frames.n
+    if raw.qTp.shape[0] != n:
+        raise SurveyFormatError(
+            f"{survey.root / 'frontend' / 'measurements.npz'}: raw_qTp: {raw.qTp.shape[0]} "
+            f"frames but the survey has {n} (re-run `tunnelgraph frontend --force`)"
+        )
+    windows = {v: direction_windows(z, v) for v in ("raw", "stab") if f"dir_{v}_window" in z}
+    return SolveInput(raw, stab, windows, survey.cycles)
+
+
+def frame_labels(survey: Survey) -> tuple[np.ndarray, np.ndarray]:
+    """(cycle, section) number of every frame (0 for hand-off frames)."""
+    cyc = np.zeros(survey.frames.n, np.int64)
+    sec = np.zeros(survey.frames.n, np.int64)
+    for c in survey.cycles:
+        cyc[c.first_frame : c.last_frame + 1] = c.index
+        sec[c.first_frame : c.last_frame + 1] = np.arange(1, c.last_frame - c.first_frame + 2)
+    return cyc, sec
+
+
+def has_truth(root: str | Path) -> bool:
+    return (Path(root) / TRUTH_NPZ).exists()
+
+
+def evaluate_solution(
+    survey: Survey,
+    truth: Truth,
+    data: SolveInput,
+    sol: Solution,
+    variant: str,
+    cfg: Config,
+    solve_seconds: float | None,
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    res = data.stab if variant == "stab" else data.raw
+    assert res is not None
+    return evaluate(
+        survey, truth, res, sol, data.windows, variant, evaluation_settings(cfg), solve_seconds
+    )
+
+
+def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) -> dict[str, Any]:
+    """Solve one method and write its result folder (+ metrics with ground truth).
+
+    Returns the metrics (empty without ground truth)."""
+    t0 = time.perf_counter()
+    survey = load_survey(root)
+    data = load_solve_input(survey)
+    seq = sequential_settings(cfg)
+    sol, variant, seconds = solve(method, data, seq)
+    res = data.stab if variant == "stab" else data.raw
+    assert res is not None
+    cloud = None
+    cyc, sec = frame_labels(survey)
+    if cfg.solve.output.cloud:
+        cloud = merged_cloud(res, sol.frames, sol.poses, cfg.solve.output.cloud_every)
+    info = {
+        "variant": variant,
+        "survey": str(Path(root)),
+        "frames_with_pose": int(sol.frames.size),
+        "solve_seconds": round(seconds, 4),
+        **sol.info,
+    }
+    write_solution(out, sol, survey.frames.time, config_to_yaml(cfg), info, cloud, cyc, sec)
+    metrics: dict[str, Any] = {}
+    if has_truth(root):
+        metrics, pe = evaluate_solution(survey, load_truth(root), data, sol, variant, cfg, seconds)
+        write_metrics(out, metrics, pe)
+    log.info(
+        "%s: %d sections solved in %.2f s (%.1f s with IO) -> %s",
+        method,
+        sol.frames.size,
+        seconds,
+        time.perf_counter() - t0,
+        out,
+    )
+    return metrics
+
+
+def evaluate_folder(cfg: Config, root: str | Path, result: str | Path) -> dict[str, Any]:
+    """Evaluate an existing result folder against the survey's ground truth."""
+    if not has_truth(root):
+        raise SurveyFormatError(f"{Path(root) / TRUTH_NPZ}: no ground truth to evaluate against")
+    survey = load_survey(root)
+    data = load_solve_input(survey)
+    sol = load_solution(result)
+    variant = str(sol.info.get("variant", "raw"))
+    if variant not in ("raw", "stab"):
+        raise SurveyFormatError(f"{Path(result) / 'solution.yaml'}: variant: raw or stab")
+    if sol.frames.size and sol.frames.max() >= survey.frames.n:
+        raise SurveyFormatError(f"{Path(result) / 'poses.npz'}: frames: beyond the survey's")
+    secs = sol.info.get("solve_seconds")
+    metrics, pe = evaluate_solution(
+        survey,
+        load_truth(root),
+        data,
+        sol,
+        variant,
+        cfg,
+        float(secs) if isinstance(secs, int | float) else None,
+    )
+    write_metrics(result, metrics, pe)
+    return metrics

@@ -1,0 +1,55 @@
+"""Back-end dispatch: a method name and the front-end's measurements -> a `Solution`.
+
+Methods: `none` (chaining, eq. 1 and 3, on the raw registrations) and `sequential` (the paper's
+correction, `sequential.py`; its `stabilization` switch picks the registrations on stabilised
+rays, its `pose_adjustment` switch the eq. 9-10 step).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from .errors import TunnelgraphError
+from .frontend import DirectionWindow, FrontendResult
+from .sequential import SequentialSettings, Solution, solve_none, solve_sequential
+from .survey import CycleInfo
+
+METHODS = ("none", "sequential")
+
+
+@dataclass(frozen=True)
+class SolveInput:
+    """What the back-ends read from the front-end's measurements."""
+
+    raw: FrontendResult
+    stab: FrontendResult | None
+    windows: dict[str, tuple[DirectionWindow, ...]]  # "raw" / "stab"
+    cycles: tuple[CycleInfo, ...]
+
+
+def variant_of(method: str, settings: SequentialSettings) -> str:
+    """Which registration variant a method uses: "raw" or "stab"."""
+    return "stab" if method == "sequential" and settings.stabilization else "raw"
+
+
+def solve(
+    method: str, data: SolveInput, settings: SequentialSettings | None = None
+) -> tuple[Solution, str, float]:
+    """(solution, registration variant used, seconds)."""
+    cfg = settings or SequentialSettings()
+    if method not in METHODS:
+        raise TunnelgraphError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+    variant = variant_of(method, cfg)
+    res = data.stab if variant == "stab" else data.raw
+    if res is None:
+        raise TunnelgraphError(
+            "the measurements have no stabilised registrations (front-end ran with "
+            "frontend.stabilization.enabled: false); set solve.sequential.stabilization: false"
+        )
+    t0 = time.perf_counter()
+    if method == "none":
+        sol = solve_none(res, data.cycles)
+    else:
+        sol = solve_sequential(res, data.windows.get(variant, ()), data.cycles, cfg)
+    return sol, variant, time.perf_counter() - t0
