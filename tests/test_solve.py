@@ -100,6 +100,7 @@ def test_evaluate_verb_reproduces_the_solve_metrics(solved, tmp_path):
     b = json.loads((copy / "metrics.json").read_text())
     assert a["checkpoint_error_mm"] == b["checkpoint_error_mm"]
     assert a["pose_error_mm"] == b["pose_error_mm"]
+    assert a["joints"] == b["joints"]
 
 
 def test_bad_inputs_exit_2_with_one_line(solved, tmp_path, capsys):

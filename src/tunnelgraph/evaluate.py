@@ -288,8 +288,14 @@ def evaluate(
     joints = []
     for j in sol.joints:
         prev, cur = cycles[j.cycle - 2], cycles[j.cycle - 1]
+        k = j.cycle - 1
+        true_rel = geo.invert_pose(truth.wTq[prev.first_frame]) @ truth.wTq[cur.first_frame]
+        est_rel = geo.invert_pose(sol.cycle_poses[k - 1]) @ sol.cycle_poses[k]
         entry: dict[str, Any] = {
             "cycle": j.cycle,
+            "joint_rotation_error_deg": float(
+                np.degrees(geo.rotation_angle(true_rel[:3, :3].T @ est_rel[:3, :3]))
+            ),
             "frames": list(j.frames),
             "adjusted": j.adjusted,
             "rotation_deg": j.rotation_deg,

@@ -126,13 +126,30 @@ def _joint_dict(j: Joint) -> dict[str, Any]:
         "cycle": j.cycle,
         "frames": [int(f) for f in j.frames],
         "adjusted": j.adjusted,
-        "rotation_deg": round(j.rotation_deg, 6),
+        "rotation_deg": float(j.rotation_deg),
         "axis": vec(j.axis),
         "translation_fix_m": vec(j.translation_fix_m),
         "d_end": vec(j.d_end),
         "d_begin": vec(j.d_begin),
         "note": j.note,
     }
+
+
+def _joint_from_dict(d: dict[str, Any]) -> Joint:
+    def vec(v: Any) -> NDArray[np.float64]:
+        return np.array([np.nan if x is None else float(x) for x in v], dtype=float)
+
+    return Joint(
+        int(d["cycle"]),
+        (int(d["frames"][0]), int(d["frames"][1])),
+        vec(d["d_end"]),
+        vec(d["d_begin"]),
+        float(d["rotation_deg"]),
+        vec(d["axis"]),
+        vec(d["translation_fix_m"]),
+        bool(d["adjusted"]),
+        str(d.get("note", "")),
+    )
 
 
 def write_solution(
@@ -187,7 +204,11 @@ def load_solution(folder: str | Path) -> Solution:
         raise SurveyFormatError(f"{folder / SOLUTION}: missing") from None
     except (yaml.YAMLError, KeyError, TypeError):
         raise SurveyFormatError(f"{folder / SOLUTION}: method: missing or malformed") from None
-    return Solution(method, frames.astype(np.int64), poses, cyc, (), dict(doc))
+    try:
+        joints = tuple(_joint_from_dict(j) for j in doc.get("joints", []))
+    except (KeyError, TypeError, ValueError, IndexError):
+        raise SurveyFormatError(f"{folder / SOLUTION}: joints: malformed entry") from None
+    return Solution(method, frames.astype(np.int64), poses, cyc, joints, dict(doc))
 
 
 def pose_errors_csv(pe: dict[str, NDArray[Any]]) -> str:

@@ -1,0 +1,179 @@
+"""The paper's Tables I and II beside ours, over several simulator seeds.
+
+    .venv/bin/python tools/paper_tables.py [--seeds 7 8 9] [--work runs/paper_tables]
+                                           [--config configs/sim/paper_model_tunnel.yaml]
+                                           [--reuse] [--readme README.md]
+
+For every seed: simulate the config's survey, run the front-end, solve with `none`, the two
+single-step ablations and `sequential`, evaluate; then print markdown tables (mean ± std across
+seeds of each seed's value) and, with --readme, replace the block between the markers
+`<!-- paper-tables:begin -->` and `<!-- paper-tables:end -->` in that file.
+--reuse keeps surveys and measurements already in --work (same seed) instead of recomputing.
+Runtime: about 4 minutes per seed on 2 cores (simulation 30 s, front-end ~3 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tunnelgraph.config import Config, config_to_yaml, load_config
+from tunnelgraph.frontend import run_frontend, settings_from_config
+from tunnelgraph.io.measurements import write_measurements
+from tunnelgraph.pipeline import solve_survey
+from tunnelgraph.simulate import simulate
+from tunnelgraph.survey import write_survey
+
+PAPER_II = {  # Table II, mm: x (width -> lateral), y, z (-> vertical, axial: assumed)
+    "none": ((675, 360), (59, 38), (139, 55)),
+    "sequential": ((212, 138), (55, 33), (127, 91)),
+}
+PAPER_I = {"raw": (0.17, 0.10), "stab": (0.14, 0.08)}
+RUNS = (  # name, method, stabilization, pose_adjustment
+    ("none", "none", False, False),
+    ("stabilization only", "sequential", True, False),
+    ("pose adjustment only", "sequential", False, True),
+    ("sequential", "sequential", True, True),
+)
+AXES = ("lateral", "vertical", "axial")
+BEGIN, END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"
+
+
+def with_switches(cfg: Config, stab: bool, adj: bool) -> Config:
+    seq = cfg.solve.sequential.model_copy(update={"stabilization": stab, "pose_adjustment": adj})
+    return cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"sequential": seq})})
+
+
+def run_seed(cfg: Config, name: str, seed: int, work: Path, reuse: bool) -> dict[str, dict]:
+    root = work / f"seed{seed}" / "survey"
+    sim_cfg = cfg.simulation.model_copy(update={"seed": seed})
+    scfg = cfg.model_copy(update={"simulation": sim_cfg})
+    if not (reuse and (root / "survey.yaml").exists()):
+        t0 = time.perf_counter()
+        sim = simulate(sim_cfg, name=name)
+        extra = dict(sim.tlogs)
+        extra["ground_truth/config.resolved.yaml"] = config_to_yaml(scfg).encode()
+        write_survey(root, sim.survey, sim.truth, extra_files=extra, force=True)
+        logging.info("seed %d: simulated in %.0f s", seed, time.perf_counter() - t0)
+    if not (reuse and (root / "frontend" / "measurements.npz").exists()):
+        from tunnelgraph.survey import load_survey
+
+        t0 = time.perf_counter()
+        m = run_frontend(load_survey(root), settings_from_config(cfg.frontend))
+        write_measurements(root, m, config_to_yaml(scfg.model_copy(update={"survey": root})))
+        logging.info("seed %d: front-end in %.0f s", seed, time.perf_counter() - t0)
+    out = {}
+    for label, method, stab, adj in RUNS:
+        res = work / f"seed{seed}" / label.replace(" ", "_")
+        out[label] = solve_survey(with_switches(scfg, stab, adj), root, method, res)
+    return out
+
+
+def pm(values: list[float | None], digits: int = 0) -> str:
+    v = np.array([x for x in values if x is not None], float)
+    if v.size == 0:
+        return "n/a"
+    sd = v.std(ddof=1) if v.size > 1 else 0.0
+    return f"{v.mean():.{digits}f} ± {sd:.{digits}f}"
+
+
+def tables(results: dict[int, dict[str, dict]], config: str) -> str:
+    seeds = sorted(results)
+    lines = [
+        f"Config `{config}`, seeds {', '.join(map(str, seeds))}; every value is the mean ± std "
+        "across seeds of that seed's value (regenerate: `python tools/paper_tables.py "
+        "--readme README.md`).",
+        "",
+        "**Table II — checkpoint error (mm), mean over the checkpoint sections of each survey**",
+        "",
+        "| method | lateral (paper x) | vertical | axial | paper x / y / z |",
+        "|---|---|---|---|---|",
+    ]
+    for label, *_ in RUNS:
+        cells = [
+            pm([results[s][label]["checkpoint_error_mm"][a]["mean"] for s in seeds]) for a in AXES
+        ]
+        paper = PAPER_II.get(label)
+        ptxt = " / ".join(f"{m} ± {sd}" for m, sd in paper) if paper else ""
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {ptxt} |")
+    lines += [
+        "",
+        "**Diagnostics** (per seed: mean over the 4 joints; d̄ error = angle of a window's mean "
+        "travel direction to the true tunnel axis)",
+        "",
+        "| method | joint rotation error (deg) | d̄ error (deg) | final rotation error (deg) "
+        "| pose error RMS (mm) | cloud to surface p95 (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, *_ in RUNS:
+        jr, de, fr, pr, cs = [], [], [], [], []
+        for s in seeds:
+            m = results[s][label]
+            jr.append(float(np.mean([j["joint_rotation_error_deg"] for j in m["joints"]])))
+            errs = [
+                e
+                for j in m["joints"]
+                for e in (j["d_end_error_deg"], j["d_begin_error_deg"])
+                if e is not None
+            ]
+            de.append(float(np.mean(errs)) if errs else None)
+            fr.append(m["rotation_error_deg"]["final"])
+            pr.append(m["pose_error_mm"]["rms"])
+            cs.append(m["cloud_to_surface_mm"]["p95"])
+        lines.append(f"| {label} | {pm(jr, 2)} | {pm(de, 1)} | {pm(fr, 2)} | {pm(pr)} | {pm(cs)} |")
+    lines += [
+        "",
+        "**Table I — angle between each travel direction d and its window mean d̄ (deg)**",
+        "",
+        "| | no stabilisation | stabilised |",
+        "|---|---|---|",
+    ]
+    by = [results[s]["sequential"]["direction_angle_deg"]["by_variant"] for s in seeds]
+    cells = [pm([b[v]["mean"] for b in by], 2) for v in ("raw", "stab")]
+    lines.append(f"| ours (mean angle) | {cells[0]} | {cells[1]} |")
+    lines.append(
+        f"| paper | {PAPER_I['raw'][0]} ± {PAPER_I['raw'][1]} | "
+        f"{PAPER_I['stab'][0]} ± {PAPER_I['stab'][1]} |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def update_readme(path: Path, block: str) -> None:
+    text = path.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{path}: markers {BEGIN} / {END} not found")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(f"{head}{BEGIN}\n{block}{END}{tail}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="configs/sim/paper_model_tunnel.yaml")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[7, 8, 9])
+    ap.add_argument("--work", default="runs/paper_tables")
+    ap.add_argument("--reuse", action="store_true", help="keep existing surveys/measurements")
+    ap.add_argument("--readme", help="markdown file whose marked block is replaced")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("tunnelgraph").setLevel(logging.WARNING)
+    cfg = load_config(args.config)
+    work = Path(args.work)
+    results = {}
+    for seed in args.seeds:
+        results[seed] = run_seed(cfg, Path(args.config).stem, seed, work, args.reuse)
+        (work / f"seed{seed}" / "summary.json").write_text(json.dumps(results[seed], indent=1))
+    block = tables(results, args.config)
+    sys.stdout.write(block)
+    if args.readme:
+        update_readme(Path(args.readme), block)
+
+
+if __name__ == "__main__":
+    main()
