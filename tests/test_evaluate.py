@@ -30,7 +30,7 @@ def truth():
     return load_truth(SAMPLE)
 
 
-def frames_with_laser_near_checkpoints(t):
+def all_frames(t):
     return np.arange(t.wTp.shape[0], dtype=np.int64)
 
 
@@ -42,7 +42,7 @@ def test_plane_distance_by_hand():
 
 
 def test_checkpoint_error_of_a_known_offset_is_that_offset_per_axis(truth):
-    fr = frames_with_laser_near_checkpoints(truth)
+    fr = all_frames(truth)
     delta = np.array([0.030, -0.012, 0.005])  # world x (axial), y (lateral), z (vertical)
     est = truth.wTp[fr].copy()
     est[:, :3, 3] += delta
@@ -61,7 +61,7 @@ def test_checkpoint_error_of_a_known_offset_is_that_offset_per_axis(truth):
 
 def test_checkpoint_error_of_a_rotation_about_the_camera(truth):
     """A rotation of the chosen section about its camera moves its marker by R m - m."""
-    fr = frames_with_laser_near_checkpoints(truth)
+    fr = all_frames(truth)
     R = geo.rot_z(np.radians(1.0))  # about P's z, the ring axis
     est = truth.wTp[fr] @ geo.make_pose(R, [0, 0, 0])[None]
     ck = checkpoint_errors(fr, est, truth, EvaluationSettings())
