@@ -1,6 +1,6 @@
 """The whole path (simulate -> front-end -> none / sequential -> evaluate) on a noise-free tiny
 survey: no pixel noise, spurious pixels, occlusions or calibration error, no hover drift, no
-wander of the measurement UAV.
+wander of the measurement UAV, no telemetry noise or bias.
 
 Chaining is then exact to the registration's own floor. The sequential correction is *not*
 exact: its mean travel directions d_bar carry a ~1 deg floor even on noise-free data (measured:
@@ -51,6 +51,14 @@ NOISE_FREE = {
         },
         "landmarks": {"min_side_px": 10.0, "corner_noise_px": 0.0},
         "checkpoints": {"spacing_m": 1.5},
+        "telemetry": {
+            "yaw_drift_deg_per_min": 0.0,
+            "roll_pitch_noise_deg": 0.0,
+            "roll_pitch_bias_deg": 0.0,
+            "flow_velocity_noise_mps": 0.0,
+            "flow_scale_error": 0.0,
+            "range_noise_m": 0.0,
+        },
         "workers": 1,
     },
     "frontend": {"workers": 2},
@@ -66,7 +74,8 @@ def metrics(tmp_path_factory):
     m = run_frontend(load_survey(root), settings_from_config(cfg.frontend))
     write_measurements(root, m, config_to_yaml(cfg))
     return {
-        meth: solve_survey(cfg, root, meth, root.parent / meth) for meth in ("none", "sequential")
+        meth: solve_survey(cfg, root, meth, root.parent / meth)
+        for meth in ("none", "sequential", "graph")
     }
 
 
@@ -87,3 +96,12 @@ def test_sequential_stays_within_its_direction_floor(metrics):
     # stabilisation changes nothing without drift: both variants give the same spread
     by = m["direction_angle_deg"]["by_variant"]
     assert np.isclose(by["raw"]["mean"], by["stab"]["mean"], rtol=0.2)
+
+
+def test_graph_recovers_the_truth_tightly(metrics):
+    """Registrations, exact telemetry odometry of both UAVs, hover and hand-off factors: better
+    than chaining (measured 1.7 mm RMS, 0.012 deg at the joint)."""
+    m = metrics["graph"]
+    assert m["cycle_rotation_error_deg"][1] < 0.03
+    assert m["pose_error_mm"]["rms"] < 3.0
+    assert m["pose_error_mm"]["rms"] < 0.6 * metrics["none"]["pose_error_mm"]["rms"]

@@ -17,13 +17,13 @@ def solved(sample_measured, tmp_path_factory):
     out = tmp_path_factory.mktemp("solve")
     cfg = out / "c.yaml"
     cfg.write_text("{}\n")
-    for m in ("none", "sequential"):
+    for m in ("none", "sequential", "graph"):
         args = ["solve", str(cfg), "--survey", str(sample_measured), "--method", m]
         assert main([*args, "--out", str(out / m)]) == 0
     return sample_measured, out
 
 
-@pytest.mark.parametrize("method", ["none", "sequential"])
+@pytest.mark.parametrize("method", ["none", "sequential", "graph"])
 def test_result_folder_has_every_file(solved, method):
     _, out = solved
     names = {p.name for p in (out / method).iterdir()}
@@ -50,6 +50,18 @@ def test_metrics_schema_is_stable(solved):
     assert m["schema_version"] == 1 and m["checkpoint_error_mm"]["n_sections"] >= 1
     assert set(m["direction_angle_deg"]["by_variant"]) == {"raw", "stab"}
     assert len(m["cycle_rotation_error_deg"]) == 2 and len(m["joints"]) == 1
+
+
+def test_graph_writes_marginals_and_their_consistency(solved):
+    _, out = solved
+    sol = load_solution(out / "graph")
+    assert sol.covariances is not None and sol.covariances.shape == (sol.frames.size, 6, 6)
+    assert np.all(np.linalg.eigvalsh(sol.covariances) > 0)
+    m = json.loads((out / "graph" / "metrics.json").read_text())
+    assert m["nees"]["n"] == sol.frames.size and m["nees"]["mean"] > 0
+    assert m["nees"]["dof"] == 6
+    none = json.loads((out / "none" / "metrics.json").read_text())
+    assert none["nees"]["n"] == 0 and none["nees"]["mean"] is None
 
 
 def test_tum_equals_the_npz_poses_and_the_survey_clock(solved):

@@ -207,13 +207,14 @@ def build_parser() -> argparse.ArgumentParser:
     so = sub.add_parser(
         "solve",
         help="estimate every cross-section pose with one method",
-        description="Solve the survey with --method none (chaining, eq. 1/3) or sequential "
-        "(the paper's correction, eq. 5-10) and write poses (NPZ, TUM), the merged cloud (PLY), "
-        "the resolved config and, with ground truth, metrics.json.",
+        description="Solve the survey with --method none (chaining, eq. 1/3), sequential "
+        "(the paper's correction, eq. 5-10) or graph (the joint GTSAM graph) and write poses "
+        "(NPZ, TUM), the merged cloud (PLY), the resolved config and, with ground truth, "
+        "metrics.json.",
     )
     so.add_argument("config", help="YAML config file (its `solve` section)")
     so.add_argument("--survey", help="survey folder with front-end measurements")
-    so.add_argument("--method", required=True, choices=("none", "sequential"))
+    so.add_argument("--method", required=True, choices=("none", "sequential", "graph"))
     so.add_argument("--out", required=True, help="result folder to write")
     so.add_argument("--force", action="store_true", help="replace an existing result")
     so.set_defaults(func=_cmd_solve)

@@ -439,11 +439,38 @@ class OutputConfig(Model):
     cloud_every: int = Field(1, ge=1, description="write every n-th cross-section to the cloud")
 
 
+class GraphConfig(Model):
+    """The joint factor graph; every factor family can be switched off (ablation)."""
+
+    registration: bool = Field(True, description="2D-3D registration factors")
+    registration_sigma_scale: Pos = Field(
+        3.0,
+        description="scale of the front-end's registration sigmas (its Hessian covariance is "
+        "2-3x optimistic, measured)",
+    )
+    telemetry_odometry: bool = Field(
+        True, description="relative-motion factors from each UAV's autopilot log"
+    )
+    odometry_sigma_scale: Pos = Field(1.0, description="scale of the telemetry sigmas")
+    hover: bool = Field(True, description="random walk of the hovering registration camera")
+    hover_sigma_m_per_sqrt_s: Pos = Field(0.01, description="its position sigma (m/sqrt(s))")
+    hover_sigma_deg_per_sqrt_s: Pos = Field(0.05, description="its rotation sigma (deg/sqrt(s))")
+    handoff: bool = Field(True, description="measurement camera still across each hand-off")
+    handoff_sigma_m: Pos = Field(0.03, description="its position sigma (hover wander, m)")
+    handoff_sigma_deg: Pos = Field(0.5, description="its rotation sigma (deg)")
+    robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
+    robust_k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
+    max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")
+    relative_tolerance: Pos = Field(1e-6, description="stop on this relative error decrease")
+    marginals: bool = Field(True, description="compute every section's marginal covariance")
+
+
 class SolveConfig(Model):
-    methods: list[Literal["none", "sequential"]] = Field(
-        ["none", "sequential"], min_length=1, description="methods `run` solves with"
+    methods: list[Literal["none", "sequential", "graph"]] = Field(
+        ["none", "sequential", "graph"], min_length=1, description="methods `run` solves with"
     )
     sequential: SequentialConfig = Field(default_factory=SequentialConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
 
 

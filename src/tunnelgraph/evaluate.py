@@ -23,6 +23,7 @@ Metrics (schema in `METRICS_SCHEMA`, pinned by a test; see docs/metrics.md)
 - Cloud to surface: first-order normal distance of merged-cloud points to the true lining.
 - Direction spread (Table I): angle of each inlier travel direction d to its window mean d_bar,
   per registration variant (no stabilisation = raw, stabilised = stab).
+- NEES (methods with marginal covariances): normalised error squared of every pose, expected 6.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ METRICS_SCHEMA: dict[str, tuple[str, ...]] = {
     "cycle_rotation_error_deg": (),
     "joints": (),
     "cloud_to_surface_mm": ("mean", "p95", "rms", "n"),
+    "nees": ("mean", "median", "dof", "n", "position_mean"),
     "solve_seconds": (),
 }
 STAT_KEYS = ("mean", "std", "max")
@@ -241,6 +243,22 @@ def direction_spread(windows: dict[str, tuple[DirectionWindow, ...]]) -> dict[st
     return out
 
 
+def nees(est_wTp: Array, true_wTp: Array, cov: Array) -> tuple[Array, Array]:
+    """Normalised estimation error squared per pose (6 dof) and of its position part (3 dof).
+
+    The error is Log(true^-1 est) in GTSAM's Pose3 tangent [rotation, translation] (right
+    perturbation, the convention of the graph's marginals); its expectation is 6 (resp. 3) when
+    the covariances are consistent with the actual errors."""
+    import gtsam
+
+    full, pos = np.empty(len(cov)), np.empty(len(cov))
+    for k in range(len(cov)):
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(geo.invert_pose(true_wTp[k]) @ est_wTp[k]))
+        full[k] = xi @ np.linalg.solve(cov[k], xi)
+        pos[k] = xi[3:] @ np.linalg.solve(cov[k][3:, 3:], xi[3:])
+    return full, pos
+
+
 def _rms(x: Array) -> float | None:
     return float(np.sqrt(np.mean(np.square(x)))) if np.size(x) else None
 
@@ -349,6 +367,16 @@ def evaluate(
             "rms": _rms(dist),
             "n": int(dist.size),
         },
+        "nees": {"mean": None, "median": None, "dof": 6, "n": 0, "position_mean": None},
         "solve_seconds": solve_seconds,
     }
+    if sol.covariances is not None and sol.frames.size:
+        full, pos = nees(est, truth.wTp[sol.frames], sol.covariances)
+        metrics["nees"] = {
+            "mean": float(full.mean()),
+            "median": float(np.median(full)),
+            "dof": 6,
+            "n": int(full.size),
+            "position_mean": float(pos.mean()),
+        }
     return metrics, pe

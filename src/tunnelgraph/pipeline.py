@@ -15,6 +15,7 @@ import numpy as np
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
+from .graph import GraphSettings, Odometry
 from .io.measurements import direction_windows, load_measurement_arrays, load_results
 from .io.results import load_solution, write_metrics, write_solution
 from .sequential import SequentialSettings, Solution
@@ -27,6 +28,10 @@ log = logging.getLogger(__name__)
 def sequential_settings(cfg: Config) -> SequentialSettings:
     s = cfg.solve.sequential
     return SequentialSettings(s.stabilization, s.pose_adjustment, s.joint_translation)
+
+
+def graph_settings(cfg: Config) -> GraphSettings:
+    return GraphSettings(**cfg.solve.graph.model_dump())
 
 
 def evaluation_settings(cfg: Config) -> EvaluationSettings:
@@ -45,7 +50,12 @@ def load_solve_input(survey: Survey) -> SolveInput:
             f"frames but the survey has {n} (re-run `tunnelgraph frontend --force`)"
         )
     windows = {v: direction_windows(z, v) for v in ("raw", "stab") if f"dir_{v}_window" in z}
-    return SolveInput(raw, stab, windows, survey.cycles)
+    odometry = {
+        u: Odometry(z[f"tel_{u}_rel_T"], z[f"tel_{u}_rel_cov"], z[f"tel_{u}_rel_valid"])
+        for u in ("measurement", "registration")
+        if f"tel_{u}_rel_T" in z
+    }
+    return SolveInput(raw, stab, windows, survey.cycles, survey.frames.handoff, odometry)
 
 
 def frame_labels(survey: Survey) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +96,7 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
     survey = load_survey(root)
     data = load_solve_input(survey)
     seq = sequential_settings(cfg)
-    sol, variant, seconds = solve(method, data, seq)
+    sol, variant, seconds = solve(method, data, seq, graph_settings(cfg), survey.fps)
     res = data.stab if variant == "stab" else data.raw
     assert res is not None
     cloud = None

@@ -78,6 +78,7 @@ class Solution:
     cycle_poses: Array  # (C, 4, 4) Q_1 <- Q_c
     joints: tuple[Joint, ...] = ()
     info: dict[str, object] = field(default_factory=dict)
+    covariances: Array | None = None  # (K, 6, 6) marginals [rot rad, trans m], right perturb.
 
 
 def rodrigues_align(a: Array, b: Array) -> tuple[Array, Array, float]:

@@ -3,7 +3,9 @@
     RESULT/
       config.resolved.yaml   the config the solve ran with
       solution.yaml          method, registration variant, per-joint corrections, timings
-      poses.npz              frames (K,), poses (K, 4, 4) Q_1 <- P, cycle_poses (C, 4, 4)
+      poses.npz              frames (K,), poses (K, 4, 4) Q_1 <- P, cycle_poses (C, 4, 4),
+                             graph only: covariances (K, 6, 6) marginals [rot rad, trans m],
+                             right perturbation, and their 1-sigma `sigmas` (K, 6)
       poses.tum              the same poses as TUM text: time tx ty tz qx qy qz qw
       cloud.ply              merged cloud in Q_1 (binary PLY: x y z, cycle, section, frame, time)
       metrics.json           only with ground truth (schema: evaluate.METRICS_SCHEMA)
@@ -165,10 +167,11 @@ def write_solution(
     """Write config, solution.yaml, poses (NPZ + TUM) and optionally the merged cloud."""
     out = Path(out)
     write_text_atomic(out / "config.resolved.yaml", config_yaml)
-    write_bytes_atomic(
-        out / POSES_NPZ,
-        npz_bytes({"frames": sol.frames, "poses": sol.poses, "cycle_poses": sol.cycle_poses}),
-    )
+    arrays = {"frames": sol.frames, "poses": sol.poses, "cycle_poses": sol.cycle_poses}
+    if sol.covariances is not None:
+        arrays["covariances"] = sol.covariances
+        arrays["sigmas"] = np.sqrt(np.diagonal(sol.covariances, axis1=1, axis2=2))
+    write_bytes_atomic(out / POSES_NPZ, npz_bytes(arrays))
     write_text_atomic(out / POSES_TUM, tum_text(times[sol.frames], sol.poses))
     doc = {"method": sol.method, **info, "joints": [_joint_dict(j) for j in sol.joints]}
     write_text_atomic(out / SOLUTION, yaml.safe_dump(doc, sort_keys=False))
@@ -189,6 +192,7 @@ def load_solution(folder: str | Path) -> Solution:
     try:
         with np.load(path, allow_pickle=False) as z:
             frames, poses, cyc = z["frames"], z["poses"], z["cycle_poses"]
+            covs = z["covariances"] if "covariances" in z.files else None
     except FileNotFoundError:
         raise SurveyFormatError(f"{path}: no solution here (run `tunnelgraph solve`)") from None
     except KeyError as exc:
@@ -208,7 +212,7 @@ def load_solution(folder: str | Path) -> Solution:
         joints = tuple(_joint_from_dict(j) for j in doc.get("joints", []))
     except (KeyError, TypeError, ValueError, IndexError):
         raise SurveyFormatError(f"{folder / SOLUTION}: joints: malformed entry") from None
-    return Solution(method, frames.astype(np.int64), poses, cyc, joints, dict(doc))
+    return Solution(method, frames.astype(np.int64), poses, cyc, joints, dict(doc), covs)
 
 
 def pose_errors_csv(pe: dict[str, NDArray[Any]]) -> str:

@@ -1,0 +1,294 @@
+"""The joint factor graph (`--method graph`), first slice: native GTSAM factors only.
+
+Variables (`gtsam.symbol_shorthand`):
+- `X(i)`: Pose3 world <- measurement camera P of frame i, for every frame with a usable
+  registration, hand-off frames included (the measurement UAV holds still while the
+  registration UAV moves, so those sections tie the cycles together);
+- `R(i)`: Pose3 world <- registration camera Q of the same frame i. The hover drift lives in
+  the chain of `R(i)` of a cycle; the cycle frame Q_c is `R` at the cycle's first usable frame.
+World = Q_1 (a prior fixes `R` of the first usable frame of cycle 1: the gauge).
+
+Factors (each family can be switched off; all native):
+- registration: `BetweenFactorPose3(R(i), X(i), qTp_i)` with the front-end's covariance scaled
+  by `registration_sigma_scale` (the front-end's Hessian covariance is 2-3x optimistic: measured
+  frame-to-frame jitter 0.19/0.30/0.10 deg against reported 0.09/0.11/0.035 deg), robust (Huber);
+- telemetry odometry: `BetweenFactorPose3` between consecutive frames of each UAV from the
+  autopilot's attitude and optical-flow position, composed over missing frames, robust;
+- hover: `BetweenFactorPose3(R(i), R(j), identity)` between consecutive usable frames of a
+  cycle, a random walk of the hovering registration camera (sigma per sqrt(s));
+- hand-off: `BetweenFactorPose3(X(i), X(j), identity)` between consecutive usable frames from
+  the last section of a cycle to the first of the next (the measurement UAV holds still while
+  the registration UAV moves), the hover wander's sigmas split over the steps;
+- gauge: `PriorFactorPose3(R(first), identity)`.
+Not yet in this slice: landmark rays, joint linearity, travel directions, gravity and height
+priors, calibration variables (issue 5).
+
+Tangent conventions: GTSAM Pose3, [rotation, translation], right perturbation, as the front-end
+writes its covariances.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import geometry as geo
+from .errors import TunnelgraphError
+from .frontend import FrontendResult
+from .sequential import Joint, Solution, chain, compose
+from .survey import CycleInfo
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class GraphSettings:
+    """The `solve.graph` config section."""
+
+    registration: bool = True
+    registration_sigma_scale: float = 3.0
+    telemetry_odometry: bool = True
+    odometry_sigma_scale: float = 1.0
+    hover: bool = True
+    hover_sigma_m_per_sqrt_s: float = 0.01
+    hover_sigma_deg_per_sqrt_s: float = 0.05
+    handoff: bool = True
+    handoff_sigma_m: float = 0.03
+    handoff_sigma_deg: float = 0.5
+    robust: str = "huber"  # "huber" | "cauchy" | "none"
+    robust_k: float = 1.345
+    max_iterations: int = 100
+    relative_tolerance: float = 1e-6
+    marginals: bool = True
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Relative-motion priors between consecutive frames of one UAV (from the measurements)."""
+
+    T: Array  # (F-1, 4, 4) camera frame i <- camera frame i+1 (i.e. ciTcj)
+    cov: Array  # (F-1, 6, 6)
+    valid: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class GraphInput:
+    res: FrontendResult
+    cycles: tuple[CycleInfo, ...]
+    handoff: NDArray[np.bool_]  # (F,) frame is in a hand-off (registration UAV moving)
+    odometry: dict[str, Odometry]  # "measurement" / "registration"
+
+
+def _noise(cov: Array, settings: GraphSettings, scale: float = 1.0):  # type: ignore[no-untyped-def]
+    import gtsam
+
+    base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float) * scale**2)
+    if settings.robust == "none":
+        return base
+    m = gtsam.noiseModel.mEstimator
+    est = m.Huber.Create(settings.robust_k) if settings.robust == "huber" else None
+    if settings.robust == "cauchy":
+        est = m.Cauchy.Create(settings.robust_k)
+    if est is None:
+        raise TunnelgraphError(f"unknown robust loss {settings.robust!r}")
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def compose_relative(od: Odometry, i: int, j: int) -> tuple[Array, Array] | None:
+    """(T, cov) of frame i <- frame j (i < j) composed from consecutive priors; None on a gap.
+
+    Right-perturbation propagation: T_ij = T_i,i+1 ... T_j-1,j and
+    cov_(ik) = Ad(T_(k-1,k))^-1 cov_(i,k-1) Ad(T_(k-1,k))^-T + cov_(k-1,k)."""
+    import gtsam
+
+    if not od.valid[i:j].all():
+        return None
+    T = od.T[i].copy()
+    C = od.cov[i].copy()
+    for k in range(i + 1, j):
+        step = od.T[k]
+        A = gtsam.Pose3(geo.invert_pose(step)).AdjointMap()
+        C = A @ C @ A.T + od.cov[k]
+        T = T @ step
+    return T, C
+
+
+def _frames(res: FrontendResult, cycles: tuple[CycleInfo, ...]) -> NDArray[np.int64]:
+    """Usable frames from the first section of cycle 1 to the last of the last cycle."""
+    ok = res.ok.copy()
+    ok[: cycles[0].first_frame] = False
+    ok[cycles[-1].last_frame + 1 :] = False
+    return np.nonzero(ok)[0].astype(np.int64)
+
+
+def initial_values(
+    res: FrontendResult, cycles: tuple[CycleInfo, ...], frames: NDArray[np.int64]
+) -> tuple[dict[int, Array], dict[int, Array]]:
+    """(X, R) initial poses: chaining (eq. 1, 3) for cycle frames; during a hand-off the
+    measurement camera at the previous cycle's last section and R from its registration."""
+    rel, jf = chain(res.qTp, res.ok, cycles)
+    cyc = compose(rel)
+    X: dict[int, Array] = {}
+    R: dict[int, Array] = {}
+    owner = np.full(res.ok.shape[0], -1)
+    for k, c in enumerate(cycles):
+        owner[c.first_frame : c.last_frame + 1] = k
+    last_x = None
+    for i in frames:
+        k = owner[i]
+        if k >= 0:
+            R[int(i)] = cyc[k]
+            X[int(i)] = cyc[k] @ res.qTp[i]
+            last_x = X[int(i)]
+        else:  # hand-off: the measurement camera holds still
+            assert last_x is not None
+            X[int(i)] = last_x
+            R[int(i)] = last_x @ geo.invert_pose(res.qTp[i])
+    return X, R
+
+
+def solve_graph(
+    data: GraphInput, settings: GraphSettings | None = None, fps: float = 30.0
+) -> Solution:
+    """Build and solve the graph; poses of the cycles' sections in Q_1 (= the gauge frame)."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    cfg = settings or GraphSettings()
+    t0 = time.perf_counter()
+    res, cycles = data.res, data.cycles
+    frames = _frames(res, cycles)
+    if frames.size == 0:
+        raise TunnelgraphError("no usable registration: nothing to solve")
+    X0, R0 = initial_values(res, cycles, frames)
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    for i in frames:
+        v.insert(Xk(int(i)), gtsam.Pose3(X0[int(i)]))
+        v.insert(Rk(int(i)), gtsam.Pose3(R0[int(i)]))
+    first = int(_frames(res, cycles[:1])[0])
+    g.add(
+        gtsam.PriorFactorPose3(
+            Rk(first), gtsam.Pose3(R0[first]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        )
+    )
+    counts = {"registration": 0, "odometry_measurement": 0, "odometry_registration": 0}
+    counts["handoff"] = 0
+    counts["hover"] = 0
+    if cfg.registration:
+        for i in frames:
+            cov = res.qTp_cov[i]
+            if not np.all(np.isfinite(cov)):
+                continue
+            n = _noise(cov, cfg, cfg.registration_sigma_scale)
+            g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
+            counts["registration"] += 1
+    in_cycle = np.zeros(res.ok.shape[0], bool)
+    for c in cycles:
+        in_cycle[c.first_frame : c.last_frame + 1] = True
+    if cfg.telemetry_odometry:
+        for uav, key in (("measurement", Xk), ("registration", Rk)):
+            od = data.odometry.get(uav)
+            if od is None:
+                continue
+            for a, b in zip(frames[:-1], frames[1:], strict=True):
+                rel = compose_relative(od, int(a), int(b))
+                if rel is None:
+                    continue
+                n = _noise(rel[1], cfg, cfg.odometry_sigma_scale)
+                g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n))
+                counts[f"odometry_{uav}"] += 1
+    dt = 1.0 / fps
+    if cfg.hover:
+        for c in cycles:
+            fc = frames[(frames >= c.first_frame) & (frames <= c.last_frame)]
+            for a, b in zip(fc[:-1], fc[1:], strict=True):
+                w = np.sqrt((b - a) * dt)
+                sig = np.r_[
+                    np.full(3, np.radians(cfg.hover_sigma_deg_per_sqrt_s) * w),
+                    np.full(3, cfg.hover_sigma_m_per_sqrt_s * w),
+                ]
+                n = gtsam.noiseModel.Diagonal.Sigmas(sig)
+                g.add(gtsam.BetweenFactorPose3(Rk(int(a)), Rk(int(b)), gtsam.Pose3(), n))
+                counts["hover"] += 1
+    if cfg.handoff:
+        _, jf = chain(res.qTp, res.ok, cycles)
+        for a, b in jf:
+            fh = frames[(frames >= a) & (frames <= b)]
+            for i, j in zip(fh[:-1], fh[1:], strict=True):
+                w = np.sqrt((j - i) / max(b - a, 1))
+                sig = np.r_[
+                    np.full(3, np.radians(cfg.handoff_sigma_deg) * w),
+                    np.full(3, cfg.handoff_sigma_m * w),
+                ]
+                n = gtsam.noiseModel.Diagonal.Sigmas(sig)
+                g.add(gtsam.BetweenFactorPose3(Xk(int(i)), Xk(int(j)), gtsam.Pose3(), n))
+                counts["handoff"] += 1
+    t_build = time.perf_counter() - t0
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.max_iterations)
+    params.setRelativeErrorTol(cfg.relative_tolerance)
+    opt = gtsam.LevenbergMarquardtOptimizer(g, v, params)
+    t1 = time.perf_counter()
+    result = opt.optimize()
+    t_solve = time.perf_counter() - t1
+    e0, e1 = g.error(v), g.error(result)
+    # outputs: the cycles' sections in Q_1 = inverse of the gauge pose times world poses
+    w_q1 = result.atPose3(Rk(first)).matrix()
+    q1_w = geo.invert_pose(w_q1)
+    sec = np.array([i for i in frames if in_cycle[i]], np.int64)
+    poses = np.stack([q1_w @ result.atPose3(Xk(int(i))).matrix() for i in sec])
+    cyc = []
+    for c in cycles:
+        fc = _frames(res, (c,))
+        cyc.append(q1_w @ result.atPose3(Rk(int(fc[0]))).matrix())
+    covs = None
+    t_marg = 0.0
+    if cfg.marginals:  # of X (world <- P, right perturbation): also Q_1 <- P, since world = Q_1
+        t2 = time.perf_counter()
+        marg = gtsam.Marginals(g, result)
+        covs = np.stack([marg.marginalCovariance(Xk(int(i))) for i in sec])
+        t_marg = time.perf_counter() - t2
+    joints = tuple(
+        Joint(
+            cycles[k + 1].index,
+            ab,
+            np.full(3, np.nan),
+            np.full(3, np.nan),
+            0.0,
+            np.zeros(3),
+            np.zeros(3),
+            False,
+            "graph",
+        )
+        for k, ab in enumerate(chain(res.qTp, res.ok, cycles)[1])
+    )
+    info: dict[str, object] = {
+        "factors": {k: int(n) for k, n in counts.items()},
+        "variables": int(v.size()),
+        "iterations": int(opt.iterations()),
+        "error_initial": float(e0),
+        "error_final": float(e1),
+        "seconds_build": round(t_build, 3),
+        "seconds_optimize": round(t_solve, 3),
+        "seconds_marginals": round(t_marg, 3),
+    }
+    log.info(
+        "graph: %d variables, %s; error %.4g -> %.4g in %d iterations (%.1f s build, %.1f s "
+        "optimise, %.1f s marginals)",
+        v.size(),
+        counts,
+        e0,
+        e1,
+        opt.iterations(),
+        t_build,
+        t_solve,
+        t_marg,
+    )
+    return Solution("graph", sec, poses, np.stack(cyc), joints, info, covs)

@@ -1,0 +1,79 @@
+"""The joint graph (first slice, native GTSAM factors) on constructed cases."""
+
+import numpy as np
+import pytest
+from test_sequential import survey_case
+
+from tunnelgraph import geometry as geo
+from tunnelgraph.frontend import FrontendResult
+from tunnelgraph.graph import GraphInput, GraphSettings, Odometry, compose_relative, solve_graph
+from tunnelgraph.sequential import solve_none
+
+pytest.importorskip("gtsam")
+
+
+def exact_odometry(T: np.ndarray, sig_rot=1e-3, sig_t=1e-3) -> Odometry:
+    rel = np.stack([geo.invert_pose(T[i]) @ T[i + 1] for i in range(len(T) - 1)])
+    cov = np.tile(np.diag(np.r_[np.full(3, sig_rot**2), np.full(3, sig_t**2)]), (len(rel), 1, 1))
+    return Odometry(rel, cov, np.ones(len(rel), bool))
+
+
+def case(bend_deg=0.0):
+    wTp, q1Tq2, res, _, cycles = survey_case(bend_deg=bend_deg)
+    wTq = np.stack([np.eye(4)] * 10 + [q1Tq2] * 10)
+    return wTp, wTq, res, cycles
+
+
+def test_compose_relative_is_the_product_with_propagated_covariance():
+    rng = np.random.default_rng(0)
+    T = np.stack(
+        [geo.make_pose(geo.exp_so3(rng.normal(0, 0.1, 3)), rng.normal(0, 1, 3)) for _ in range(5)]
+    )
+    od = exact_odometry(T, 0.01, 0.02)
+    rel, cov = compose_relative(od, 1, 4)
+    assert np.allclose(rel, geo.invert_pose(T[1]) @ T[4], atol=1e-12)
+    assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+    # identity steps: the covariances simply add
+    still = Odometry(np.tile(np.eye(4), (3, 1, 1)), od.cov[:3], np.ones(3, bool))
+    assert np.allclose(compose_relative(still, 0, 3)[1], 3 * od.cov[0])
+    gap = Odometry(od.T, od.cov, np.array([True, False, True, True]))
+    assert compose_relative(gap, 0, 3) is None
+
+
+def test_without_odometry_the_graph_is_the_chaining():
+    _, _, res, cycles = case()
+    sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), {}), GraphSettings())
+    ref = solve_none(res, cycles)
+    assert np.array_equal(sol.frames, ref.frames)
+    assert np.allclose(sol.poses, ref.poses, atol=1e-6)
+    assert sol.covariances is not None and sol.covariances.shape == (20, 6, 6)
+
+
+def test_odometry_straightens_the_bend_of_one_bad_registration():
+    """The joint registration of cycle 2 is tilted by 1.5 deg; exact telemetry of both UAVs
+    across the joint outvotes it (chaining alone cannot)."""
+    wTp, wTq, res, cycles = case(bend_deg=1.5)
+    od = {"measurement": exact_odometry(wTp), "registration": exact_odometry(wTq)}
+    sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), od), GraphSettings())
+    ref = solve_none(res, cycles)
+    far = list(sol.frames).index(19)
+    e_graph = np.linalg.norm((geo.invert_pose(wTp[19]) @ sol.poses[far])[:3, 3])
+    e_none = np.linalg.norm((geo.invert_pose(wTp[19]) @ ref.poses[far])[:3, 3])
+    assert e_none > 0.01 and e_graph < 1e-3
+
+
+def test_a_gross_outlier_registration_is_down_weighted_by_the_robust_loss():
+    wTp, wTq, res, cycles = case()
+    qTp = res.qTp.copy()
+    qTp[15] = qTp[15] @ geo.make_pose(geo.rot_x(np.radians(10)), [0.5, 0.0, 0.0])
+    cov = np.tile(np.diag([0.003**2] * 3 + [0.01**2] * 3), (20, 1, 1))  # a realistic 0.2 deg, 1 cm
+    bad = FrontendResult(**{**res.__dict__, "qTp": qTp, "qTp_cov": cov})
+    od = {"measurement": exact_odometry(wTp, 1e-3, 2e-3), "registration": exact_odometry(wTq)}
+    err = {}
+    for loss in ("none", "huber"):
+        s = GraphSettings(robust=loss, marginals=False)
+        sol = solve_graph(GraphInput(bad, cycles, np.zeros(20, bool), od), s)
+        d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
+        err[loss] = np.linalg.norm(d[:, :3, 3], axis=1).max()
+    assert err["none"] > 0.01  # the outlier drags its neighbours with a Gaussian loss
+    assert err["huber"] < 0.5 * err["none"]
