@@ -5,8 +5,8 @@
                                            [--reuse] [--readme README.md]
 
 For every seed: simulate the config's survey, run the front-end, solve with `none`, the two
-single-step ablations and `sequential`, evaluate; then print markdown tables (mean ± std across
-seeds of each seed's value) and, with --readme, replace the block between the markers
+single-step ablations, `sequential` and `graph`, evaluate; then print markdown tables (mean ± std
+across seeds of each seed's value) and, with --readme, replace the block between the markers
 `<!-- paper-tables:begin -->` and `<!-- paper-tables:end -->` in that file.
 --reuse keeps surveys and measurements already in --work (same seed) instead of recomputing.
 Runtime: about 4 minutes per seed on 2 cores (simulation 30 s, front-end ~3 min).
@@ -40,6 +40,7 @@ RUNS = (  # name, method, stabilization, pose_adjustment
     ("stabilization only", "sequential", True, False),
     ("pose adjustment only", "sequential", False, True),
     ("sequential", "sequential", True, True),
+    ("graph", "graph", False, False),
 )
 AXES = ("lateral", "vertical", "axial")
 BEGIN, END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"

@@ -458,6 +458,11 @@ class GraphConfig(Model):
     handoff: bool = Field(True, description="measurement camera still across each hand-off")
     handoff_sigma_m: Pos = Field(0.03, description="its position sigma (hover wander, m)")
     handoff_sigma_deg: Pos = Field(0.5, description="its rotation sigma (deg)")
+    gravity: bool = Field(True, description="same gravity direction in every cycle (roll/pitch)")
+    gravity_sigma_deg: Pos = Field(
+        0.1, description="tilt sigma of a whole cycle relative to cycle 1 (attitude-bias drift)"
+    )
+    gravity_every_s: Pos = Field(1.0, description="one gravity factor per this many seconds")
     robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
     robust_k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
     max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")

@@ -19,6 +19,11 @@ Factors (each family can be switched off; all native):
 - hand-off: `BetweenFactorPose3(X(i), X(j), identity)` between consecutive usable frames from
   the last section of a cycle to the first of the next (the measurement UAV holds still while
   the registration UAV moves), the hover wander's sigmas split over the steps;
+- gravity: `AttitudeFactorPose3` on X(i) and R(i), one per `gravity_every_s`: the direction of
+  gravity from each UAV's roll/pitch must be the same world direction in every cycle. The
+  world's down is that UAV's mean measured down over cycle 1 (in the initial poses), so each
+  autopilot's constant attitude bias cancels; `gravity_sigma_deg` bounds what is left (bias drift
+  between cycles) for each cycle as a whole (the factors of a cycle share it);
 - gauge: `PriorFactorPose3(R(first), identity)`.
 Not yet in this slice: landmark rays, joint linearity, travel directions, gravity and height
 priors, calibration variables (issue 5).
@@ -31,7 +36,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,6 +65,9 @@ class GraphSettings:
     handoff: bool = True
     handoff_sigma_m: float = 0.03
     handoff_sigma_deg: float = 0.5
+    gravity: bool = True
+    gravity_sigma_deg: float = 0.1
+    gravity_every_s: float = 1.0
     robust: str = "huber"  # "huber" | "cauchy" | "none"
     robust_k: float = 1.345
     max_iterations: int = 100
@@ -77,11 +85,27 @@ class Odometry:
 
 
 @dataclass(frozen=True)
+class Gravity:
+    """Direction of gravity (down) in one UAV's camera frame per frame, from roll/pitch."""
+
+    down_c: Array  # (F, 3) unit
+    valid: NDArray[np.bool_]  # (F,)
+
+
+def gravity_in_camera(roll: Array, pitch: Array, valid: NDArray[np.bool_], bTc: Array) -> Gravity:
+    """Gravity in the camera frame from the autopilot's roll/pitch (body FRD in NED)."""
+    r, p = np.nan_to_num(roll), np.nan_to_num(pitch)
+    down_b = np.stack([-np.sin(p), np.sin(r) * np.cos(p), np.cos(r) * np.cos(p)], axis=1)
+    return Gravity(down_b @ bTc[:3, :3], valid & np.isfinite(roll) & np.isfinite(pitch))
+
+
+@dataclass(frozen=True)
 class GraphInput:
     res: FrontendResult
     cycles: tuple[CycleInfo, ...]
     handoff: NDArray[np.bool_]  # (F,) frame is in a hand-off (registration UAV moving)
     odometry: dict[str, Odometry]  # "measurement" / "registration"
+    gravity: dict[str, Gravity] = field(default_factory=dict)
 
 
 def _noise(cov: Array, settings: GraphSettings, scale: float = 1.0):  # type: ignore[no-untyped-def]
@@ -230,6 +254,31 @@ def solve_graph(
                 n = gtsam.noiseModel.Diagonal.Sigmas(sig)
                 g.add(gtsam.BetweenFactorPose3(Xk(int(i)), Xk(int(j)), gtsam.Pose3(), n))
                 counts["handoff"] += 1
+    if cfg.gravity:
+        counts["gravity"] = 0
+        step = max(1, int(round(cfg.gravity_every_s * fps)))
+        for uav, key, init in (("measurement", Xk, X0), ("registration", Rk, R0)):
+            grav = data.gravity.get(uav)
+            if grav is None:
+                continue
+            c1 = [int(i) for i in frames if cycles[0].first_frame <= i <= cycles[0].last_frame]
+            c1 = [i for i in c1 if grav.valid[i]]
+            if not c1:
+                continue
+            down_w = np.mean([init[i][:3, :3] @ grav.down_c[i] for i in c1], axis=0)
+            ref = gtsam.Unit3(down_w / np.linalg.norm(down_w))
+            for c in cycles:
+                fc = frames[(frames >= c.first_frame) & (frames <= c.last_frame)]
+                fc = fc[grav.valid[fc]][::step]
+                if fc.size == 0:
+                    continue
+                n = gtsam.noiseModel.Isotropic.Sigma(
+                    2, np.radians(cfg.gravity_sigma_deg) * np.sqrt(fc.size)
+                )
+                for i in fc:
+                    meas = gtsam.Unit3(grav.down_c[i])
+                    g.add(gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
+                    counts["gravity"] += 1
     t_build = time.perf_counter() - t0
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)

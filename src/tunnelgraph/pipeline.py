@@ -15,7 +15,7 @@ import numpy as np
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
-from .graph import GraphSettings, Odometry
+from .graph import GraphSettings, Odometry, gravity_in_camera
 from .io.measurements import direction_windows, load_measurement_arrays, load_results
 from .io.results import load_solution, write_metrics, write_solution
 from .sequential import SequentialSettings, Solution
@@ -55,7 +55,12 @@ def load_solve_input(survey: Survey) -> SolveInput:
         for u in ("measurement", "registration")
         if f"tel_{u}_rel_T" in z
     }
-    return SolveInput(raw, stab, windows, survey.cycles, survey.frames.handoff, odometry)
+    gravity = {
+        u: gravity_in_camera(z[f"tel_{u}_roll"], z[f"tel_{u}_pitch"], z[f"tel_{u}_rp_valid"], bTc)
+        for u, bTc in (("measurement", survey.bTp), ("registration", survey.bTq))
+        if f"tel_{u}_roll" in z
+    }
+    return SolveInput(raw, stab, windows, survey.cycles, survey.frames.handoff, odometry, gravity)
 
 
 def frame_labels(survey: Survey) -> tuple[np.ndarray, np.ndarray]:
