@@ -77,3 +77,72 @@ def test_a_gross_outlier_registration_is_down_weighted_by_the_robust_loss():
         err[loss] = np.linalg.norm(d[:, :3, 3], axis=1).max()
     assert err["none"] > 0.01  # the outlier drags its neighbours with a Gaussian loss
     assert err["huber"] < 0.5 * err["none"]
+
+
+def numerical_jacobians(f, poses, eps=1e-6):
+    """Central differences of f(poses) w.r.t. right perturbations Exp(d) of each pose."""
+    import gtsam
+
+    out = []
+    for k in range(len(poses)):
+        J = np.zeros((6, 6))
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = eps
+            plus = list(poses)
+            minus = list(poses)
+            plus[k] = poses[k] @ gtsam.Pose3.Expmap(d).matrix()
+            minus[k] = poses[k] @ gtsam.Pose3.Expmap(-d).matrix()
+            J[:, j] = (f(*plus) - f(*minus)) / (2 * eps)
+        out.append(J)
+    return out
+
+
+def test_section_bias_factor_jacobians_match_numerical_derivatives():
+    from tunnelgraph.graph import biased_registration_error
+
+    rng = np.random.default_rng(3)
+
+    def rand_pose(s_rot=0.5, s_t=2.0):
+        return geo.make_pose(geo.exp_so3(rng.normal(0, s_rot, 3)), rng.normal(0, s_t, 3))
+
+    for _ in range(5):
+        qTp, R, X, B = rand_pose(), rand_pose(), rand_pose(), rand_pose(0.05, 0.1)
+        e, J = biased_registration_error(qTp, R, X, B)
+        want = np.linalg.inv(qTp) @ np.linalg.inv(R) @ X @ B
+        import gtsam
+
+        assert np.allclose(e, gtsam.Pose3.Logmap(gtsam.Pose3(want)), atol=1e-12)
+        num = numerical_jacobians(
+            lambda r, x, b, m=qTp: biased_registration_error(m, r, x, b, False)[0], [R, X, B]
+        )
+        for a, n in zip(J, num, strict=True):
+            assert np.allclose(a, n, atol=1e-6), np.abs(a - n).max()
+
+
+def test_section_bias_is_recovered_from_odometry_and_registrations():
+    """Registrations of sections seen through a constant 1 deg / 2 cm bias; exact odometry of
+    both UAVs over a moving survey: the graph estimates the bias and removes it. (On this
+    1.8 m case the bias's translation is weakly observable: a weak prior is used.)"""
+    wTp, wTq, res, cycles = case()
+    B = geo.make_pose(geo.exp_so3(np.radians([0.0, 1.0, 0.0])), [0.02, 0.0, 0.0])
+    qTp = np.stack([geo.invert_pose(wTq[i]) @ wTp[i] @ B for i in range(20)])
+    biased = FrontendResult(**{**res.__dict__, "qTp": qTp})
+    od = {"measurement": exact_odometry(wTp), "registration": exact_odometry(wTq)}
+    err = {}
+    for on in (False, True):
+        s = GraphSettings(
+            section_bias=on,
+            section_bias_sigma_deg=30.0,
+            section_bias_sigma_m=3.0,
+            hover=False,
+            marginals=False,
+        )
+        sol = solve_graph(GraphInput(biased, cycles, np.zeros(20, bool), od), s)
+        d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
+        err[on] = np.degrees(geo.rotation_angle(d[:, :3, :3])).max()
+        if on:
+            got = sol.info["section_bias"]["rotation_deg"]
+            assert np.allclose(got, [0.0, 1.0, 0.0], atol=0.01)
+            assert np.allclose(sol.info["section_bias"]["translation_m"], [0.02, 0, 0], atol=1e-3)
+    assert err[False] > 0.5 and err[True] < 0.01

@@ -463,6 +463,17 @@ class GraphConfig(Model):
         0.1, description="tilt sigma of a whole cycle relative to cycle 1 (attitude-bias drift)"
     )
     gravity_every_s: Pos = Field(1.0, description="one gravity factor per this many seconds")
+    section_bias: bool = Field(
+        True, description="estimate the cross-section's systematic pose error (calibration)"
+    )
+    section_bias_sigma_deg: Pos = Field(3.0, description="prior sigma of its rotation (deg)")
+    section_bias_sigma_m: Pos = Field(
+        0.001, description="prior sigma of its translation (m; ~0 = rotation only)"
+    )
+    section_bias_stride: int = Field(
+        10, ge=1, description="frames used to estimate it (every n-th; custom factors are slow)"
+    )
+    frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
     robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
     robust_k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
     max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")

@@ -25,8 +25,15 @@ Factors (each family can be switched off; all native):
   autopilot's constant attitude bias cancels; `gravity_sigma_deg` bounds what is left (bias drift
   between cycles) for each cycle as a whole (the factors of a cycle share it);
 - gauge: `PriorFactorPose3(R(first), identity)`.
-Not yet in this slice: landmark rays, joint linearity, travel directions, gravity and height
-priors, calibration variables (issue 5).
+- section bias (calibration): one Pose3 `b0`, the systematic pose error of the triangulated
+  cross-section in P (a tilted or offset laser plane, a fisheye scale error all make the ring
+  look rotated/shifted relative to the camera): registrations become the custom factor
+  e = Log(qTp^-1 R^-1 X B) (analytic Jacobians, tested). Observable because the telemetry's
+  motion of X and the registered motion of X B disagree by B. Its translation is held at zero by
+  default (`section_bias_sigma_m` 1 mm): left free it absorbs the mismatch between the
+  rangefinder's height and the registrations (0.39 m on the paper survey), not a calibration.
+Not yet in this slice: landmark rays, joint linearity, travel directions, height priors,
+scale (focal-length) calibration, odometry scale (issue 5).
 
 Tangent conventions: GTSAM Pose3, [rotation, translation], right perturbation, as the front-end
 writes its covariances.
@@ -68,8 +75,13 @@ class GraphSettings:
     gravity: bool = True
     gravity_sigma_deg: float = 0.1
     gravity_every_s: float = 1.0
+    section_bias: bool = True
+    section_bias_sigma_deg: float = 3.0
+    section_bias_sigma_m: float = 0.001
+    section_bias_stride: int = 10
     robust: str = "huber"  # "huber" | "cauchy" | "none"
     robust_k: float = 1.345
+    frame_stride: int = 1  # use every n-th usable frame (plus each cycle's first and last)
     max_iterations: int = 100
     relative_tolerance: float = 1e-6
     marginals: bool = True
@@ -142,6 +154,48 @@ def compose_relative(od: Odometry, i: int, j: int) -> tuple[Array, Array] | None
     return T, C
 
 
+def biased_registration_error(
+    qTp: Array, R: Array, X: Array, B: Array, want_jacobians: bool = True
+) -> tuple[Array, list[Array]]:
+    """Error and Jacobians of the registration with a constant section bias B (Pose3 in P).
+
+    The registration sees the ring as if the camera were at X B (B: the systematic pose error
+    of the triangulated section, e.g. from a tilted laser plane), so
+    e = Log(qTp^-1 R^-1 X B), tangent [rotation, translation], right perturbations of R, X, B.
+    Jacobians by the chain rule through GTSAM's own Pose3 Jacobians."""
+    import gtsam
+
+    Fm = {"order": "F"}
+    H1, H2 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+    H3, H4 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+    H5, H6 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+    Hl = np.zeros((6, 6), **Fm)
+    Rp, Xp, Bp, Mp = gtsam.Pose3(R), gtsam.Pose3(X), gtsam.Pose3(B), gtsam.Pose3(qTp)
+    XB = Xp.compose(Bp, H1, H2)  # d XB / d X, d XB / d B
+    D = Rp.between(XB, H3, H4)  # d D / d R, d D / d XB
+    E = Mp.between(D, H5, H6)  # d E / d D = H6
+    e = gtsam.Pose3.Logmap(E, Hl)
+    if not want_jacobians:
+        return e, []
+    A = Hl @ H6
+    return e, [A @ H3, A @ H4 @ H1, A @ H4 @ H2]
+
+
+def _biased_factor(noise, kR: int, kX: int, kB: int, qTp: Array):  # type: ignore[no-untyped-def]
+    import gtsam
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        R = values.atPose3(kR).matrix()
+        X = values.atPose3(kX).matrix()
+        B = values.atPose3(kB).matrix()
+        e, J = biased_registration_error(qTp, R, X, B, jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2] = J
+        return e
+
+    return gtsam.CustomFactor(noise, [kR, kX, kB], error)
+
+
 def _frames(res: FrontendResult, cycles: tuple[CycleInfo, ...]) -> NDArray[np.int64]:
     """Usable frames from the first section of cycle 1 to the last of the last cycle."""
     ok = res.ok.copy()
@@ -179,17 +233,49 @@ def initial_values(
 def solve_graph(
     data: GraphInput, settings: GraphSettings | None = None, fps: float = 30.0
 ) -> Solution:
-    """Build and solve the graph; poses of the cycles' sections in Q_1 (= the gauge frame)."""
+    """Build and solve the graph; poses of the cycles' sections in Q_1 (= the gauge frame).
+
+    With `section_bias`, two stages: the bias B is estimated on a graph of every
+    `section_bias_stride`-th frame whose registration factors are the custom `B` factors
+    (Python callbacks, ~100x slower than native), then every registration is corrected,
+    qTp B^-1, and the full-rate graph is solved with native factors only."""
+    from dataclasses import replace
+
+    cfg = settings or GraphSettings()
+    if not cfg.section_bias:
+        return _solve_graph(data, cfg, fps)
+    t0 = time.perf_counter()
+    stage1 = replace(cfg, frame_stride=cfg.section_bias_stride, marginals=False)
+    est = _solve_graph(data, stage1, fps)
+    B = np.asarray(est.info["section_bias_pose"], float)
+    res = data.res
+    fixed = FrontendResult(**{**res.__dict__, "qTp": res.qTp @ geo.invert_pose(B)})
+    sol = _solve_graph(replace(data, res=fixed), replace(cfg, section_bias=False), fps)
+    info = dict(sol.info)
+    info["section_bias"] = est.info["section_bias"]
+    info["section_bias_stage_seconds"] = round(time.perf_counter() - t0, 3)
+    info["section_bias_stage_iterations"] = est.info["iterations"]
+    return replace(sol, info=info)
+
+
+def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
-    cfg = settings or GraphSettings()
     t0 = time.perf_counter()
     res, cycles = data.res, data.cycles
     frames = _frames(res, cycles)
     if frames.size == 0:
         raise TunnelgraphError("no usable registration: nothing to solve")
+    if cfg.frame_stride > 1:
+        keep = np.zeros(frames.size, bool)
+        keep[:: cfg.frame_stride] = True
+        for c in cycles:  # keep the joint sections
+            inside = np.nonzero((frames >= c.first_frame) & (frames <= c.last_frame))[0]
+            if inside.size:
+                keep[inside[[0, -1]]] = True
+        frames = frames[keep]
     X0, R0 = initial_values(res, cycles, frames)
     g = gtsam.NonlinearFactorGraph()
     v = gtsam.Values()
@@ -205,13 +291,23 @@ def solve_graph(
     counts = {"registration": 0, "odometry_measurement": 0, "odometry_registration": 0}
     counts["handoff"] = 0
     counts["hover"] = 0
+    kB = gtsam.symbol("b", 0)
+    if cfg.section_bias:
+        v.insert(kB, gtsam.Pose3())
+        sig = np.r_[
+            np.full(3, np.radians(cfg.section_bias_sigma_deg)), np.full(3, cfg.section_bias_sigma_m)
+        ]
+        g.add(gtsam.PriorFactorPose3(kB, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig)))
     if cfg.registration:
         for i in frames:
             cov = res.qTp_cov[i]
             if not np.all(np.isfinite(cov)):
                 continue
             n = _noise(cov, cfg, cfg.registration_sigma_scale)
-            g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
+            if cfg.section_bias:
+                g.add(_biased_factor(n, Rk(int(i)), Xk(int(i)), kB, res.qTp[i]))
+            else:
+                g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
             counts["registration"] += 1
     in_cycle = np.zeros(res.ok.shape[0], bool)
     for c in cycles:
@@ -318,7 +414,13 @@ def solve_graph(
         )
         for k, ab in enumerate(chain(res.qTp, res.ok, cycles)[1])
     )
+    bias = result.atPose3(kB).matrix() if cfg.section_bias else np.eye(4)
     info: dict[str, object] = {
+        "section_bias": {
+            "rotation_deg": [float(x) for x in np.degrees(geo.log_so3(bias[:3, :3]))],
+            "translation_m": [float(x) for x in bias[:3, 3]],
+        },
+        "section_bias_pose": bias.tolist(),
         "factors": {k: int(n) for k, n in counts.items()},
         "variables": int(v.size()),
         "iterations": int(opt.iterations()),
