@@ -54,19 +54,21 @@ def main() -> None:
     print("## Graph cost versus survey length (first k cycles)\n")
     print(
         "| cycles | length m | frames | variables | factors | build s | optimise s | "
-        "iterations | marginals s | peak RSS MB |"
+        "iterations | marginals s | total s (with bias stage) | peak RSS MB |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for k in range(1, len(survey.cycles) + 1):
         cyc = survey.cycles[:k]
+        t0 = time.perf_counter()
         sol = solve_graph(graph_input(data, cyc), base, fps)
+        total = time.perf_counter() - t0
         i = sol.info
         n_fac = sum(i["factors"].values())  # type: ignore[union-attr]
         length = k * 6.0
         print(
             f"| {k} | ~{length:.0f} | {sol.frames.size} | {i['variables']} | {n_fac} | "
             f"{i['seconds_build']:.2f} | {i['seconds_optimize']:.2f} | {i['iterations']} | "
-            f"{i['seconds_marginals']:.2f} | {peak_rss_mb():.0f} |"
+            f"{i['seconds_marginals']:.2f} | {total:.2f} | {peak_rss_mb():.0f} |"
         )
     if args.quick:
         return
