@@ -72,7 +72,7 @@ class GraphSettings:
     handoff: bool = True
     handoff_sigma_m: float = 0.03
     handoff_sigma_deg: float = 0.5
-    gravity: bool = False  # measured to hurt (vertical) so far: see the config's description
+    gravity: bool = True
     gravity_sigma_deg: float = 0.1
     gravity_every_s: float = 1.0
     section_bias: bool = True
