@@ -25,6 +25,8 @@ demo: $(STAMP)
 		--out $(DEMO_OUT)/none --force
 	$(BIN)/tunnelgraph solve $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --method sequential \
 		--out $(DEMO_OUT)/sequential --force
+	$(BIN)/tunnelgraph solve $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --method graph \
+		--out $(DEMO_OUT)/graph --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
