@@ -458,7 +458,12 @@ class GraphConfig(Model):
     handoff: bool = Field(True, description="measurement camera still across each hand-off")
     handoff_sigma_m: Pos = Field(0.03, description="its position sigma (hover wander, m)")
     handoff_sigma_deg: Pos = Field(0.5, description="its rotation sigma (deg)")
-    gravity: bool = Field(True, description="same gravity direction in every cycle (roll/pitch)")
+    gravity: bool = Field(
+        False,
+        description="same gravity direction in every cycle (roll/pitch); off by default: its "
+        "reference, taken from cycle 1's registered poses, stops the section bias from "
+        "absorbing the registrations' pitch bias (see README)",
+    )
     gravity_sigma_deg: Pos = Field(
         0.1, description="tilt sigma of a whole cycle relative to cycle 1 (attitude-bias drift)"
     )

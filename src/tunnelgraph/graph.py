@@ -72,7 +72,7 @@ class GraphSettings:
     handoff: bool = True
     handoff_sigma_m: float = 0.03
     handoff_sigma_deg: float = 0.5
-    gravity: bool = True
+    gravity: bool = False  # see the config's description
     gravity_sigma_deg: float = 0.1
     gravity_every_s: float = 1.0
     section_bias: bool = True
@@ -294,9 +294,11 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     kB = gtsam.symbol("b", 0)
     if cfg.section_bias:
         v.insert(kB, gtsam.Pose3())
-        sig = np.r_[
-            np.full(3, np.radians(cfg.section_bias_sigma_deg)), np.full(3, cfg.section_bias_sigma_m)
-        ]
+        # rotation about P's z (the ring's own axis, the direction of travel) is not observable
+        # from odometry against registrations: held at zero (measured: it wandered to 3.5 deg
+        # without gravity factors and rolled the whole survey)
+        rs = np.radians(cfg.section_bias_sigma_deg)
+        sig = np.r_[rs, rs, np.radians(0.01), np.full(3, cfg.section_bias_sigma_m)]
         g.add(gtsam.PriorFactorPose3(kB, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig)))
     if cfg.registration:
         for i in frames:
