@@ -146,3 +146,13 @@ def test_section_bias_is_recovered_from_odometry_and_registrations():
             assert np.allclose(got, [0.0, 1.0, 0.0], atol=0.01)
             assert np.allclose(sol.info["section_bias"]["translation_m"], [0.02, 0, 0], atol=1e-3)
     assert err[False] > 0.5 and err[True] < 0.01
+
+
+def test_marker_corners_by_planar_pnp():
+    from tunnelgraph.graph import corners_in_camera, marker_corners_3d
+
+    cTm = geo.make_pose(geo.rot_x(0.3) @ geo.rot_y(-0.2), [0.5, -0.3, 6.0])
+    pts = geo.transform_points(cTm, marker_corners_3d(0.4))
+    n = pts[:, :2] / pts[:, 2:3]  # normalised image coordinates
+    got = corners_in_camera(n, 0.4)
+    assert got is not None and np.allclose(got, pts, atol=1e-6)

@@ -478,6 +478,10 @@ class GraphConfig(Model):
     section_bias_stride: int = Field(
         10, ge=1, description="frames used to estimate it (every n-th; custom factors are slow)"
     )
+    landmarks: bool = Field(True, description="marker-corner projection factors (landmark rays)")
+    landmark_every: int = Field(
+        10, ge=1, description="use the marker observations of every n-th graph frame"
+    )
     frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
     robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
     robust_k: Pos = Field(1.345, description="robust loss threshold (whitened units)")

@@ -81,6 +81,8 @@ class GraphSettings:
     section_bias_stride: int = 10
     robust: str = "huber"  # "huber" | "cauchy" | "none"
     robust_k: float = 1.345
+    landmarks: bool = True
+    landmark_every: int = 10  # use the marker observations of every n-th graph frame
     frame_stride: int = 1  # use every n-th usable frame (plus each cycle's first and last)
     max_iterations: int = 100
     relative_tolerance: float = 1e-6
@@ -112,12 +114,48 @@ def gravity_in_camera(roll: Array, pitch: Array, valid: NDArray[np.bool_], bTc: 
 
 
 @dataclass(frozen=True)
+class LandmarkRays:
+    """Marker corner observations of the registration camera, undistorted to z = 1."""
+
+    frame: NDArray[np.int64]  # (K,)
+    id: NDArray[np.int64]  # (K,)
+    corners: Array  # (K, 4, 2) normalised coordinates, ArUco order TL, TR, BR, BL
+    size_m: float  # marker side (m), for the initial corner positions only
+    sigma: float  # corner noise in normalised units (px / focal length)
+
+
+def marker_corners_3d(size: float) -> Array:
+    """Corners (4, 3) of a square marker in its own frame, ArUco order, z = 0."""
+    h = size / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def corners_in_camera(corners_n: Array, size: float) -> Array | None:
+    """Marker corners (4, 3) in the camera frame by planar PnP on normalised corners."""
+    import cv2
+
+    ok, rvec, tvec = cv2.solvePnP(
+        marker_corners_3d(size),
+        np.asarray(corners_n, np.float64).reshape(4, 1, 2),
+        np.eye(3),
+        None,
+        flags=cv2.SOLVEPNP_IPPE_SQUARE,
+    )
+    if not ok:
+        return None
+    R, _ = cv2.Rodrigues(rvec)
+    pts = marker_corners_3d(size) @ R.T + tvec.reshape(1, 3)
+    return pts if np.all(pts[:, 2] > 0) else None
+
+
+@dataclass(frozen=True)
 class GraphInput:
     res: FrontendResult
     cycles: tuple[CycleInfo, ...]
     handoff: NDArray[np.bool_]  # (F,) frame is in a hand-off (registration UAV moving)
     odometry: dict[str, Odometry]  # "measurement" / "registration"
     gravity: dict[str, Gravity] = field(default_factory=dict)
+    landmarks: LandmarkRays | None = None
 
 
 def _noise(cov: Array, settings: GraphSettings, scale: float = 1.0):  # type: ignore[no-untyped-def]
@@ -377,6 +415,35 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                     meas = gtsam.Unit3(grav.down_c[i])
                     g.add(gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
                     counts["gravity"] += 1
+    if cfg.landmarks and data.landmarks is not None and len(data.landmarks.id):
+        counts["landmark_corners"] = 0
+        lm = data.landmarks
+        K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+        base = gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma)
+        n = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k), base
+        )
+        use = set(int(i) for i in frames[:: max(1, cfg.landmark_every)])
+        placed: set[int] = set()
+        for k in np.nonzero(np.isin(lm.frame, list(use)))[0]:
+            f, mid = int(lm.frame[k]), int(lm.id[k])
+            if not np.all(np.isfinite(lm.corners[k])):
+                continue
+            keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
+            if mid not in placed:
+                cam = corners_in_camera(lm.corners[k], lm.size_m)
+                if cam is None:
+                    continue
+                for c in range(4):
+                    v.insert(keys[c], geo.transform_points(R0[f], cam[c : c + 1])[0])
+                placed.add(mid)
+            for c in range(4):
+                g.add(
+                    gtsam.GenericProjectionFactorCal3_S2(
+                        lm.corners[k, c].astype(float), n, Rk(f), keys[c], K
+                    )
+                )
+                counts["landmark_corners"] += 1
     t_build = time.perf_counter() - t0
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)

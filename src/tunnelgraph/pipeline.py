@@ -15,7 +15,7 @@ import numpy as np
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
-from .graph import GraphSettings, Odometry, gravity_in_camera
+from .graph import GraphSettings, LandmarkRays, Odometry, gravity_in_camera
 from .io.measurements import direction_windows, load_measurement_arrays, load_results
 from .io.results import load_solution, write_metrics, write_solution
 from .sequential import SequentialSettings, Solution
@@ -60,7 +60,19 @@ def load_solve_input(survey: Survey) -> SolveInput:
         for u, bTc in (("measurement", survey.bTp), ("registration", survey.bTq))
         if f"tel_{u}_roll" in z
     }
-    return SolveInput(raw, stab, windows, survey.cycles, survey.frames.handoff, odometry, gravity)
+    cam = survey.registration_camera
+    lm_c = z["lm_corners"].astype(float)
+    norm = cam.normalized(lm_c.reshape(-1, 2)).reshape(-1, 4, 2) if len(lm_c) else lm_c
+    landmarks = LandmarkRays(
+        z["lm_frame"].astype(np.int64),
+        z["lm_id"].astype(np.int64),
+        norm,
+        float(survey.landmark_size),
+        0.5 / float(cam.fx),  # ArUco sub-pixel corners: ~0.3 px measured, 0.5 px assumed
+    )
+    return SolveInput(
+        raw, stab, windows, survey.cycles, survey.frames.handoff, odometry, gravity, landmarks
+    )
 
 
 def frame_labels(survey: Survey) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from .errors import TunnelgraphError
 from .frontend import DirectionWindow, FrontendResult
-from .graph import GraphInput, GraphSettings, Gravity, Odometry, solve_graph
+from .graph import GraphInput, GraphSettings, Gravity, LandmarkRays, Odometry, solve_graph
 from .sequential import SequentialSettings, Solution, solve_none, solve_sequential
 from .survey import CycleInfo
 
@@ -34,6 +34,7 @@ class SolveInput:
     handoff: NDArray[np.bool_] | None = None  # (F,) registration UAV moving
     odometry: dict[str, Odometry] = field(default_factory=dict)  # telemetry priors per UAV
     gravity: dict[str, Gravity] = field(default_factory=dict)
+    landmarks: LandmarkRays | None = None
 
 
 def variant_of(method: str, settings: SequentialSettings) -> str:
@@ -64,7 +65,7 @@ def solve(
         sol = solve_none(res, data.cycles)
     elif method == "graph":
         handoff = data.handoff if data.handoff is not None else np.zeros(res.ok.size, bool)
-        gi = GraphInput(res, data.cycles, handoff, data.odometry, data.gravity)
+        gi = GraphInput(res, data.cycles, handoff, data.odometry, data.gravity, data.landmarks)
         sol = solve_graph(gi, graph_settings, fps)
     else:
         sol = solve_sequential(res, data.windows.get(variant, ()), data.cycles, cfg)

@@ -26,8 +26,9 @@ solve:
   graph: {registration: true, registration_sigma_scale: 3.0, telemetry_odometry: true, odometry_sigma_scale: 1.0,
     hover: true, hover_sigma_m_per_sqrt_s: 0.01, hover_sigma_deg_per_sqrt_s: 0.05, handoff: true, handoff_sigma_m: 0.03,
     handoff_sigma_deg: 0.5, gravity: false, gravity_sigma_deg: 0.1, gravity_every_s: 1.0, section_bias: true,
-    section_bias_sigma_deg: 3.0, section_bias_sigma_m: 0.001, section_bias_stride: 10, frame_stride: 1,
-    robust: huber, robust_k: 1.345, max_iterations: 100, relative_tolerance: 1.0e-06, marginals: true}
+    section_bias_sigma_deg: 3.0, section_bias_sigma_m: 0.001, section_bias_stride: 10, landmarks: true,
+    landmark_every: 10, frame_stride: 1, robust: huber, robust_k: 1.345, max_iterations: 100, relative_tolerance: 1.0e-06,
+    marginals: true}
   output: {cloud: true, cloud_every: 1}
 evaluation: {relative_length_m: 6.0, max_checkpoint_distance_m: 0.05, cloud_points: 200000}
 simulation:
