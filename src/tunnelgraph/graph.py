@@ -51,7 +51,7 @@ from numpy.typing import NDArray
 from . import geometry as geo
 from .errors import TunnelgraphError
 from .frontend import FrontendResult
-from .sequential import Joint, Solution, chain, compose
+from .sequential import Solution, chain, compose, unadjusted_joints
 from .survey import CycleInfo
 
 log = logging.getLogger(__name__)
@@ -158,19 +158,39 @@ class GraphInput:
     landmarks: LandmarkRays | None = None
 
 
+def _robust(base, settings: GraphSettings):  # type: ignore[no-untyped-def]
+    """`base` wrapped in the configured robust loss (every measurement factor uses this)."""
+    import gtsam
+
+    if settings.robust == "none":
+        return base
+    m = gtsam.noiseModel.mEstimator
+    loss = {"huber": m.Huber, "cauchy": m.Cauchy}.get(settings.robust)
+    if loss is None:
+        raise TunnelgraphError(f"unknown robust loss {settings.robust!r}")
+    return gtsam.noiseModel.Robust.Create(loss.Create(settings.robust_k), base)
+
+
 def _noise(cov: Array, settings: GraphSettings, scale: float = 1.0):  # type: ignore[no-untyped-def]
     import gtsam
 
     base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float) * scale**2)
-    if settings.robust == "none":
-        return base
-    m = gtsam.noiseModel.mEstimator
-    est = m.Huber.Create(settings.robust_k) if settings.robust == "huber" else None
-    if settings.robust == "cauchy":
-        est = m.Cauchy.Create(settings.robust_k)
-    if est is None:
-        raise TunnelgraphError(f"unknown robust loss {settings.robust!r}")
-    return gtsam.noiseModel.Robust.Create(est, base)
+    return _robust(base, settings)
+
+
+def _in_cycle(frames: NDArray[np.int64], c: CycleInfo) -> NDArray[np.int64]:
+    return frames[(frames >= c.first_frame) & (frames <= c.last_frame)]
+
+
+def _add_still(g, key, frames, sig_rot: Array, sig_m: Array) -> int:  # type: ignore[no-untyped-def]
+    """Identity `BetweenFactorPose3` between consecutive `frames`, step k with sigmas
+    (sig_rot[k] rad, sig_m[k] m): a camera that (nearly) holds still. Returns the count."""
+    import gtsam
+
+    for a, b, sr, sm in zip(frames[:-1], frames[1:], sig_rot, sig_m, strict=True):
+        n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, sm)])
+        g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(), n))
+    return max(0, len(frames) - 1)
 
 
 def compose_relative(od: Odometry, i: int, j: int) -> tuple[Array, Array] | None:
@@ -243,12 +263,11 @@ def _frames(res: FrontendResult, cycles: tuple[CycleInfo, ...]) -> NDArray[np.in
 
 
 def initial_values(
-    res: FrontendResult, cycles: tuple[CycleInfo, ...], frames: NDArray[np.int64]
+    res: FrontendResult, cycles: tuple[CycleInfo, ...], frames: NDArray[np.int64], cyc: Array
 ) -> tuple[dict[int, Array], dict[int, Array]]:
-    """(X, R) initial poses: chaining (eq. 1, 3) for cycle frames; during a hand-off the
-    measurement camera at the previous cycle's last section and R from its registration."""
-    rel, jf = chain(res.qTp, res.ok, cycles)
-    cyc = compose(rel)
+    """(X, R) initial poses from the chained cycle frames `cyc` (Q_1 <- Q_c, eq. 1, 3) for
+    cycle frames; during a hand-off the measurement camera at the previous cycle's last
+    section and R from its registration."""
     X: dict[int, Array] = {}
     R: dict[int, Array] = {}
     owner = np.full(res.ok.shape[0], -1)
@@ -309,18 +328,19 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     if cfg.frame_stride > 1:
         keep = np.zeros(frames.size, bool)
         keep[:: cfg.frame_stride] = True
-        for c in cycles:  # keep the joint sections
-            inside = np.nonzero((frames >= c.first_frame) & (frames <= c.last_frame))[0]
-            if inside.size:
-                keep[inside[[0, -1]]] = True
-        frames = frames[keep]
-    X0, R0 = initial_values(res, cycles, frames)
+        ends = [
+            f for c in cycles if _in_cycle(frames, c).size for f in _in_cycle(frames, c)[[0, -1]]
+        ]
+        keep[np.isin(frames, ends)] = True
+        frames = frames[keep]  # every n-th frame plus each cycle's first and last (the joints)
+    rel, joint_ab = chain(res.qTp, res.ok, cycles)
+    X0, R0 = initial_values(res, cycles, frames, compose(rel))
     g = gtsam.NonlinearFactorGraph()
     v = gtsam.Values()
     for i in frames:
         v.insert(Xk(int(i)), gtsam.Pose3(X0[int(i)]))
         v.insert(Rk(int(i)), gtsam.Pose3(R0[int(i)]))
-    first = int(_frames(res, cycles[:1])[0])
+    first = int(_in_cycle(frames, cycles[0])[0])
     g.add(
         gtsam.PriorFactorPose3(
             Rk(first), gtsam.Pose3(R0[first]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
@@ -349,9 +369,6 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
             else:
                 g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
             counts["registration"] += 1
-    in_cycle = np.zeros(res.ok.shape[0], bool)
-    for c in cycles:
-        in_cycle[c.first_frame : c.last_frame + 1] = True
     if cfg.telemetry_odometry:
         for uav, key in (("measurement", Xk), ("registration", Rk)):
             od = data.odometry.get(uav)
@@ -364,32 +381,21 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                 n = _noise(rel[1], cfg, cfg.odometry_sigma_scale)
                 g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n))
                 counts[f"odometry_{uav}"] += 1
-    dt = 1.0 / fps
-    if cfg.hover:
+    if cfg.hover:  # random walk: sigma grows with sqrt(time between the frames)
         for c in cycles:
-            fc = frames[(frames >= c.first_frame) & (frames <= c.last_frame)]
-            for a, b in zip(fc[:-1], fc[1:], strict=True):
-                w = np.sqrt((b - a) * dt)
-                sig = np.r_[
-                    np.full(3, np.radians(cfg.hover_sigma_deg_per_sqrt_s) * w),
-                    np.full(3, cfg.hover_sigma_m_per_sqrt_s * w),
-                ]
-                n = gtsam.noiseModel.Diagonal.Sigmas(sig)
-                g.add(gtsam.BetweenFactorPose3(Rk(int(a)), Rk(int(b)), gtsam.Pose3(), n))
-                counts["hover"] += 1
-    if cfg.handoff:
-        _, jf = chain(res.qTp, res.ok, cycles)
-        for a, b in jf:
+            fc = _in_cycle(frames, c)
+            w = np.sqrt(np.diff(fc) / fps)
+            rot, m = (
+                np.radians(cfg.hover_sigma_deg_per_sqrt_s) * w,
+                cfg.hover_sigma_m_per_sqrt_s * w,
+            )
+            counts["hover"] += _add_still(g, Rk, fc, rot, m)
+    if cfg.handoff:  # the hover wander's sigmas, split over the steps from a to b
+        for a, b in joint_ab:
             fh = frames[(frames >= a) & (frames <= b)]
-            for i, j in zip(fh[:-1], fh[1:], strict=True):
-                w = np.sqrt((j - i) / max(b - a, 1))
-                sig = np.r_[
-                    np.full(3, np.radians(cfg.handoff_sigma_deg) * w),
-                    np.full(3, cfg.handoff_sigma_m * w),
-                ]
-                n = gtsam.noiseModel.Diagonal.Sigmas(sig)
-                g.add(gtsam.BetweenFactorPose3(Xk(int(i)), Xk(int(j)), gtsam.Pose3(), n))
-                counts["handoff"] += 1
+            w = np.sqrt(np.diff(fh) / max(b - a, 1))
+            rot, m = np.radians(cfg.handoff_sigma_deg) * w, cfg.handoff_sigma_m * w
+            counts["handoff"] += _add_still(g, Xk, fh, rot, m)
     if cfg.gravity:
         counts["gravity"] = 0
         step = max(1, int(round(cfg.gravity_every_s * fps)))
@@ -397,14 +403,13 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
             grav = data.gravity.get(uav)
             if grav is None:
                 continue
-            c1 = [int(i) for i in frames if cycles[0].first_frame <= i <= cycles[0].last_frame]
-            c1 = [i for i in c1 if grav.valid[i]]
+            c1 = [int(i) for i in _in_cycle(frames, cycles[0]) if grav.valid[i]]
             if not c1:
                 continue
             down_w = np.mean([init[i][:3, :3] @ grav.down_c[i] for i in c1], axis=0)
             ref = gtsam.Unit3(down_w / np.linalg.norm(down_w))
             for c in cycles:
-                fc = frames[(frames >= c.first_frame) & (frames <= c.last_frame)]
+                fc = _in_cycle(frames, c)
                 fc = fc[grav.valid[fc]][::step]
                 if fc.size == 0:
                     continue
@@ -419,10 +424,7 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         counts["landmark_corners"] = 0
         lm = data.landmarks
         K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
-        base = gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma)
-        n = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k), base
-        )
+        n = _robust(gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma), cfg)
         use = set(int(i) for i in frames[:: max(1, cfg.landmark_every)])
         placed: set[int] = set()
         for k in np.nonzero(np.isin(lm.frame, list(use)))[0]:
@@ -456,12 +458,9 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     # outputs: the cycles' sections in Q_1 = inverse of the gauge pose times world poses
     w_q1 = result.atPose3(Rk(first)).matrix()
     q1_w = geo.invert_pose(w_q1)
-    sec = np.array([i for i in frames if in_cycle[i]], np.int64)
+    sec = np.concatenate([_in_cycle(frames, c) for c in cycles])
     poses = np.stack([q1_w @ result.atPose3(Xk(int(i))).matrix() for i in sec])
-    cyc = []
-    for c in cycles:
-        fc = _frames(res, (c,))
-        cyc.append(q1_w @ result.atPose3(Rk(int(fc[0]))).matrix())
+    cyc = [q1_w @ result.atPose3(Rk(int(_in_cycle(frames, c)[0]))).matrix() for c in cycles]
     covs = None
     t_marg = 0.0
     if cfg.marginals:  # of X (world <- P, right perturbation): also Q_1 <- P, since world = Q_1
@@ -469,20 +468,7 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         marg = gtsam.Marginals(g, result)
         covs = np.stack([marg.marginalCovariance(Xk(int(i))) for i in sec])
         t_marg = time.perf_counter() - t2
-    joints = tuple(
-        Joint(
-            cycles[k + 1].index,
-            ab,
-            np.full(3, np.nan),
-            np.full(3, np.nan),
-            0.0,
-            np.zeros(3),
-            np.zeros(3),
-            False,
-            "graph",
-        )
-        for k, ab in enumerate(chain(res.qTp, res.ok, cycles)[1])
-    )
+    joints = unadjusted_joints(cycles, joint_ab, "graph")
     bias = result.atPose3(kB).matrix() if cfg.section_bias else np.eye(4)
     info: dict[str, object] = {
         "section_bias": {

@@ -191,26 +191,23 @@ def place(
     return frames, poses
 
 
+def unadjusted_joints(
+    cycles: tuple[CycleInfo, ...], joint_ab: list[tuple[int, int]], note: str
+) -> tuple[Joint, ...]:
+    """Joint records of a method that applies no eq. 9 correction."""
+    nan, zero = np.full(3, np.nan), np.zeros(3)
+    return tuple(
+        Joint(cycles[k + 1].index, ab, nan, nan, 0.0, zero, zero, False, note)
+        for k, ab in enumerate(joint_ab)
+    )
+
+
 def solve_none(res: FrontendResult, cycles: tuple[CycleInfo, ...]) -> Solution:
     """Chaining of the registrations across cycles (eq. 1, 3), no correction at all."""
     rel, jf = chain(res.qTp, res.ok, cycles)
     cyc = compose(rel)
     frames, poses = place(res, cycles, cyc)
-    joints = tuple(
-        Joint(
-            cycles[k + 1].index,
-            jf[k],
-            np.full(3, np.nan),
-            np.full(3, np.nan),
-            0.0,
-            np.zeros(3),
-            np.zeros(3),
-            False,
-            "method none",
-        )
-        for k in range(len(jf))
-    )
-    return Solution("none", frames, poses, cyc, joints)
+    return Solution("none", frames, poses, cyc, unadjusted_joints(cycles, jf, "method none"))
 
 
 def solve_sequential(
