@@ -5,32 +5,27 @@ length, and the ablation of the graph's factor families.
 
 The survey must have front-end measurements and ground truth (e.g. after `make demo`).
 Growth with length is measured on the survey's first 1, 2, 3, ... cycles. The ablation switches
-one family off at a time (all on = the default config) and evaluates every variant.
+one family at a time (on -> off, or off -> on for those off by default) and evaluates every
+variant.
 """
 
 from __future__ import annotations
 
 import argparse
 import resource
-import time
 from dataclasses import replace
 
 from tunnelgraph.config import Config
 from tunnelgraph.evaluate import evaluate
-from tunnelgraph.graph import GraphInput, GraphSettings, solve_graph
-from tunnelgraph.pipeline import graph_settings, load_solve_input
-from tunnelgraph.sequential import solve_none, solve_sequential
+from tunnelgraph.pipeline import graph_settings, load_solve_input, sequential_settings
+from tunnelgraph.solve import solve
 from tunnelgraph.survey import load_survey, load_truth
 
-FAMILIES = ("telemetry_odometry", "hover", "handoff", "gravity")
+FAMILIES = ("telemetry_odometry", "hover", "handoff", "landmarks", "section_bias", "gravity")
 
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def graph_input(data, cycles) -> GraphInput:  # type: ignore[no-untyped-def]
-    return GraphInput(data.raw, cycles, data.handoff, data.odometry, data.gravity)
 
 
 def fmt_ck(m: dict) -> str:  # type: ignore[type-arg]
@@ -58,10 +53,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for k in range(1, len(survey.cycles) + 1):
-        cyc = survey.cycles[:k]
-        t0 = time.perf_counter()
-        sol = solve_graph(graph_input(data, cyc), base, fps)
-        total = time.perf_counter() - t0
+        sol, _, total = solve("graph", replace(data, cycles=survey.cycles[:k]), None, base, fps)
         i = sol.info
         n_fac = sum(i["factors"].values())  # type: ignore[union-attr]
         length = k * 6.0
@@ -79,26 +71,18 @@ def main() -> None:
         "solve s |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    wins = data.windows
-    rows = [("none (chaining)", None), ("sequential (paper)", "seq"), ("graph, all families", base)]
-    rows += [(f"graph without {f}", replace(base, **{f: False})) for f in FAMILIES]
-    for name, st in rows:
-        t0 = time.perf_counter()
-        if st is None:
-            sol, res, variant = solve_none(data.raw, survey.cycles), data.raw, "raw"
-        elif st == "seq":
-            assert data.stab is not None
-            sol = solve_sequential(data.stab, wins["stab"], survey.cycles)
-            res, variant = data.stab, "stab"
-        else:
-            assert isinstance(st, GraphSettings)
-            sol, res, variant = (
-                solve_graph(graph_input(data, survey.cycles), st, fps),
-                data.raw,
-                "raw",
-            )
-        secs = time.perf_counter() - t0
-        m, _ = evaluate(survey, truth, res, sol, wins, variant, solve_seconds=secs)
+    seq = sequential_settings(Config())
+    rows = [("none (chaining)", "none", base), ("sequential (paper)", "sequential", base)]
+    rows += [("graph, defaults", "graph", base)]
+    rows += [
+        (f"graph, {f} toggled", "graph", replace(base, **{f: not getattr(base, f)}))
+        for f in FAMILIES
+    ]
+    for name, method, st in rows:
+        sol, variant, secs = solve(method, data, seq, st, fps)
+        res = data.stab if variant == "stab" else data.raw
+        assert res is not None
+        m, _ = evaluate(survey, truth, res, sol, data.windows, variant, solve_seconds=secs)
         nees = m["nees"]["mean"]
         print(
             f"| {name} | {fmt_ck(m)} | {m['pose_error_mm']['rms']:.0f} | "

@@ -23,12 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tunnelgraph.config import Config, config_to_yaml, load_config
-from tunnelgraph.frontend import run_frontend, settings_from_config
-from tunnelgraph.io.measurements import write_measurements
-from tunnelgraph.pipeline import solve_survey
-from tunnelgraph.simulate import simulate
-from tunnelgraph.survey import write_survey
+from tunnelgraph.config import Config, load_config
+from tunnelgraph.pipeline import frontend_survey, simulate_survey, solve_survey
+from tunnelgraph.survey import load_survey
 
 PAPER_II = {  # Table II, mm: x (width -> lateral), y, z (-> vertical, axial: assumed)
     "none": ((675, 360), (59, 38), (139, 55)),
@@ -57,17 +54,11 @@ def run_seed(cfg: Config, name: str, seed: int, work: Path, reuse: bool) -> dict
     scfg = cfg.model_copy(update={"simulation": sim_cfg})
     if not (reuse and (root / "survey.yaml").exists()):
         t0 = time.perf_counter()
-        sim = simulate(sim_cfg, name=name)
-        extra = dict(sim.tlogs)
-        extra["ground_truth/config.resolved.yaml"] = config_to_yaml(scfg).encode()
-        write_survey(root, sim.survey, sim.truth, extra_files=extra, force=True)
+        simulate_survey(scfg, root, name, force=True)
         logging.info("seed %d: simulated in %.0f s", seed, time.perf_counter() - t0)
     if not (reuse and (root / "frontend" / "measurements.npz").exists()):
-        from tunnelgraph.survey import load_survey
-
         t0 = time.perf_counter()
-        m = run_frontend(load_survey(root), settings_from_config(cfg.frontend))
-        write_measurements(root, m, config_to_yaml(scfg.model_copy(update={"survey": root})))
+        frontend_survey(scfg, load_survey(root))
         logging.info("seed %d: front-end in %.0f s", seed, time.perf_counter() - t0)
     out = {}
     for label, method, stab, adj in RUNS:

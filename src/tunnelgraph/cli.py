@@ -25,9 +25,9 @@ LATER = {
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .config import config_to_yaml, load_config
-    from .simulate import plan_timeline, simulate
-    from .survey import write_survey
+    from .config import load_config
+    from .pipeline import simulate_survey
+    from .simulate import plan_timeline
 
     cfg = load_config(args.config)
     out = Path(args.out)
@@ -38,14 +38,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         sim_cfg = sim_cfg.model_copy(update={"seed": args.seed})
     if args.workers is not None:
         sim_cfg = sim_cfg.model_copy(update={"workers": args.workers})
+    resolved = cfg.model_copy(update={"simulation": sim_cfg})
     n = int(plan_timeline(sim_cfg).duration * sim_cfg.measurement_camera.fps) + 1
     t0 = time.perf_counter()
     with tqdm(total=n, unit="frame", desc="simulate", disable=args.quiet or None) as bar:
-        sim = simulate(sim_cfg, name=Path(args.config).stem, progress=bar.update)
-    resolved = cfg.model_copy(update={"simulation": sim_cfg})
-    extra = dict(sim.tlogs)
-    extra["ground_truth/config.resolved.yaml"] = config_to_yaml(resolved).encode()
-    write_survey(out, sim.survey, sim.truth, extra_files=extra, force=args.force)
+        sim = simulate_survey(resolved, out, Path(args.config).stem, args.force, bar.update)
     f = sim.survey.frames
     log.info(
         "wrote %s: %d frames, %d cycles, %d registration and %d measurement laser pixels, "
@@ -64,9 +61,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_frontend(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .config import config_to_yaml, load_config
-    from .frontend import run_frontend, settings_from_config
-    from .io.measurements import write_measurements
+    from .config import load_config
+    from .pipeline import frontend_survey
     from .survey import load_survey
 
     cfg = load_config(args.config)
@@ -77,19 +73,14 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise TunnelgraphError(f"{out}: already exists (use --force to recompute)")
     survey = load_survey(root)
-    fe_cfg = (
-        cfg.frontend
-        if args.workers is None
-        else cfg.frontend.model_copy(update={"workers": args.workers})
-    )
-    settings = settings_from_config(fe_cfg)
-    passes = 2 if settings.stabilize else 1
+    if args.workers is not None:
+        fe = cfg.frontend.model_copy(update={"workers": args.workers})
+        cfg = cfg.model_copy(update={"frontend": fe})
+    passes = 2 if cfg.frontend.stabilization.enabled else 1
     with tqdm(
         total=survey.frames.n * passes, unit="frame", desc="frontend", disable=args.quiet or None
     ) as bar:
-        m = run_frontend(survey, settings, progress=bar.update)
-    resolved = cfg.model_copy(update={"frontend": fe_cfg, "survey": Path(root)})
-    write_measurements(root, m, config_to_yaml(resolved))
+        m = frontend_survey(cfg, survey, bar.update)
     ok = float(m.raw.ok.mean())
     log.info(
         "wrote %s: %d frames, %.1f %% registered, %d landmark observations in %.1f s",

@@ -290,7 +290,7 @@ def evaluate(
     last = int(np.argmax(pe["chainage_m"])) if sol.frames.size else 0
     rel = relative_errors(pe["chainage_m"], est, truth.wTp[sol.frames], cfg.relative_length_m)
     # merged cloud, evenly decimated to about cloud_points points
-    n_total = int(sum(res.p_offsets[i + 1] - res.p_offsets[i] for i in sol.frames))
+    n_total = int(np.diff(res.p_offsets)[sol.frames].sum())
     every = max(1, int(np.ceil(n_total / cfg.cloud_points)))
     cloud, _ = merged_cloud(res, sol.frames, est, every)
     tunnel = tunnel_from_truth(truth)

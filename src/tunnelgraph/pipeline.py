@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,7 +23,43 @@ from .sequential import SequentialSettings, Solution
 from .solve import SolveInput, solve
 from .survey import TRUTH_NPZ, Survey, Truth, load_survey, load_truth
 
+if TYPE_CHECKING:
+    from .frontend import Measurements
+    from .simulate import SimulatedSurvey
+
 log = logging.getLogger(__name__)
+
+
+def simulate_survey(
+    cfg: Config,
+    out: str | Path,
+    name: str,
+    force: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> SimulatedSurvey:
+    """Simulate `cfg.simulation` into the survey folder `out` (with the resolved config)."""
+    from .simulate import simulate
+    from .survey import write_survey
+
+    sim = simulate(cfg.simulation, name=name, progress=progress)
+    extra = dict(sim.tlogs)
+    extra["ground_truth/config.resolved.yaml"] = config_to_yaml(cfg).encode()
+    write_survey(out, sim.survey, sim.truth, extra_files=extra, force=force)
+    return sim
+
+
+def frontend_survey(
+    cfg: Config, survey: Survey, progress: Callable[[int], None] | None = None
+) -> Measurements:
+    """Run the front-end on a loaded survey and write SURVEY/frontend/ (measurements.npz,
+    summary.yaml, the resolved config)."""
+    from .frontend import run_frontend, settings_from_config
+    from .io.measurements import write_measurements
+
+    m = run_frontend(survey, settings_from_config(cfg.frontend), progress=progress)
+    resolved = cfg.model_copy(update={"survey": Path(survey.root)})
+    write_measurements(survey.root, m, config_to_yaml(resolved))
+    return m
 
 
 def sequential_settings(cfg: Config) -> SequentialSettings:
