@@ -98,26 +98,105 @@ def numerical_jacobians(f, poses, eps=1e-6):
     return out
 
 
-def test_section_bias_factor_jacobians_match_numerical_derivatives():
-    from tunnelgraph.graph import biased_registration_error
+def rand_pose(rng, s_rot=0.5, s_t=2.0):
+    return geo.make_pose(geo.exp_so3(rng.normal(0, s_rot, 3)), rng.normal(0, s_t, 3))
+
+
+def test_calibrated_registration_jacobians_match_numerical_derivatives():
+    import gtsam
+
+    from tunnelgraph.graph import calibrated_registration_error
 
     rng = np.random.default_rng(3)
-
-    def rand_pose(s_rot=0.5, s_t=2.0):
-        return geo.make_pose(geo.exp_so3(rng.normal(0, s_rot, 3)), rng.normal(0, s_t, 3))
-
     for _ in range(5):
-        qTp, R, X, B = rand_pose(), rand_pose(), rand_pose(), rand_pose(0.05, 0.1)
-        e, J = biased_registration_error(qTp, R, X, B)
-        want = np.linalg.inv(qTp) @ np.linalg.inv(R) @ X @ B
-        import gtsam
-
-        assert np.allclose(e, gtsam.Pose3.Logmap(gtsam.Pose3(want)), atol=1e-12)
+        qTp, R, X, B = rand_pose(rng), rand_pose(rng), rand_pose(rng), rand_pose(rng, 0.05, 0.1)
+        s = 1.0 + rng.normal(0, 0.05)
+        e, J = calibrated_registration_error(qTp, R, X, B, s)
+        D = np.linalg.inv(R) @ X @ B
+        D[:3, 3] *= s
+        assert np.allclose(e, gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(qTp) @ D)), atol=1e-12)
         num = numerical_jacobians(
-            lambda r, x, b, m=qTp: biased_registration_error(m, r, x, b, False)[0], [R, X, B]
+            lambda r, x, b, m=qTp, s=s: calibrated_registration_error(m, r, x, b, s, False)[0],
+            [R, X, B],
+        )
+        h = 1e-6
+        num.append(
+            (
+                calibrated_registration_error(qTp, R, X, B, s + h, False)[0]
+                - calibrated_registration_error(qTp, R, X, B, s - h, False)[0]
+            ).reshape(6, 1)
+            / (2 * h)
         )
         for a, n in zip(J, num, strict=True):
-            assert np.allclose(a, n, atol=1e-6), np.abs(a - n).max()
+            assert a.shape == n.shape and np.allclose(a, n, atol=1e-6), np.abs(a - n).max()
+
+
+def factor_jacobians_match_numerical(factor, values, eps=1e-6):
+    """The linearised factor's Jacobians (whitened) against central differences of its
+    whitened error, for Pose3 (right perturbation) and Vector keys."""
+    import gtsam
+
+    lin = factor.linearize(values)
+    A, _ = lin.jacobian()
+    col = 0
+    for key in factor.keys():
+        try:
+            p = values.atPose3(key)
+            dim = 6
+        except RuntimeError:
+            p = None
+            dim = values.atVector(key).size
+        for j in range(dim):
+            d = np.zeros(dim)
+            d[j] = eps
+            vals = []
+            for sgn in (1, -1):
+                v = gtsam.Values(values)
+                if p is not None:
+                    v.update(key, p.compose(gtsam.Pose3.Expmap(sgn * d)))
+                else:
+                    v.update(key, values.atVector(key) + sgn * d)
+                vals.append(factor.whitenedError(v))
+            num = (vals[0] - vals[1]) / (2 * eps)
+            # the linearised factor's sign convention: A dx = -b with b = -whitened error
+            assert np.allclose(A[:, col + j], num, atol=1e-5), (key, j, A[:, col + j], num)
+        col += dim
+
+
+def test_graph_custom_factors_jacobians_through_gtsam():
+    import gtsam
+
+    from tunnelgraph.graph import _calibrated_factor, _scaled_odometry_factor
+
+    rng = np.random.default_rng(5)
+    v = gtsam.Values()
+    for k in range(3):
+        v.insert(k, gtsam.Pose3(rand_pose(rng)))
+    v.insert(3, gtsam.Pose3(rand_pose(rng, 0.05, 0.1)))
+    v.insert(4, np.array([1.03]))
+    n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 0.05)])
+    factor_jacobians_match_numerical(_calibrated_factor(n, 0, 1, 3, 4, rand_pose(rng)), v)
+    factor_jacobians_match_numerical(_scaled_odometry_factor(n, 1, 2, 4, rand_pose(rng)), v)
+
+
+def test_section_scale_is_recovered_from_the_registration_uavs_motion():
+    """Registrations of a ring 2 % too large (their translations 2 % long) with exact odometry
+    of the registration UAV: the two cycles see the joint section from different distances,
+    so the scale is observable; the graph estimates it and the poses come out exact."""
+    wTp, wTq, res, cycles = case()
+    qTp = np.stack([geo.invert_pose(wTq[i]) @ wTp[i] for i in range(20)])
+    qTp[:, :3, 3] *= 1.02
+    scaled = FrontendResult(**{**res.__dict__, "qTp": qTp})
+    od = {"registration": exact_odometry(wTq)}
+    err = {}
+    for on in (False, True):
+        s = GraphSettings(section_scale=on, section_bias=False, odometry_scale=False)
+        sol = solve_graph(GraphInput(scaled, cycles, np.zeros(20, bool), od), s)
+        d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
+        err[on] = np.linalg.norm(d[:, :3, 3], axis=1).max()
+        if on:
+            assert abs(sol.info["section_scale"] - 1.02) < 1e-3
+    assert err[False] > 0.05 and err[True] < 2e-3, err
 
 
 def test_section_bias_is_recovered_from_odometry_and_registrations():

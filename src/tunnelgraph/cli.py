@@ -136,6 +136,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .compare import compare
+    from .config import load_config
+
+    cfg = load_config(args.config)
+    root = _survey_root(args, cfg.survey)
+    out = Path(args.out)
+    if (out / "comparison.json").exists() and not args.force:
+        raise TunnelgraphError(f"{out}: already holds a comparison (use --force to replace it)")
+    _, md = compare(cfg, root, out, ablation=args.ablation)
+    sys.stdout.write(md)
+    return 0
+
+
 def _cmd_dump_config(args: argparse.Namespace) -> int:
     from .config import Config, config_to_yaml, load_config
 
@@ -209,6 +223,22 @@ def build_parser() -> argparse.ArgumentParser:
     so.add_argument("--out", required=True, help="result folder to write")
     so.add_argument("--force", action="store_true", help="replace an existing result")
     so.set_defaults(func=_cmd_solve)
+
+    co = sub.add_parser(
+        "compare",
+        help="every method on one survey, side by side (Table II), optional ablation",
+        description="Solve and evaluate the survey with every method of the config's "
+        "`solve.methods` (default none, sequential, graph), print the Table II-style comparison "
+        "beside the paper's values and write OUT/comparison.md/.json; each method's result "
+        "folder is OUT/METHOD. --ablation adds the graph with each factor family toggled "
+        "(OUT/ablation/...). Needs ground truth.",
+    )
+    co.add_argument("config", help="YAML config file (its `solve` section)")
+    co.add_argument("--survey", help="survey folder with front-end measurements")
+    co.add_argument("--out", required=True, help="folder for the results and the table")
+    co.add_argument("--ablation", action="store_true", help="also toggle each graph family")
+    co.add_argument("--force", action="store_true", help="replace an existing comparison")
+    co.set_defaults(func=_cmd_compare)
 
     ev = sub.add_parser(
         "evaluate",

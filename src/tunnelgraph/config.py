@@ -476,11 +476,49 @@ class GraphConfig(Model):
         0.001, description="prior sigma of its translation (m; ~0 = rotation only)"
     )
     section_bias_stride: int = Field(
-        10, ge=1, description="frames used to estimate it (every n-th; custom factors are slow)"
+        30,
+        ge=1,
+        description="the calibration (bias, scales) is estimated on every n-th frame (custom "
+        "factors are slow), then applied before the full-rate solve",
+    )
+    section_scale: bool = Field(
+        True,
+        description="estimate the cross-section's scale error (a fisheye focal error scales the "
+        "ring, hence the registered depth); observable from the hand-off sections registered "
+        "from two distances",
+    )
+    section_scale_sigma: Pos = Field(0.05, description="prior sigma of that scale (fraction)")
+    odometry_scale: bool = Field(
+        True, description="estimate each UAV's optical-flow (odometry translation) scale"
+    )
+    odometry_scale_sigma: Pos = Field(0.05, description="prior sigma of those scales (fraction)")
+    joint_linearity: bool = Field(
+        False,
+        description="the paper's joint assumptions: within L of each joint the sections move "
+        "with equal steps (a line, or a constant-curvature arc) and keep their rotation",
+    )
+    joint_linearity_mode: Literal["straight", "constant_curvature"] = Field(
+        "straight",
+        description="straight: one line, equal rotations; constant_curvature: equal relative "
+        "motion per step (an arc), for curved alignments",
+    )
+    joint_linearity_length_m: Pos = Field(1.0, description="L: window on each side of a joint")
+    joint_linearity_step_m: Pos = Field(0.25, description="spacing of the tied sections (m)")
+    joint_linearity_sigma_deg: Pos = Field(
+        0.1, description="per step: rotation change (straight) / turn-rate change (curved)"
+    )
+    joint_linearity_sigma_m: Pos = Field(0.005, description="per step: off the line (m)")
+    joint_linearity_axial_sigma_m: Pos = Field(
+        0.02, description="per step: uneven advance along the line (m)"
     )
     landmarks: bool = Field(True, description="marker-corner projection factors (landmark rays)")
     landmark_every: int = Field(
         10, ge=1, description="use the marker observations of every n-th graph frame"
+    )
+    landmark_size_sigma_m: Pos = Field(
+        0.0005,
+        description="tolerance of the printed marker size (sides, diagonals): the survey's "
+        "metric scale once the odometry scales are free",
     )
     frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
     robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")

@@ -1,14 +1,17 @@
-"""The joint factor graph (`--method graph`), first slice: native GTSAM factors only.
+"""The joint factor graph (`--method graph`).
 
-Variables (`gtsam.symbol_shorthand`):
+Variables (`gtsam.symbol_shorthand` / `gtsam.symbol`):
 - `X(i)`: Pose3 world <- measurement camera P of frame i, for every frame with a usable
   registration, hand-off frames included (the measurement UAV holds still while the
   registration UAV moves, so those sections tie the cycles together);
 - `R(i)`: Pose3 world <- registration camera Q of the same frame i. The hover drift lives in
   the chain of `R(i)` of a cycle; the cycle frame Q_c is `R` at the cycle's first usable frame.
-World = Q_1 (a prior fixes `R` of the first usable frame of cycle 1: the gauge).
+  World = Q_1 (a prior fixes `R` of the first usable frame of cycle 1: the gauge);
+- `l(4m + c)`: Point3, corner c of marker m (positions unknown, as in the paper);
+- calibration: `b0` Pose3 section bias, `s0` Vector1 section scale, `k0` / `k1` Vector1
+  odometry translation scale of the measurement / registration UAV.
 
-Factors (each family can be switched off; all native):
+Factors (each family can be switched off):
 - registration: `BetweenFactorPose3(R(i), X(i), qTp_i)` with the front-end's covariance scaled
   by `registration_sigma_scale` (the front-end's Hessian covariance is 2-3x optimistic: measured
   frame-to-frame jitter 0.19/0.30/0.10 deg against reported 0.09/0.11/0.035 deg), robust (Huber);
@@ -19,21 +22,23 @@ Factors (each family can be switched off; all native):
 - hand-off: `BetweenFactorPose3(X(i), X(j), identity)` between consecutive usable frames from
   the last section of a cycle to the first of the next (the measurement UAV holds still while
   the registration UAV moves), the hover wander's sigmas split over the steps;
-- gravity: `AttitudeFactorPose3` on X(i) and R(i), one per `gravity_every_s`: the direction of
-  gravity from each UAV's roll/pitch must be the same world direction in every cycle. The
-  world's down is that UAV's mean measured down over cycle 1 (in the initial poses), so each
-  autopilot's constant attitude bias cancels; `gravity_sigma_deg` bounds what is left (bias drift
-  between cycles) for each cycle as a whole (the factors of a cycle share it);
+- landmark rays: `GenericProjectionFactorCal3_S2(R(i), l)` per marker corner (undistorted, unit
+  focal), the corners initialised by planar PnP; `RangeFactor3` between the corners of a marker
+  (sides, diagonals) give the printed size, the survey's metric scale;
+- joint linearity (custom, 3 poses): within L of each joint, sections every `step` m keep equal
+  relative motion, e = Log((A^-1 B)^-1 (B^-1 C)) (a line or a constant-curvature arc), plus in
+  `straight` mode rotation-only `BetweenFactorPose3(identity)` between them (equal rotations);
+- gravity: `AttitudeFactorPose3` on X(i) and R(i), one per `gravity_every_s` (off by default,
+  see the config);
 - gauge: `PriorFactorPose3(R(first), identity)`.
-- section bias (calibration): one Pose3 `b0`, the systematic pose error of the triangulated
-  cross-section in P (a tilted or offset laser plane, a fisheye scale error all make the ring
-  look rotated/shifted relative to the camera): registrations become the custom factor
-  e = Log(qTp^-1 R^-1 X B) (analytic Jacobians, tested). Observable because the telemetry's
-  motion of X and the registered motion of X B disagree by B. Its translation is held at zero by
-  default (`section_bias_sigma_m` 1 mm): left free it absorbs the mismatch between the
-  rangefinder's height and the registrations (0.39 m on the paper survey), not a calibration.
-Not yet in this slice: landmark rays, joint linearity, travel directions, height priors,
-scale (focal-length) calibration, odometry scale (issue 5).
+- calibration (custom factors, so estimated on a graph of every `section_bias_stride`-th frame,
+  then applied to the measurements and the full-rate graph solved with native factors):
+  - section bias B: the systematic pose error of the triangulated section in P (a tilted laser
+    plane), roll about the ring axis held (unobservable), translation held by default;
+  - section scale s: the ring's scale error (fisheye focal length); the registrations become
+    e = Log(qTp^-1 S_s(R^-1 X B)), S_s scaling the translation;
+  - odometry scales k: e = Log(T^-1 S_k(A^-1 B)) per odometry factor (optical-flow scale).
+Not yet: travel-direction (eq. 8) factors between sections, height-above-floor priors (issue 5).
 
 Tangent conventions: GTSAM Pose3, [rotation, translation], right perturbation, as the front-end
 writes its covariances.
@@ -78,11 +83,23 @@ class GraphSettings:
     section_bias: bool = True
     section_bias_sigma_deg: float = 3.0
     section_bias_sigma_m: float = 0.001
-    section_bias_stride: int = 10
+    section_bias_stride: int = 30
+    section_scale: bool = True
+    section_scale_sigma: float = 0.05
+    odometry_scale: bool = True
+    odometry_scale_sigma: float = 0.05
     robust: str = "huber"  # "huber" | "cauchy" | "none"
     robust_k: float = 1.345
     landmarks: bool = True
+    joint_linearity: bool = False
+    joint_linearity_mode: str = "straight"  # "straight" | "constant_curvature"
+    joint_linearity_length_m: float = 1.0  # L: the window on each side of a joint
+    joint_linearity_step_m: float = 0.25  # spacing of the sections the factors tie
+    joint_linearity_sigma_deg: float = 0.1  # per step: rotation change / curvature change
+    joint_linearity_sigma_m: float = 0.005  # per step: off the line (lateral, vertical)
+    joint_linearity_axial_sigma_m: float = 0.02  # per step: uneven advance along the line
     landmark_every: int = 10  # use the marker observations of every n-th graph frame
+    landmark_size_sigma_m: float = 0.0005  # printed marker's side/diagonal tolerance (scale)
     frame_stride: int = 1  # use every n-th usable frame (plus each cycle's first and last)
     max_iterations: int = 100
     relative_tolerance: float = 1e-6
@@ -212,15 +229,18 @@ def compose_relative(od: Odometry, i: int, j: int) -> tuple[Array, Array] | None
     return T, C
 
 
-def biased_registration_error(
-    qTp: Array, R: Array, X: Array, B: Array, want_jacobians: bool = True
+def calibrated_registration_error(
+    qTp: Array, R: Array, X: Array, B: Array, s: float, want_jacobians: bool = True
 ) -> tuple[Array, list[Array]]:
-    """Error and Jacobians of the registration with a constant section bias B (Pose3 in P).
+    """Error and Jacobians of the registration with the cross-section's calibration (B, s).
 
-    The registration sees the ring as if the camera were at X B (B: the systematic pose error
-    of the triangulated section, e.g. from a tilted laser plane), so
-    e = Log(qTp^-1 R^-1 X B), tangent [rotation, translation], right perturbations of R, X, B.
-    Jacobians by the chain rule through GTSAM's own Pose3 Jacobians."""
+    B: the systematic pose error of the triangulated section in P (e.g. a tilted laser plane);
+    s: its scale error (a fisheye focal-length error scales the ring's radius; rays graze the
+    lining at ~84 deg, so 0.1 % of focal length is ~1.5 % of radius). A ring s times too large
+    projects like the true ring s times farther away, so the registration measures the relative
+    pose R^-1 X B with its translation scaled by s: e = Log(qTp^-1 S_s(R^-1 X B)),
+    S_s(Rd, td) = (Rd, s td). Tangent [rotation, translation], right perturbations of R, X, B;
+    d S_s / d D = diag(I, s I), d S_s / d s = [0; Rd^T td]."""
     import gtsam
 
     Fm = {"order": "F"}
@@ -231,27 +251,107 @@ def biased_registration_error(
     Rp, Xp, Bp, Mp = gtsam.Pose3(R), gtsam.Pose3(X), gtsam.Pose3(B), gtsam.Pose3(qTp)
     XB = Xp.compose(Bp, H1, H2)  # d XB / d X, d XB / d B
     D = Rp.between(XB, H3, H4)  # d D / d R, d D / d XB
-    E = Mp.between(D, H5, H6)  # d E / d D = H6
+    Dm = D.matrix()
+    F = gtsam.Pose3(gtsam.Rot3(Dm[:3, :3]), s * Dm[:3, 3])
+    E = Mp.between(F, H5, H6)  # d E / d F = H6
     e = gtsam.Pose3.Logmap(E, Hl)
     if not want_jacobians:
         return e, []
     A = Hl @ H6
-    return e, [A @ H3, A @ H4 @ H1, A @ H4 @ H2]
+    AD = A.copy()
+    AD[:, 3:] *= s  # A diag(I, s I)
+    Js = A[:, 3:] @ (Dm[:3, :3].T @ Dm[:3, 3])
+    return e, [AD @ H3, AD @ H4 @ H1, AD @ H4 @ H2, Js.reshape(6, 1)]
 
 
-def _biased_factor(noise, kR: int, kX: int, kB: int, qTp: Array):  # type: ignore[no-untyped-def]
+def _calibrated_factor(noise, kR: int, kX: int, kB: int, kS: int, qTp: Array):  # type: ignore[no-untyped-def]
     import gtsam
 
     def error(this, values, jacobians):  # type: ignore[no-untyped-def]
         R = values.atPose3(kR).matrix()
         X = values.atPose3(kX).matrix()
         B = values.atPose3(kB).matrix()
-        e, J = biased_registration_error(qTp, R, X, B, jacobians is not None)
+        s = float(values.atVector(kS)[0])
+        e, J = calibrated_registration_error(qTp, R, X, B, s, jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2], jacobians[3] = J
+        return e
+
+    return gtsam.CustomFactor(noise, [kR, kX, kB, kS], error)
+
+
+def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
+    """Registrations corrected for the calibration: R^-1 X = S_s^-1(qTp) B^-1."""
+    out = np.array(qTp, float, copy=True)
+    out[..., :3, 3] /= s
+    return out @ geo.invert_pose(B)
+
+
+def smoothness_error(
+    A: Array, B: Array, C: Array, want_jacobians: bool = True
+) -> tuple[Array, list[Array]]:
+    """Equal relative motion over two equal steps A -> B -> C (constant velocity and turn
+    rate, i.e. a straight line or a constant-curvature arc): e = Log((A^-1 B)^-1 (B^-1 C)),
+    tangent [rotation, translation], right perturbations. Jacobians by the chain rule through
+    GTSAM's Pose3 Jacobians."""
+    import gtsam
+
+    Fm = {"order": "F"}
+    Ha1, Hb1, Hb2, Hc2 = (np.zeros((6, 6), **Fm) for _ in range(4))
+    H1, H2, Hl = (np.zeros((6, 6), **Fm) for _ in range(3))
+    Ap, Bp, Cp = gtsam.Pose3(A), gtsam.Pose3(B), gtsam.Pose3(C)
+    T1 = Ap.between(Bp, Ha1, Hb1)
+    T2 = Bp.between(Cp, Hb2, Hc2)
+    E = T1.between(T2, H1, H2)
+    e = gtsam.Pose3.Logmap(E, Hl)
+    if not want_jacobians:
+        return e, []
+    L1, L2 = Hl @ H1, Hl @ H2
+    return e, [L1 @ Ha1, L1 @ Hb1 + L2 @ Hb2, L2 @ Hc2]
+
+
+def _smoothness_factor(noise, ka: int, kb: int, kc: int):  # type: ignore[no-untyped-def]
+    import gtsam
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        P = [values.atPose3(k).matrix() for k in (ka, kb, kc)]
+        e, J = smoothness_error(*P, want_jacobians=jacobians is not None)
         if jacobians is not None:
             jacobians[0], jacobians[1], jacobians[2] = J
         return e
 
-    return gtsam.CustomFactor(noise, [kR, kX, kB], error)
+    return gtsam.CustomFactor(noise, [ka, kb, kc], error)
+
+
+def joint_samples(
+    frames: NDArray[np.int64], pos: dict[int, Array], a: int, b: int, length: float, step: float
+) -> list[int]:
+    """Sections every `step` m along track within `length` m before joint frame a (ending at a)
+    and after joint frame b, from the initial positions `pos`: each side's advance is measured
+    along that side's principal direction, the section nearest each multiple of `step` is kept.
+    """
+
+    def side(fr: NDArray[np.int64], ref: int) -> list[int]:
+        if fr.size < 2:
+            return []
+        P = np.stack([pos[int(i)] for i in fr])
+        c = P - P.mean(axis=0)
+        d = np.linalg.svd(c, full_matrices=False)[2][0]
+        s = np.abs((P - pos[ref]) @ d)
+        out = []
+        for k in range(1, int(np.floor(length / step + 1e-9)) + 1):
+            j = int(np.argmin(np.abs(s - k * step)))
+            if abs(s[j] - k * step) < 0.25 * step and int(fr[j]) not in out:
+                out.append(int(fr[j]))
+        return out
+
+    before = frames[frames < a]
+    after = frames[frames > b]
+    pa = np.array([pos[int(i)] for i in before]) if before.size else np.zeros((0, 3))
+    pb = np.array([pos[int(i)] for i in after]) if after.size else np.zeros((0, 3))
+    near_a = before[np.linalg.norm(pa - pos[a], axis=1) <= 2 * length] if before.size else before
+    near_b = after[np.linalg.norm(pb - pos[b], axis=1) <= 2 * length] if after.size else after
+    return side(np.r_[near_a, a], a)[::-1] + [a] + side(np.r_[b, near_b], b)
 
 
 def _frames(res: FrontendResult, cycles: tuple[CycleInfo, ...]) -> NDArray[np.int64]:
@@ -299,20 +399,58 @@ def solve_graph(
     from dataclasses import replace
 
     cfg = settings or GraphSettings()
-    if not cfg.section_bias:
+    if not _calibrating(cfg):
         return _solve_graph(data, cfg, fps)
     t0 = time.perf_counter()
     stage1 = replace(cfg, frame_stride=cfg.section_bias_stride, marginals=False)
     est = _solve_graph(data, stage1, fps)
     B = np.asarray(est.info["section_bias_pose"], float)
+    scale = float(est.info["section_scale"])  # type: ignore[arg-type]
+    k_od: dict[str, float] = est.info["odometry_scale"]  # type: ignore[assignment]
     res = data.res
-    fixed = FrontendResult(**{**res.__dict__, "qTp": res.qTp @ geo.invert_pose(B)})
-    sol = _solve_graph(replace(data, res=fixed), replace(cfg, section_bias=False), fps)
+    fixed = FrontendResult(**{**res.__dict__, "qTp": apply_calibration(res.qTp, B, scale)})
+    odo = {u: scale_odometry(od, k_od.get(u, 1.0)) for u, od in data.odometry.items()}
+    stage2 = replace(cfg, section_bias=False, section_scale=False, odometry_scale=False)
+    sol = _solve_graph(replace(data, res=fixed, odometry=odo), stage2, fps)
     info = dict(sol.info)
     info["section_bias"] = est.info["section_bias"]
+    info["section_bias_pose"] = est.info["section_bias_pose"]
+    info["section_scale"] = scale
+    info["odometry_scale"] = k_od
     info["section_bias_stage_seconds"] = round(time.perf_counter() - t0, 3)
     info["section_bias_stage_iterations"] = est.info["iterations"]
     return replace(sol, info=info)
+
+
+def _calibrating(cfg: GraphSettings) -> bool:
+    return cfg.section_bias or cfg.section_scale or cfg.odometry_scale
+
+
+def _scaled_odometry_factor(noise, ka: int, kb: int, kk: int, T: Array):  # type: ignore[no-untyped-def]
+    """Telemetry odometry T (a <- b) whose translation is k times the true one (optical-flow
+    scale error): e = Log(T^-1 S_k(A^-1 B)), the registration's error with B = I."""
+    import gtsam
+
+    eye = np.eye(4)
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        A = values.atPose3(ka).matrix()
+        B = values.atPose3(kb).matrix()
+        k = float(values.atVector(kk)[0])
+        e, J = calibrated_registration_error(T, A, B, eye, k, jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2] = J[0], J[1], J[3]
+        return e
+
+    return gtsam.CustomFactor(noise, [ka, kb, kk], error)
+
+
+def scale_odometry(od: Odometry, k: float) -> Odometry:
+    """Odometry corrected for a translation scale k: t / k, covariance with it."""
+    T = od.T.copy()
+    T[:, :3, 3] /= k
+    J = np.diag(np.r_[np.ones(3), np.full(3, 1.0 / k)])
+    return Odometry(T, J @ od.cov @ J, od.valid)
 
 
 def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
@@ -349,23 +487,35 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     counts = {"registration": 0, "odometry_measurement": 0, "odometry_registration": 0}
     counts["handoff"] = 0
     counts["hover"] = 0
-    kB = gtsam.symbol("b", 0)
-    if cfg.section_bias:
+    kB, kS = gtsam.symbol("b", 0), gtsam.symbol("s", 0)
+    calibrating = _calibrating(cfg)
+    if calibrating:  # each part held (tight prior) when its family is off
         v.insert(kB, gtsam.Pose3())
         # rotation about P's z (the ring's own axis, the direction of travel) is not observable
         # from odometry against registrations: held at zero (measured: it wandered to 3.5 deg
         # without gravity factors and rolled the whole survey)
-        rs = np.radians(cfg.section_bias_sigma_deg)
-        sig = np.r_[rs, rs, np.radians(0.01), np.full(3, cfg.section_bias_sigma_m)]
+        rs = np.radians(cfg.section_bias_sigma_deg) if cfg.section_bias else 1e-9
+        ms = cfg.section_bias_sigma_m if cfg.section_bias else 1e-9
+        sig = np.r_[rs, rs, np.radians(0.01), np.full(3, ms)]
         g.add(gtsam.PriorFactorPose3(kB, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        v.insert(kS, np.array([1.0]))
+        ss = cfg.section_scale_sigma if cfg.section_scale else 1e-9
+        g.add(gtsam.PriorFactorVector(kS, np.array([1.0]), gtsam.noiseModel.Isotropic.Sigma(1, ss)))
+    kK = {"measurement": gtsam.symbol("k", 0), "registration": gtsam.symbol("k", 1)}
+    if calibrating:
+        ks = cfg.odometry_scale_sigma if cfg.odometry_scale else 1e-9
+        for kk in kK.values():
+            v.insert(kk, np.array([1.0]))
+            n1 = gtsam.noiseModel.Isotropic.Sigma(1, ks)
+            g.add(gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
     if cfg.registration:
         for i in frames:
             cov = res.qTp_cov[i]
             if not np.all(np.isfinite(cov)):
                 continue
             n = _noise(cov, cfg, cfg.registration_sigma_scale)
-            if cfg.section_bias:
-                g.add(_biased_factor(n, Rk(int(i)), Xk(int(i)), kB, res.qTp[i]))
+            if calibrating:
+                g.add(_calibrated_factor(n, Rk(int(i)), Xk(int(i)), kB, kS, res.qTp[i]))
             else:
                 g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
             counts["registration"] += 1
@@ -379,7 +529,12 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                 if rel is None:
                     continue
                 n = _noise(rel[1], cfg, cfg.odometry_sigma_scale)
-                g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n))
+                if calibrating:
+                    g.add(_scaled_odometry_factor(n, key(int(a)), key(int(b)), kK[uav], rel[0]))
+                else:
+                    g.add(
+                        gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n)
+                    )
                 counts[f"odometry_{uav}"] += 1
     if cfg.hover:  # random walk: sigma grows with sqrt(time between the frames)
         for c in cycles:
@@ -420,6 +575,29 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                     meas = gtsam.Unit3(grav.down_c[i])
                     g.add(gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
                     counts["gravity"] += 1
+    if cfg.joint_linearity:
+        if cfg.joint_linearity_mode not in ("straight", "constant_curvature"):
+            raise TunnelgraphError(f"unknown joint_linearity_mode {cfg.joint_linearity_mode!r}")
+        counts["joint_smoothness"] = 0
+        sr, sm = np.radians(cfg.joint_linearity_sigma_deg), cfg.joint_linearity_sigma_m
+        sig = np.r_[np.full(3, sr), sm, sm, cfg.joint_linearity_axial_sigma_m]
+        n = _robust(gtsam.noiseModel.Diagonal.Sigmas(sig), cfg)
+        nr = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, 1e3)])
+        pos = {int(i): X0[int(i)][:3, 3] for i in frames}
+        for a, b in joint_ab:
+            if a not in pos or b not in pos:
+                continue
+            seq = joint_samples(
+                frames, pos, a, b, cfg.joint_linearity_length_m, cfg.joint_linearity_step_m
+            )
+            for p, q, r in zip(seq[:-2], seq[1:-1], seq[2:], strict=True):
+                g.add(_smoothness_factor(n, Xk(p), Xk(q), Xk(r)))
+                counts["joint_smoothness"] += 1
+            if cfg.joint_linearity_mode == "straight":  # and they keep their rotation
+                counts["joint_rotation"] = counts.get("joint_rotation", 0)
+                for p, q in zip(seq[:-1], seq[1:], strict=True):
+                    g.add(gtsam.BetweenFactorPose3(Xk(p), Xk(q), gtsam.Pose3(), nr))
+                    counts["joint_rotation"] += 1
     if cfg.landmarks and data.landmarks is not None and len(data.landmarks.id):
         counts["landmark_corners"] = 0
         lm = data.landmarks
@@ -439,6 +617,12 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                 for c in range(4):
                     v.insert(keys[c], geo.transform_points(R0[f], cam[c : c + 1])[0])
                 placed.add(mid)
+                # the printed size: sides and diagonals, the survey's metric scale
+                ns = gtsam.noiseModel.Isotropic.Sigma(1, cfg.landmark_size_sigma_m)
+                for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)):
+                    d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
+                    g.add(gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
+                counts["landmark_sizes"] = counts.get("landmark_sizes", 0) + 6
             for c in range(4):
                 g.add(
                     gtsam.GenericProjectionFactorCal3_S2(
@@ -469,13 +653,18 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         covs = np.stack([marg.marginalCovariance(Xk(int(i))) for i in sec])
         t_marg = time.perf_counter() - t2
     joints = unadjusted_joints(cycles, joint_ab, "graph")
-    bias = result.atPose3(kB).matrix() if cfg.section_bias else np.eye(4)
+    bias = result.atPose3(kB).matrix() if calibrating else np.eye(4)
+    scale = float(result.atVector(kS)[0]) if calibrating else 1.0
     info: dict[str, object] = {
         "section_bias": {
             "rotation_deg": [float(x) for x in np.degrees(geo.log_so3(bias[:3, :3]))],
             "translation_m": [float(x) for x in bias[:3, 3]],
         },
         "section_bias_pose": bias.tolist(),
+        "section_scale": scale,
+        "odometry_scale": {
+            u: float(result.atVector(kk)[0]) if calibrating else 1.0 for u, kk in kK.items()
+        },
         "factors": {k: int(n) for k, n in counts.items()},
         "variables": int(v.size()),
         "iterations": int(opt.iterations()),

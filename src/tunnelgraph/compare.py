@@ -1,0 +1,129 @@
+"""`tunnelgraph compare`: every method on one survey, side by side, with the paper's Table II
+and (optionally) the ablation of the graph's factor families.
+
+Each method (and each ablation variant) is solved and evaluated through `solve_survey`, so its
+result folder is the same as `tunnelgraph solve` writes; the table is printed and written to
+OUT/comparison.md and OUT/comparison.json (atomically).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from .config import Config
+from .errors import SurveyFormatError
+from .io.atomic import write_text_atomic
+from .pipeline import has_truth, solve_survey
+
+log = logging.getLogger(__name__)
+
+AXES = ("lateral", "vertical", "axial")
+# Table II of the paper, mm (mean, std): x (width -> lateral), y, z (-> vertical, axial: assumed)
+PAPER_II: dict[str, tuple[tuple[int, int], ...]] = {
+    "none": ((675, 360), (59, 38), (139, 55)),
+    "sequential": ((212, 138), (55, 33), (127, 91)),
+}
+# graph factor families (config switches); each ablation row toggles one of them
+FAMILY_SWITCHES = (
+    "telemetry_odometry",
+    "hover",
+    "handoff",
+    "landmarks",
+    "section_bias",
+    "section_scale",
+    "odometry_scale",
+    "joint_linearity",
+    "gravity",
+)
+
+
+def with_graph(cfg: Config, **update: Any) -> Config:
+    graph = cfg.solve.graph.model_copy(update=update)
+    return cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": graph})})
+
+
+def ablation_variants(cfg: Config) -> list[tuple[str, Config]]:
+    """(label, config) with one graph family toggled from the config's setting."""
+    out = []
+    for f in FAMILY_SWITCHES:
+        on = bool(getattr(cfg.solve.graph, f))
+        out.append((f"graph, {f} {'off' if on else 'on'}", with_graph(cfg, **{f: not on})))
+    return out
+
+
+def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
+    ck = m["checkpoint_error_mm"]
+    joints = m.get("joints") or []
+    jr = [j["joint_rotation_error_deg"] for j in joints]
+    return {
+        "label": label,
+        "method": m["method"],
+        "checkpoint_mm": {a: ck[a]["mean"] for a in AXES},
+        "checkpoint_std_mm": {a: ck[a]["std"] for a in AXES},
+        "pose_rms_mm": m["pose_error_mm"]["rms"],
+        "joint_rotation_deg": sum(jr) / len(jr) if jr else None,
+        "nees": m["nees"]["mean"],
+        "solve_seconds": m["solve_seconds"],
+    }
+
+
+def _f(x: float | None, digits: int = 0) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| method | lateral | vertical | axial | pose RMS | joint rot. (deg) | NEES (6) | "
+        "solve s | paper x / y / z |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ck, sd = r["checkpoint_mm"], r["checkpoint_std_mm"]
+        cells = [f"{_f(ck[a])} ± {_f(sd[a])}" if ck[a] is not None else "—" for a in AXES]
+        paper = PAPER_II.get(r["label"])
+        ptxt = " / ".join(f"{m} ± {s}" for m, s in paper) if paper else ""
+        lines.append(
+            f"| {r['label']} | " + " | ".join(cells) + f" | {_f(r['pose_rms_mm'])} | "
+            f"{_f(r['joint_rotation_deg'], 2)} | {_f(r['nees'], 1)} | "
+            f"{_f(r['solve_seconds'], 1)} | {ptxt} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def compare(
+    cfg: Config, root: str | Path, out: str | Path, ablation: bool = False
+) -> tuple[list[dict[str, Any]], str]:
+    """Solve and evaluate every configured method (and the ablation); write the comparison.
+
+    Returns (rows, markdown). Needs ground truth (the table is of errors against it)."""
+    root, out = Path(root), Path(out)
+    if not has_truth(root):
+        raise SurveyFormatError(f"{root}: no ground truth; compare reports errors against it")
+    runs = [(m, cfg, out / m) for m in cfg.solve.methods]
+    if ablation:
+        quiet = cfg.model_copy(
+            update={
+                "solve": cfg.solve.model_copy(
+                    update={"output": cfg.solve.output.model_copy(update={"cloud": False})}
+                )
+            }
+        )
+        runs += [
+            (label, c, out / "ablation" / label.split(", ")[1].replace(" ", "_"))
+            for label, c in ablation_variants(quiet)
+        ]
+    rows = []
+    for label, c, folder in runs:
+        method = "graph" if label.startswith("graph") else label
+        log.info("compare: %s", label)
+        rows.append(_row(label, solve_survey(c, root, method, folder)))
+    md = (
+        f"Checkpoint error (mm, mean ± std over the checkpoint sections) on `{root}`; the "
+        "paper's Table II beside (its x taken as lateral).\n\n" + table(rows)
+    )
+    write_text_atomic(out / "comparison.md", md)
+    write_text_atomic(out / "comparison.json", json.dumps(rows, indent=1))
+    return rows, md
