@@ -235,3 +235,20 @@ def test_marker_corners_by_planar_pnp():
     n = pts[:, :2] / pts[:, 2:3]  # normalised image coordinates
     got = corners_in_camera(n, 0.4)
     assert got is not None and np.allclose(got, pts, atol=1e-6)
+
+
+def test_calibrated_sections_undo_the_ring_scale_and_bias():
+    """A ring triangulated as p = s B^-1 p_true (the registration's model) comes back exact."""
+    from test_sequential import result, ring
+
+    from tunnelgraph.graph import calibrated_sections
+
+    true = ring()
+    B = geo.make_pose(geo.exp_so3(np.radians([0.5, -0.7, 0.0])), [0.0, 0.0, 0.0])
+    s = 0.989
+    meas = s * geo.transform_points(geo.invert_pose(B), true)
+    res = result(np.tile(np.eye(4), (2, 1, 1)), meas)
+    info = {"section_scale": s, "section_bias_pose": B.tolist()}
+    got = calibrated_sections(res, info).section(1)
+    assert np.allclose(got, true, atol=1e-5)
+    assert calibrated_sections(res, {}) is res

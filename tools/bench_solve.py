@@ -1,27 +1,37 @@
 """Back-end benchmark: graph build / optimise / marginal time and memory, growth with survey
 length, and the ablation of the graph's factor families.
 
-    .venv/bin/python tools/bench_solve.py --survey runs/paper_model_tunnel/survey [--quick]
+    .venv/bin/python tools/bench_solve.py --survey runs/paper_model_tunnel/survey
+                                          [--copies 1 10 33] [--quick]
 
 The survey must have front-end measurements and ground truth (e.g. after `make demo`).
-Growth with length is measured on the survey's first 1, 2, 3, ... cycles. The ablation switches
-one family at a time (on -> off, or off -> on for those off by default) and evaluates every
-variant.
+Growth with length: the survey's measured cycles repeated end to end (`tile_input`: every
+measurement is relative, so copy k+1 hangs off copy k's last section, as at a hand-off; marker
+ids are renamed per copy, frames outside the cycles dropped). 1, 10 and 33 copies of the paper
+survey are ~30 m, 300 m and 1 km. Each length runs in its own process (peak RSS per length).
+Accuracy is not evaluated on the tiled surveys (their truth is not a tunnel). The ablation
+switches one family at a time (`compare.ablation_variants`) and evaluates every variant.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import resource
-from dataclasses import replace
+import subprocess
+import sys
+import time
 
+import numpy as np
+
+from tunnelgraph.compare import ablation_variants
 from tunnelgraph.config import Config
 from tunnelgraph.evaluate import evaluate
+from tunnelgraph.frontend import FrontendResult
+from tunnelgraph.graph import LandmarkRays, Odometry
 from tunnelgraph.pipeline import graph_settings, load_solve_input, sequential_settings
-from tunnelgraph.solve import solve
-from tunnelgraph.survey import load_survey, load_truth
-
-FAMILIES = ("telemetry_odometry", "hover", "handoff", "landmarks", "section_bias", "gravity")
+from tunnelgraph.solve import SolveInput, solve
+from tunnelgraph.survey import CycleInfo, load_survey, load_truth
 
 
 def peak_rss_mb() -> float:
@@ -35,36 +45,132 @@ def fmt_ck(m: dict) -> str:  # type: ignore[type-arg]
     )
 
 
+def tile_input(data: SolveInput, copies: int) -> SolveInput:
+    """The survey's measurements repeated `copies` times end to end (see the module doc)."""
+    res, cyc = data.raw, data.cycles
+    F = res.qTp.shape[0]
+    status = res.status.copy()
+    inside = np.zeros(F, bool)
+    for c in cyc:
+        inside[c.first_frame : c.last_frame + 1] = True
+        if c.handoff_first >= 0:
+            inside[c.handoff_first : c.handoff_last + 1] = True
+    status[~inside & (status == 0)] = 1  # lead-in / lead-out frames: not used
+
+    def rep(a: np.ndarray) -> np.ndarray:
+        return np.concatenate([a] * copies)
+
+    n = F * copies
+    tiled = FrontendResult(
+        np.zeros((0, 3), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros(n + 1, np.int64),
+        rep(res.qTp),
+        rep(res.qTp_cov),
+        rep(status),
+        rep(res.n_obs),
+        rep(res.n_inliers),
+        rep(res.rms_px),
+        rep(res.iterations),
+        rep(res.coverage),
+    )
+    cycles = []
+    for k in range(copies):
+        for c in cyc:
+            h = (
+                (c.handoff_first + k * F, c.handoff_last + k * F)
+                if c.handoff_first >= 0
+                else (-1, -1)
+            )
+            cycles.append(
+                CycleInfo(len(cycles) + 1, c.first_frame + k * F, c.last_frame + k * F, *h)
+            )
+    odo = {}
+    for u, od in data.odometry.items():
+        seam_T, seam_c = np.eye(4)[None], np.eye(6)[None]
+        T = [od.T] + [np.concatenate([seam_T, od.T])] * (copies - 1)
+        C = [od.cov] + [np.concatenate([seam_c, od.cov])] * (copies - 1)
+        V = [od.valid] + [np.r_[False, od.valid]] * (copies - 1)
+        odo[u] = Odometry(np.concatenate(T), np.concatenate(C), np.concatenate(V))
+    lm = data.landmarks
+    lms = None
+    if lm is not None:
+        off = int(lm.id.max()) + 1 if lm.id.size else 0
+        lms = LandmarkRays(
+            np.concatenate([lm.frame + k * F for k in range(copies)]),
+            np.concatenate([lm.id + k * off for k in range(copies)]),
+            rep(lm.corners),
+            lm.size_m,
+            lm.sigma,
+        )
+    handoff = rep(data.handoff) if data.handoff is not None else None
+    return SolveInput(tiled, None, {}, tuple(cycles), handoff, odo, {}, lms)
+
+
+def length_run(survey_dir: str, copies: int) -> dict:  # type: ignore[type-arg]
+    """One tiled solve (run in a child process): timings, sizes, peak RSS."""
+    survey = load_survey(survey_dir)
+    data = tile_input(load_solve_input(survey), copies)
+    t0 = time.perf_counter()
+    sol, _, total = solve("graph", data, None, graph_settings(Config()), survey.fps)
+    i = sol.info
+    return {
+        "copies": copies,
+        "cycles": len(data.cycles),
+        "frames": int(sol.frames.size),
+        "variables": i["variables"],
+        "factors": sum(i["factors"].values()),  # type: ignore[union-attr]
+        "build": i["seconds_build"],
+        "optimise": i["seconds_optimize"],
+        "iterations": i["iterations"],
+        "marginals": i["seconds_marginals"],
+        "calibration": i.get("section_bias_stage_seconds", 0.0),
+        "total": round(total, 2),
+        "wall": round(time.perf_counter() - t0, 2),
+        "rss_mb": round(peak_rss_mb()),
+        "section_scale": i.get("section_scale"),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--survey", required=True)
+    ap.add_argument("--copies", type=int, nargs="+", default=[1, 10, 33])
     ap.add_argument("--quick", action="store_true", help="skip the ablation")
+    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # child process: one length
     args = ap.parse_args()
+    if args.one is not None:
+        print(json.dumps(length_run(args.survey, args.one)))
+        return
     survey = load_survey(args.survey)
-    truth = load_truth(args.survey)
-    data = load_solve_input(survey)
-    base = graph_settings(Config())
-    fps = survey.fps
+    length = float(survey.cycles[-1].index) * 6.0
 
-    print("## Graph cost versus survey length (first k cycles)\n")
+    print("## Graph cost versus survey length (the survey's cycles repeated)\n")
     print(
-        "| cycles | length m | frames | variables | factors | build s | optimise s | "
-        "iterations | marginals s | total s (with bias stage) | peak RSS MB |"
+        "| copies | ~length m | cycles | frames | variables | factors | calibration stage s | "
+        "build s | optimise s | iterations | marginals s | total s | peak RSS MB |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for k in range(1, len(survey.cycles) + 1):
-        sol, _, total = solve("graph", replace(data, cycles=survey.cycles[:k]), None, base, fps)
-        i = sol.info
-        n_fac = sum(i["factors"].values())  # type: ignore[union-attr]
-        length = k * 6.0
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for k in args.copies:
+        cmd = [sys.executable, __file__, "--survey", args.survey, "--one", str(k)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if out.returncode != 0:
+            print(f"| {k} | failed: {out.stderr.strip().splitlines()[-1:]} |")
+            continue
+        r = json.loads(out.stdout.strip().splitlines()[-1])
         print(
-            f"| {k} | ~{length:.0f} | {sol.frames.size} | {i['variables']} | {n_fac} | "
-            f"{i['seconds_build']:.2f} | {i['seconds_optimize']:.2f} | {i['iterations']} | "
-            f"{i['seconds_marginals']:.2f} | {total:.2f} | {peak_rss_mb():.0f} |"
+            f"| {k} | {k * length:.0f} | {r['cycles']} | {r['frames']} | {r['variables']} | "
+            f"{r['factors']} | {r['calibration']:.1f} | {r['build']:.1f} | {r['optimise']:.1f} | "
+            f"{r['iterations']} | {r['marginals']:.1f} | {r['total']:.1f} | {r['rss_mb']} |",
+            flush=True,
         )
     if args.quick:
         return
 
+    truth = load_truth(args.survey)
+    data = load_solve_input(survey)
+    base = graph_settings(Config())
+    fps = survey.fps
     print("\n## Ablation of the graph's factor families (checkpoint error, mm)\n")
     print(
         "| variant | lateral | vertical | axial | pose RMS mm | final rot deg | NEES (6) | "
@@ -74,10 +180,7 @@ def main() -> None:
     seq = sequential_settings(Config())
     rows = [("none (chaining)", "none", base), ("sequential (paper)", "sequential", base)]
     rows += [("graph, defaults", "graph", base)]
-    rows += [
-        (f"graph, {f} toggled", "graph", replace(base, **{f: not getattr(base, f)}))
-        for f in FAMILIES
-    ]
+    rows += [(label, "graph", graph_settings(c)) for label, c in ablation_variants(Config())]
     for name, method, st in rows:
         sol, variant, secs = solve(method, data, seq, st, fps)
         res = data.stab if variant == "stab" else data.raw

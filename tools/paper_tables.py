@@ -23,14 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from tunnelgraph.compare import PAPER_II
 from tunnelgraph.config import Config, load_config
 from tunnelgraph.pipeline import frontend_survey, simulate_survey, solve_survey
 from tunnelgraph.survey import load_survey
 
-PAPER_II = {  # Table II, mm: x (width -> lateral), y, z (-> vertical, axial: assumed)
-    "none": ((675, 360), (59, 38), (139, 55)),
-    "sequential": ((212, 138), (55, 33), (127, 91)),
-}
 PAPER_I = {"raw": (0.17, 0.10), "stab": (0.14, 0.08)}
 RUNS = (  # name, method, stabilization, pose_adjustment
     ("none", "none", False, False),

@@ -36,6 +36,7 @@ FAMILY_SWITCHES = (
     "section_scale",
     "odometry_scale",
     "joint_linearity",
+    "travel",
     "gravity",
 )
 
@@ -88,7 +89,7 @@ def table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"| {r['label']} | " + " | ".join(cells) + f" | {_f(r['pose_rms_mm'])} | "
             f"{_f(r['joint_rotation_deg'], 2)} | {_f(r['nees'], 1)} | "
-            f"{_f(r['solve_seconds'], 1)} | {ptxt} |"
+            f"{_f(r['solve_seconds'], 2)} | {ptxt} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -511,6 +511,16 @@ class GraphConfig(Model):
     joint_linearity_axial_sigma_m: Pos = Field(
         0.02, description="per step: uneven advance along the line (m)"
     )
+    travel: bool = Field(
+        False,
+        description="travel-direction factors: translation-only CPD (eq. 8) of neighbouring "
+        "rings in their own frames, constraining only where one ring lands across the tunnel "
+        "(rank-2 information; rotation and the axial advance left to the other factors); off "
+        "by default: measured no gain on the paper survey at ~6 s of CPD",
+    )
+    travel_every: int = Field(30, ge=1, description="pair sections this many usable frames apart")
+    travel_sigma_m: Pos = Field(0.003, description="lateral sigma of one ring alignment (m)")
+    travel_points: int = Field(300, ge=20, description="ring points per section for the CPD")
     landmarks: bool = Field(True, description="marker-corner projection factors (landmark rays)")
     landmark_every: int = Field(
         10, ge=1, description="use the marker observations of every n-th graph frame"
@@ -524,7 +534,11 @@ class GraphConfig(Model):
     robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
     robust_k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
     max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")
-    relative_tolerance: Pos = Field(1e-6, description="stop on this relative error decrease")
+    relative_tolerance: Pos = Field(
+        1e-4,
+        description="stop on this relative error decrease (1e-4: final cost within 0.01 % of "
+        "1e-6's on the paper survey, in 7 instead of 11 iterations)",
+    )
     marginals: bool = Field(True, description="compute every section's marginal covariance")
 
 

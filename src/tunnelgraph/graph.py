@@ -38,7 +38,11 @@ Factors (each family can be switched off):
   - section scale s: the ring's scale error (fisheye focal length); the registrations become
     e = Log(qTp^-1 S_s(R^-1 X B)), S_s scaling the translation;
   - odometry scales k: e = Log(T^-1 S_k(A^-1 B)) per odometry factor (optical-flow scale).
-Not yet: travel-direction (eq. 8) factors between sections, height-above-floor priors (issue 5).
+- travel directions (off by default): `BetweenFactorPose3(X(a), X(b))` between sections
+  `travel_every` frames apart, measured by the translation-only CPD of ring b (turned by the
+  initial relative rotation) onto ring a in P_a; its information is rank 2: only where ring b's
+  centroid lands across the tunnel, including the lever arm of a rotation error.
+Not yet: height-above-floor priors (issue 5).
 
 Tangent conventions: GTSAM Pose3, [rotation, translation], right perturbation, as the front-end
 writes its covariances.
@@ -98,11 +102,15 @@ class GraphSettings:
     joint_linearity_sigma_deg: float = 0.1  # per step: rotation change / curvature change
     joint_linearity_sigma_m: float = 0.005  # per step: off the line (lateral, vertical)
     joint_linearity_axial_sigma_m: float = 0.02  # per step: uneven advance along the line
+    travel: bool = False
+    travel_every: int = 30  # pair sections this many usable frames apart
+    travel_sigma_m: float = 0.003  # lateral sigma of one ring-to-ring displacement
+    travel_points: int = 300  # ring points per section used by the CPD
     landmark_every: int = 10  # use the marker observations of every n-th graph frame
     landmark_size_sigma_m: float = 0.0005  # printed marker's side/diagonal tolerance (scale)
     frame_stride: int = 1  # use every n-th usable frame (plus each cycle's first and last)
     max_iterations: int = 100
-    relative_tolerance: float = 1e-6
+    relative_tolerance: float = 1e-4
     marginals: bool = True
 
 
@@ -280,6 +288,18 @@ def _calibrated_factor(noise, kR: int, kX: int, kB: int, kS: int, qTp: Array):  
     return gtsam.CustomFactor(noise, [kR, kX, kB, kS], error)
 
 
+def calibrated_sections(res: FrontendResult, info: dict[str, object]) -> FrontendResult:
+    """The cross-section points corrected with a solution's estimated calibration (B, s):
+    the registration saw the ring as p = s B^-1 p_true, so p_true = B (p / s). Unchanged when
+    the solution carries no calibration (other methods, or the families off)."""
+    s = float(info.get("section_scale", 1.0))  # type: ignore[arg-type]
+    B = np.asarray(info.get("section_bias_pose", np.eye(4)), float)
+    if s == 1.0 and np.array_equal(B, np.eye(4)):
+        return res
+    p = geo.transform_points(B, res.p_y.astype(float) / s).astype(np.float32)
+    return FrontendResult(**{**res.__dict__, "p_y": p})
+
+
 def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
     """Registrations corrected for the calibration: R^-1 X = S_s^-1(qTp) B^-1."""
     out = np.array(qTp, float, copy=True)
@@ -352,6 +372,36 @@ def joint_samples(
     near_a = before[np.linalg.norm(pa - pos[a], axis=1) <= 2 * length] if before.size else before
     near_b = after[np.linalg.norm(pb - pos[b], axis=1) <= 2 * length] if after.size else after
     return side(np.r_[near_a, a], a)[::-1] + [a] + side(np.r_[b, near_b], b)
+
+
+def ring_alignment(ring_i: Array, ring_j: Array, R_ij: Array) -> tuple[Array, Array, bool]:
+    """Translation-only CPD (eq. 8) of ring j onto ring i in P_i, ring j turned by the relative
+    rotation R_ij (P_i <- P_j), the axial component (P_i's z, unobservable: every ring point
+    lies in its laser plane) held at the centroid difference. Returns (T, pbar, converged):
+    T = (R_ij, -t) P_i <- P_j, the measured relative pose, and pbar the centroid of ring j in
+    P_j (the lever arm of a rotation error, see `travel_information`)."""
+    from .direction import cpd_translation
+
+    X = ring_j @ R_ij.T
+    t0 = X.mean(axis=0) - ring_i.mean(axis=0)
+    c = cpd_translation(X, ring_i, t0=t0, w=0.1, axis=[0.0, 0.0, 1.0])
+    return geo.make_pose(R_ij, -c.t), ring_j.mean(axis=0), bool(c.converged)
+
+
+def travel_information(pbar: Array, sigma: float) -> Array:
+    """Information (6x6, tangent [rotation, translation] of the Between residual Log(T^-1 D))
+    of one ring alignment: it fixes only where ring j's centroid lands across the tunnel,
+    D pbar = T pbar in P_j's x and y; to first order R_m^T r = e_t - [pbar]x e_rot, so the
+    two rows of A = [-[pbar]x, I] for x, y, each with sigma. Rank 2 (rotation and the axial
+    translation are left to the other factors), regularised by 1e-9 so it is invertible."""
+    A = np.hstack([-geo.skew(pbar), np.eye(3)])[:2]
+    return A.T @ A / sigma**2 + 1e-9 * np.eye(6)
+
+
+def _sample(points: NDArray[np.float32], n: int) -> Array:
+    from .direction import subsample
+
+    return subsample(points.astype(float), n)
 
 
 def _frames(res: FrontendResult, cycles: tuple[CycleInfo, ...]) -> NDArray[np.int64]:
@@ -502,8 +552,11 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         ss = cfg.section_scale_sigma if cfg.section_scale else 1e-9
         g.add(gtsam.PriorFactorVector(kS, np.array([1.0]), gtsam.noiseModel.Isotropic.Sigma(1, ss)))
     kK = {"measurement": gtsam.symbol("k", 0), "registration": gtsam.symbol("k", 1)}
+    # the printed marker size is the only metric scale besides the odometry: without landmark
+    # factors the odometry scales are held (measured: left free, the survey shrank by 5 m)
+    metric = cfg.landmarks and data.landmarks is not None and len(data.landmarks.id) > 0
     if calibrating:
-        ks = cfg.odometry_scale_sigma if cfg.odometry_scale else 1e-9
+        ks = cfg.odometry_scale_sigma if (cfg.odometry_scale and metric) else 1e-9
         for kk in kK.values():
             v.insert(kk, np.array([1.0]))
             n1 = gtsam.noiseModel.Isotropic.Sigma(1, ks)
@@ -598,6 +651,25 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                 for p, q in zip(seq[:-1], seq[1:], strict=True):
                     g.add(gtsam.BetweenFactorPose3(Xk(p), Xk(q), gtsam.Pose3(), nr))
                     counts["joint_rotation"] += 1
+    if cfg.travel and not calibrating:
+        counts["travel"] = 0
+        seq = frames[:: max(1, cfg.travel_every)]
+        for a, b in zip(seq[:-1], seq[1:], strict=True):
+            ra, rb = res.section(int(a)), res.section(int(b))
+            if len(ra) < 20 or len(rb) < 20:
+                continue
+            R_ab = (geo.invert_pose(X0[int(a)]) @ X0[int(b)])[:3, :3]
+            T, pbar, ok = ring_alignment(
+                _sample(ra, cfg.travel_points), _sample(rb, cfg.travel_points), R_ab
+            )
+            if not ok or not np.all(np.isfinite(T)):
+                continue
+            n = _robust(
+                gtsam.noiseModel.Gaussian.Information(travel_information(pbar, cfg.travel_sigma_m)),
+                cfg,
+            )
+            g.add(gtsam.BetweenFactorPose3(Xk(int(a)), Xk(int(b)), gtsam.Pose3(T), n))
+            counts["travel"] += 1
     if cfg.landmarks and data.landmarks is not None and len(data.landmarks.id):
         counts["landmark_corners"] = 0
         lm = data.landmarks

@@ -16,7 +16,7 @@ import numpy as np
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
-from .graph import GraphSettings, LandmarkRays, Odometry, gravity_in_camera
+from .graph import GraphSettings, LandmarkRays, Odometry, calibrated_sections, gravity_in_camera
 from .io.measurements import direction_windows, load_measurement_arrays, load_results
 from .io.results import load_solution, write_metrics, write_solution
 from .sequential import SequentialSettings, Solution
@@ -138,7 +138,14 @@ def evaluate_solution(
     res = data.stab if variant == "stab" else data.raw
     assert res is not None
     return evaluate(
-        survey, truth, res, sol, data.windows, variant, evaluation_settings(cfg), solve_seconds
+        survey,
+        truth,
+        calibrated_sections(res, sol.info),
+        sol,
+        data.windows,
+        variant,
+        evaluation_settings(cfg),
+        solve_seconds,
     )
 
 
@@ -156,7 +163,9 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
     cloud = None
     cyc, sec = frame_labels(survey)
     if cfg.solve.output.cloud:
-        cloud = merged_cloud(res, sol.frames, sol.poses, cfg.solve.output.cloud_every)
+        cloud = merged_cloud(
+            calibrated_sections(res, sol.info), sol.frames, sol.poses, cfg.solve.output.cloud_every
+        )
     info = {
         "variant": variant,
         "survey": str(Path(root)),
