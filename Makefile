@@ -19,14 +19,7 @@ $(STAMP): pyproject.toml tools/ensure_system_deps.sh
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/tunnelgraph simulate $(DEMO_CONFIG) --out $(DEMO_OUT)/survey --force
-	$(BIN)/tunnelgraph frontend $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --force
-	$(BIN)/tunnelgraph solve $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --method none \
-		--out $(DEMO_OUT)/none --force
-	$(BIN)/tunnelgraph solve $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --method sequential \
-		--out $(DEMO_OUT)/sequential --force
-	$(BIN)/tunnelgraph solve $(DEMO_CONFIG) --survey $(DEMO_OUT)/survey --method graph \
-		--out $(DEMO_OUT)/graph --force
+	$(BIN)/tunnelgraph run $(DEMO_CONFIG) --out $(DEMO_OUT)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q

@@ -10,7 +10,7 @@ from tunnelgraph.config import Config, parse_config
 
 from conftest import ROOT
 
-VERBS = ["simulate", "dump-config", "frontend", "solve", "evaluate", "run"]
+VERBS = ["simulate", "dump-config", "frontend", "solve", "compare", "evaluate", "run"]
 
 
 def run_cli(*args, cwd=ROOT):
@@ -66,11 +66,6 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path):
     assert str(bad) in lines[0] and "simulation.laser.points_per_ring" in lines[0]
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "out").exists()
-
-
-def test_unimplemented_verbs_say_so(tmp_path):
-    r = run_cli("run", "x.yaml")
-    assert r.returncode == 2 and "not implemented yet" in r.stderr
 
 
 def test_simulate_refuses_to_overwrite_and_keeps_old_results(tmp_path):

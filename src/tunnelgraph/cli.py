@@ -17,10 +17,6 @@ from .errors import TunnelgraphError
 
 log = logging.getLogger("tunnelgraph")
 
-LATER = {
-    "run": "simulate, front-end, solve, evaluate and report in one go",
-}
-
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
@@ -136,6 +132,35 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .config import load_config
+    from .run import run, summary_table
+
+    cfg = load_config(args.config)
+    bars: list[tqdm] = []  # type: ignore[type-arg]
+
+    def progress(label: str, total: int):  # type: ignore[no-untyped-def]
+        bar = tqdm(total=total, desc=label, unit="step", disable=args.quiet or None, leave=True)
+        bars.append(bar)
+
+        def advance(n: int) -> None:
+            bar.update(n)
+            if bar.n >= total:
+                bar.close()
+
+        return advance
+
+    try:
+        result = run(cfg, Path(args.config).stem, args.out, args.force, progress)
+    finally:
+        for b in bars:
+            b.close()
+    sys.stdout.write(summary_table(result))
+    return 0
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from .compare import compare
     from .config import load_config
@@ -156,10 +181,6 @@ def _cmd_dump_config(args: argparse.Namespace) -> int:
     cfg = load_config(args.config) if args.config else Config()
     sys.stdout.write(config_to_yaml(cfg))
     return 0
-
-
-def _cmd_later(args: argparse.Namespace) -> int:
-    raise TunnelgraphError(f"'{args.verb}' is not implemented yet ({LATER[args.verb]})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -240,6 +261,21 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--force", action="store_true", help="replace an existing comparison")
     co.set_defaults(func=_cmd_compare)
 
+    r = sub.add_parser(
+        "run",
+        help="config to report in one go: simulate, front-end, solve, evaluate, export, report",
+        description="Simulate the config's survey (or read its `survey` folder), run the "
+        "front-end, solve with every method of `solve.methods`, evaluate against ground truth "
+        "when there is one, export (PLY, LAS, TUM, CSV) and write OUT/report/report.html and "
+        "summary.md. Finished stages whose inputs are unchanged are reused (OUT/stages.yaml); "
+        "--force recomputes them.",
+    )
+    r.add_argument("config", help="YAML config file")
+    r.add_argument("--out", required=True, help="run folder")
+    r.add_argument("--force", action="store_true", help="recompute every stage")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    r.set_defaults(func=_cmd_run)
+
     ev = sub.add_parser(
         "evaluate",
         help="errors of a result against the survey's ground truth",
@@ -251,13 +287,6 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--result", required=True, help="result folder written by `solve`")
     ev.set_defaults(func=_cmd_evaluate)
 
-    for verb, what in LATER.items():
-        x = sub.add_parser(
-            verb, help=f"(not yet) {what}", description=f"Not implemented yet: {what}."
-        )
-        x.add_argument("config", nargs="?", help="YAML config file")
-        x.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-        x.set_defaults(func=_cmd_later)
     return p
 
 

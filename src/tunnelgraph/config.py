@@ -437,6 +437,7 @@ class SequentialConfig(Model):
 class OutputConfig(Model):
     cloud: bool = Field(True, description="write the merged point cloud (PLY)")
     cloud_every: int = Field(1, ge=1, description="write every n-th cross-section to the cloud")
+    las: bool = Field(True, description="also write the merged cloud as LAS 1.4 (laspy)")
 
 
 class GraphConfig(Model):

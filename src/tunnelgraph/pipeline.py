@@ -173,7 +173,17 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
         "solve_seconds": round(seconds, 4),
         **sol.info,
     }
-    write_solution(out, sol, survey.frames.time, config_to_yaml(cfg), info, cloud, cyc, sec)
+    write_solution(
+        out,
+        sol,
+        survey.frames.time,
+        config_to_yaml(cfg),
+        info,
+        cloud,
+        cyc,
+        sec,
+        las=cfg.solve.output.las,
+    )
     metrics: dict[str, Any] = {}
     if has_truth(root):
         metrics, pe = evaluate_solution(survey, load_truth(root), data, sol, variant, cfg, seconds)

@@ -8,6 +8,8 @@
                              right perturbation, and their 1-sigma `sigmas` (K, 6)
       poses.tum              the same poses as TUM text: time tx ty tz qx qy qz qw
       cloud.ply              merged cloud in Q_1 (binary PLY: x y z, cycle, section, frame, time)
+      cloud.las              the same cloud as LAS 1.4 (format 6 + extra bytes; io/exports.py)
+      poses.csv              the poses with their 1-sigma marginals (graph), io/exports.py
       metrics.json           only with ground truth (schema: evaluate.METRICS_SCHEMA)
       pose_errors.csv        only with ground truth: per-section errors along the chainage
 
@@ -32,6 +34,8 @@ from .atomic import npz_bytes, write_bytes_atomic, write_text_atomic
 POSES_NPZ = "poses.npz"
 POSES_TUM = "poses.tum"
 CLOUD_PLY = "cloud.ply"
+CLOUD_LAS = "cloud.las"
+POSES_CSV = "poses.csv"
 METRICS = "metrics.json"
 SOLUTION = "solution.yaml"
 POSE_ERRORS = "pose_errors.csv"
@@ -163,8 +167,12 @@ def write_solution(
     cloud: tuple[NDArray[np.float32], NDArray[np.int64]] | None = None,
     cycle_of_frame: NDArray[np.integer] | None = None,
     section_of_frame: NDArray[np.integer] | None = None,
+    las: bool = False,
 ) -> Path:
-    """Write config, solution.yaml, poses (NPZ + TUM) and optionally the merged cloud."""
+    """Write config, solution.yaml, poses (NPZ, TUM, CSV) and optionally the merged cloud
+    (PLY, and LAS with `las`)."""
+    from .exports import las_bytes, poses_csv
+
     out = Path(out)
     write_text_atomic(out / "config.resolved.yaml", config_yaml)
     arrays = {"frames": sol.frames, "poses": sol.poses, "cycle_poses": sol.cycle_poses}
@@ -173,6 +181,9 @@ def write_solution(
         arrays["sigmas"] = np.sqrt(np.diagonal(sol.covariances, axis1=1, axis2=2))
     write_bytes_atomic(out / POSES_NPZ, npz_bytes(arrays))
     write_text_atomic(out / POSES_TUM, tum_text(times[sol.frames], sol.poses))
+    write_text_atomic(
+        out / POSES_CSV, poses_csv(sol.frames, times[sol.frames], sol.poses, sol.covariances)
+    )
     doc = {"method": sol.method, **info, "joints": [_joint_dict(j) for j in sol.joints]}
     write_text_atomic(out / SOLUTION, yaml.safe_dump(doc, sort_keys=False))
     if cloud is not None:
@@ -182,6 +193,11 @@ def write_solution(
             out / CLOUD_PLY,
             ply_bytes(pts, cycle_of_frame[fr], section_of_frame[fr], fr, times[fr]),
         )
+        if las:
+            write_bytes_atomic(
+                out / CLOUD_LAS,
+                las_bytes(pts, cycle_of_frame[fr], section_of_frame[fr], fr, times[fr]),
+            )
     return out
 
 

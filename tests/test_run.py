@@ -1,0 +1,174 @@
+"""`tunnelgraph run`: stages, reuse, exports (LAS, CSV, TUM) and the report's integrity."""
+
+import base64
+import html.parser
+import json
+import logging
+import re
+import struct
+
+import numpy as np
+import pytest
+
+from tunnelgraph.cli import main
+from tunnelgraph.io.results import read_ply, read_tum
+
+from conftest import ROOT
+
+TINY = (ROOT / "configs/sim/tiny.yaml").read_text() + "frontend: {workers: 2}\n"
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    cfg = d / "tiny.yaml"
+    cfg.write_text(TINY)
+    out = d / "out"
+    assert main(["run", str(cfg), "--out", str(out), "-q"]) == 0
+    return cfg, out
+
+
+def read_las_independently(path):
+    """LAS 1.4 point format 6 + our extra bytes, parsed with struct (not laspy)."""
+    b = path.read_bytes()
+    assert b[:4] == b"LASF"
+    major, minor = b[24], b[25]
+    offset = struct.unpack_from("<I", b, 96)[0]
+    fmt = b[104] & 0x3F
+    rec_len = struct.unpack_from("<H", b, 105)[0]
+    scale = np.array(struct.unpack_from("<3d", b, 131))
+    off = np.array(struct.unpack_from("<3d", b, 155))
+    n = struct.unpack_from("<Q", b, 247)[0]
+    dt = np.dtype(
+        {
+            "names": ["X", "Y", "Z", "gps_time", "cycle", "section", "frame"],
+            "formats": ["<i4", "<i4", "<i4", "<f8", "<u2", "<u4", "<u4"],
+            "offsets": [0, 4, 8, 22, 30, 32, 36],
+            "itemsize": rec_len,
+        }
+    )
+    rec = np.frombuffer(b, dtype=dt, count=n, offset=offset)
+    xyz = np.stack([rec["X"], rec["Y"], rec["Z"]], axis=1) * scale + off
+    return (major, minor, fmt), xyz, rec
+
+
+def test_every_stage_wrote_its_files(ran):
+    _, out = ran
+    for m in ("none", "sequential", "graph"):
+        for f in ("poses.npz", "poses.tum", "poses.csv", "cloud.ply", "cloud.las", "metrics.json"):
+            assert (out / m / f).exists(), (m, f)
+    assert (out / "survey" / "frontend" / "measurements.npz").exists()
+    for f in ("report.html", "summary.md", "clouds.png", "checkpoints.png"):
+        assert (out / "report" / f).exists()
+
+
+def test_las_reads_back_equal_to_the_ply(ran):
+    _, out = ran
+    version, xyz, rec = read_las_independently(out / "graph" / "cloud.las")
+    assert version == (1, 4, 6)
+    ply = read_ply(out / "graph" / "cloud.ply")
+    assert len(rec) == len(ply)
+    p = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
+    assert np.abs(xyz - p).max() < 1e-4  # the 0.1 mm LAS scale
+    for k in ("cycle", "section", "frame"):
+        assert np.array_equal(rec[k], ply[k]), k
+    assert np.allclose(rec["gps_time"], ply["time"])
+
+
+def test_csv_poses_equal_the_tum_and_carry_the_marginals(ran):
+    _, out = ran
+    for m in ("none", "graph"):
+        rows = (out / m / "poses.csv").read_text().strip().splitlines()
+        head = rows[0].split(",")
+        assert head[:9] == ["frame", "time", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+        vals = [r.split(",") for r in rows[1:]]
+        t, poses = read_tum(out / m / "poses.tum")
+        assert len(vals) == len(t)
+        got = np.array([[float(x) for x in v[1:5]] for v in vals])
+        assert np.allclose(got[:, 0], t, atol=1e-6)
+        assert np.allclose(got[:, 1:], poses[:, :3, 3], atol=1e-6)
+        sig = [v[9:] for v in vals]
+        if m == "graph":
+            s = np.array(sig, float)
+            z = np.load(out / m / "poses.npz")
+            want = z["sigmas"].copy()
+            want[:, :3] = np.degrees(want[:, :3])
+            assert np.all(s > 0) and np.allclose(s, want, rtol=1e-4)
+        else:
+            assert all(c == "" for row in sig for c in row)
+
+
+class _Html(html.parser.HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.images, self.tables, self._rows = [], [], None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.images.append(a["src"])
+        elif tag == "tbody":
+            self._rows = 0
+        elif tag == "tr" and self._rows is not None:
+            self._rows += 1
+
+    def handle_endtag(self, tag):
+        if tag == "tbody":
+            self.tables.append(self._rows)
+            self._rows = None
+
+
+def test_report_is_self_contained_and_every_image_decodes(ran):
+    import cv2
+
+    _, out = ran
+    p = _Html()
+    p.feed((out / "report" / "report.html").read_text())
+    assert len(p.images) == 4
+    for src in p.images:
+        assert src.startswith("data:image/png;base64,")
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), 1)
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    assert len(p.tables) >= 3 and all(n > 0 for n in p.tables)
+    md = (out / "report" / "summary.md").read_text()
+    assert "| graph |" in md
+    links = re.findall(r"\]\(([^)]+)\)$", md, flags=re.M)
+    assert len(links) == 4
+    for name in links:
+        assert (out / "report" / name).exists(), name
+
+
+def test_rerun_reuses_finished_stages_and_recomputes_what_changed(ran, caplog):
+    cfg, out = ran
+    before = {m: (out / m / "poses.npz").stat().st_mtime_ns for m in ("none", "graph")}
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(cfg), "--out", str(out), "-q"]) == 0
+    assert caplog.text.count("reusing the finished stage") == 5
+    assert all((out / m / "poses.npz").stat().st_mtime_ns == t for m, t in before.items())
+    # a graph setting changes only the solves
+    changed = cfg.parent / "changed.yaml"
+    changed.write_text(TINY + "solve: {graph: {robust_k: 2.0}}\n")
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(changed), "--out", str(out), "-q"]) == 0
+    assert "simulate: reusing" in caplog.text and "frontend: reusing" in caplog.text
+    assert "solve graph: reusing" not in caplog.text
+    assert (out / "graph" / "poses.npz").stat().st_mtime_ns != before["graph"]
+
+
+def test_a_failing_stage_exits_2_and_keeps_what_was_written(ran, tmp_path, capsys):
+    import shutil
+
+    cfg, out = ran
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    meas = copy / "survey" / "frontend" / "measurements.npz"
+    meas.write_bytes(b"not a zip")
+    metrics = (copy / "none" / "metrics.json").read_text()
+    changed = tmp_path / "c.yaml"
+    changed.write_text(TINY + "solve: {graph: {robust_k: 3.0}}\n")  # the solves must rerun
+    assert main(["run", str(changed), "--out", str(copy), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "measurements.npz" in err
+    assert (copy / "survey" / "survey.yaml").exists()
+    assert json.loads((copy / "none" / "metrics.json").read_text()) == json.loads(metrics)
