@@ -33,7 +33,7 @@ solve:
     travel_sigma_m: 0.003, travel_points: 300, landmarks: true, landmark_every: 10, landmark_size_sigma_m: 0.0005,
     frame_stride: 1, robust: huber, robust_k: 1.345, max_iterations: 100, relative_tolerance: 0.0001,
     marginals: true}
-  output: {cloud: true, cloud_every: 1}
+  output: {cloud: true, cloud_every: 1, las: true}
 evaluation: {relative_length_m: 6.0, max_checkpoint_distance_m: 0.05, cloud_points: 200000}
 simulation:
   seed: 3
