@@ -131,7 +131,10 @@ def fig_pose_errors(results: list[MethodResult]) -> bytes:
         ax[i].set_ylabel(f"{a} error (mm)")
         ax[i].grid(alpha=0.3)
         ax[i].set_yscale("symlog", linthresh=10.0)
-    ax[0].legend(fontsize=8)
+    if ax[0].lines:
+        ax[0].legend(fontsize=8)
+    else:
+        ax[0].text(0.5, 0.5, "no ground truth", ha="center", transform=ax[0].transAxes)
     ax[2].set_xlabel("chainage (m)")
     ax[0].set_title("signed error of every section; shaded: the graph's ±1σ marginal", fontsize=9)
     return _png(fig)
