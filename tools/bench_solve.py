@@ -124,7 +124,7 @@ def length_run(survey_dir: str, copies: int) -> dict:  # type: ignore[type-arg]
         "optimise": i["seconds_optimize"],
         "iterations": i["iterations"],
         "marginals": i["seconds_marginals"],
-        "calibration": i.get("section_bias_stage_seconds", 0.0),
+        "calibration": i.get("calibration_seconds", 0.0),
         "total": round(total, 2),
         "wall": round(time.perf_counter() - t0, 2),
         "rss_mb": round(peak_rss_mb()),

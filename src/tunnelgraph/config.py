@@ -482,6 +482,12 @@ class GraphConfig(Model):
         description="the calibration (bias, scales) is estimated on every n-th frame (custom "
         "factors are slow), then applied before the full-rate solve",
     )
+    calibration_cycles: int = Field(
+        5,
+        ge=1,
+        description="the calibration stage uses the survey's first n cycles (the calibration is "
+        "constant; its custom factors cost superlinearly inside GTSAM, so the stage is bounded)",
+    )
     section_scale: bool = Field(
         True,
         description="estimate the cross-section's scale error (a fisheye focal error scales the "

@@ -88,6 +88,7 @@ class GraphSettings:
     section_bias_sigma_deg: float = 3.0
     section_bias_sigma_m: float = 0.001
     section_bias_stride: int = 30
+    calibration_cycles: int = 5  # the calibration stage uses the first n cycles
     section_scale: bool = True
     section_scale_sigma: float = 0.05
     odometry_scale: bool = True
@@ -453,7 +454,11 @@ def solve_graph(
         return _solve_graph(data, cfg, fps)
     t0 = time.perf_counter()
     stage1 = replace(cfg, frame_stride=cfg.section_bias_stride, marginals=False)
-    est = _solve_graph(data, stage1, fps)
+    # the calibration is constant over a survey: estimate it on its first cycles, so this
+    # stage's cost does not grow with the survey (measured: Python callbacks inside GTSAM's
+    # optimiser cost superlinearly, 2.0 s for 5 cycles, 18.5 s for 15)
+    est = _solve_graph(replace(data, cycles=data.cycles[: cfg.calibration_cycles]), stage1, fps)
+    t_cal = time.perf_counter() - t0
     B = np.asarray(est.info["section_bias_pose"], float)
     scale = float(est.info["section_scale"])  # type: ignore[arg-type]
     k_od: dict[str, float] = est.info["odometry_scale"]  # type: ignore[assignment]
@@ -467,8 +472,9 @@ def solve_graph(
     info["section_bias_pose"] = est.info["section_bias_pose"]
     info["section_scale"] = scale
     info["odometry_scale"] = k_od
-    info["section_bias_stage_seconds"] = round(time.perf_counter() - t0, 3)
-    info["section_bias_stage_iterations"] = est.info["iterations"]
+    info["calibration_seconds"] = round(t_cal, 3)
+    info["graph_seconds"] = round(time.perf_counter() - t0, 3)
+    info["calibration_iterations"] = est.info["iterations"]
     return replace(sol, info=info)
 
 
@@ -706,6 +712,10 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
     params.setRelativeErrorTol(cfg.relative_tolerance)
+    if calibrating:  # the calibration touches every registration: eliminate it last, or
+        # COLAMD may fill in the whole survey (measured: stage 1 grew 9x for 3x the length)
+        last = [kB, kS, *kK.values()]
+        params.setOrdering(gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(g, last))
     opt = gtsam.LevenbergMarquardtOptimizer(g, v, params)
     t1 = time.perf_counter()
     result = opt.optimize()
