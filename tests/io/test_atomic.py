@@ -1,0 +1,30 @@
+"""Atomic writers: permissions like a plain open(), old file kept on failure."""
+
+import os
+import stat
+
+import pytest
+
+from tunnelgraph.io.atomic import write_atomic, write_text_atomic
+
+
+def test_written_files_get_the_umask_permissions(tmp_path):
+    mask = os.umask(0o022)
+    try:
+        p = write_text_atomic(tmp_path / "a.txt", "x")
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+    finally:
+        os.umask(mask)
+
+
+def test_a_failing_writer_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    p = write_text_atomic(tmp_path / "a.txt", "old")
+
+    def boom(f):
+        f.write(b"half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        write_atomic(p, boom)
+    assert p.read_text() == "old"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["a.txt"]
