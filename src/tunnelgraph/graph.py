@@ -712,8 +712,9 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
     params.setRelativeErrorTol(cfg.relative_tolerance)
-    if calibrating:  # the calibration touches every registration: eliminate it last, or
-        # COLAMD may fill in the whole survey (measured: stage 1 grew 9x for 3x the length)
+    if calibrating:  # the calibration touches every registration: eliminate it last (it did
+        # not change the measured cost, 20.9 s against 18.5 s for 15 cycles; kept as the
+        # natural order for a global variable)
         last = [kB, kS, *kK.values()]
         params.setOrdering(gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(g, last))
     opt = gtsam.LevenbergMarquardtOptimizer(g, v, params)
