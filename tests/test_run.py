@@ -143,7 +143,8 @@ def test_rerun_reuses_finished_stages_and_recomputes_what_changed(ran, caplog):
     before = {m: (out / m / "poses.npz").stat().st_mtime_ns for m in ("none", "graph")}
     with caplog.at_level(logging.INFO, logger="tunnelgraph"):
         assert main(["run", str(cfg), "--out", str(out), "-q"]) == 0
-    assert caplog.text.count("reusing the finished stage") == 5
+    assert caplog.text.count("reusing the finished stage") == 4  # simulate, 3 solves
+    assert "frontend: reusing the survey's measurements" in caplog.text
     assert all((out / m / "poses.npz").stat().st_mtime_ns == t for m, t in before.items())
     # a graph setting changes only the solves
     changed = cfg.parent / "changed.yaml"
@@ -172,3 +173,46 @@ def test_a_failing_stage_exits_2_and_keeps_what_was_written(ran, tmp_path, capsy
     assert err.count("\n") == 1 and "measurements.npz" in err
     assert (copy / "survey" / "survey.yaml").exists()
     assert json.loads((copy / "none" / "metrics.json").read_text()) == json.loads(metrics)
+
+
+def test_a_failed_stage_forgets_its_key_before_writing(ran, tmp_path):
+    """A solve that fails after starting must not look finished to the next run."""
+    import shutil
+
+    import yaml
+
+    cfg, out = ran
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    assert "solve none" in yaml.safe_load((copy / "stages.yaml").read_text())
+    (copy / "survey" / "frontend" / "measurements.npz").write_bytes(b"not a zip")
+    assert main(["run", str(cfg), "--out", str(copy), "-q"]) == 2
+    assert "solve none" not in yaml.safe_load((copy / "stages.yaml").read_text())
+
+
+def test_measurements_are_reused_only_with_their_own_frontend_config(ran, tmp_path, caplog):
+    """Two run folders on one survey with different front-end settings: each run recomputes
+    the measurements the other replaced, never reuses them."""
+    import shutil
+
+    _, out = ran
+    survey = tmp_path / "survey"
+    shutil.copytree(out / "survey", survey)
+    a = tmp_path / "a.yaml"
+    a.write_text(f"survey: {survey}\nfrontend: {{workers: 2}}\nsolve: {{methods: [none]}}\n")
+    b = tmp_path / "b.yaml"
+    b.write_text(
+        f"survey: {survey}\nfrontend: {{workers: 2, stabilization: {{enabled: false}}}}\n"
+        "solve: {methods: [none], sequential: {stabilization: false}}\n"
+    )
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(a), "--out", str(tmp_path / "ra"), "-q"]) == 0
+    assert "frontend: reusing the survey's measurements" in caplog.text  # made by the fixture
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(b), "--out", str(tmp_path / "rb"), "-q"]) == 0
+    assert "frontend: replacing" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(a), "--out", str(tmp_path / "ra"), "-q"]) == 0
+    assert "frontend: replacing" in caplog.text and "solve none: reusing" not in caplog.text

@@ -141,3 +141,17 @@ def test_bad_inputs_exit_2_with_one_line(solved, tmp_path, capsys):
     cfg.write_text("solve: {sequential: {pose_ajustment: false}}\n")
     assert main([*args, str(tmp_path / "r2")]) == 2
     assert "solve.sequential.pose_ajustment" in capsys.readouterr().err
+
+
+def test_a_resolve_without_cloud_leaves_no_stale_cloud(solved, tmp_path):
+    import shutil
+
+    root, out = solved
+    copy = tmp_path / "none"
+    shutil.copytree(out / "none", copy)
+    assert (copy / "cloud.ply").exists() and (copy / "cloud.las").exists()
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("solve: {output: {cloud: false}}\n")
+    args = ["solve", str(cfg), "--survey", str(root), "--method", "none", "--out", str(copy)]
+    assert main([*args, "--force"]) == 0
+    assert not (copy / "cloud.ply").exists() and not (copy / "cloud.las").exists()

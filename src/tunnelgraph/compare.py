@@ -63,7 +63,8 @@ def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
         "label": label,
         "method": m["method"],
         "checkpoint_mm": {a: ck[a]["mean"] for a in AXES},
-        "checkpoint_std_mm": {a: ck[a]["std"] for a in AXES},
+        # the std over one checkpoint section is undefined
+        "checkpoint_std_mm": {a: ck[a]["std"] if ck["n_sections"] > 1 else None for a in AXES},
         "pose_rms_mm": m["pose_error_mm"]["rms"],
         "joint_rotation_deg": sum(jr) / len(jr) if jr else None,
         "nees": m["nees"]["mean"],

@@ -463,7 +463,9 @@ def solve_graph(
     scale = float(est.info["section_scale"])  # type: ignore[arg-type]
     k_od: dict[str, float] = est.info["odometry_scale"]  # type: ignore[assignment]
     res = data.res
-    fixed = FrontendResult(**{**res.__dict__, "qTp": apply_calibration(res.qTp, B, scale)})
+    fixed = calibrated_sections(
+        FrontendResult(**{**res.__dict__, "qTp": apply_calibration(res.qTp, B, scale)}), est.info
+    )
     odo = {u: scale_odometry(od, k_od.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = replace(cfg, section_bias=False, section_scale=False, odometry_scale=False)
     sol = _solve_graph(replace(data, res=fixed, odometry=odo), stage2, fps)
@@ -558,15 +560,9 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         ss = cfg.section_scale_sigma if cfg.section_scale else 1e-9
         g.add(gtsam.PriorFactorVector(kS, np.array([1.0]), gtsam.noiseModel.Isotropic.Sigma(1, ss)))
     kK = {"measurement": gtsam.symbol("k", 0), "registration": gtsam.symbol("k", 1)}
-    # the printed marker size is the only metric scale besides the odometry: without landmark
-    # factors the odometry scales are held (measured: left free, the survey shrank by 5 m)
-    metric = cfg.landmarks and data.landmarks is not None and len(data.landmarks.id) > 0
-    if calibrating:
-        ks = cfg.odometry_scale_sigma if (cfg.odometry_scale and metric) else 1e-9
+    if calibrating:  # their priors follow the landmark factors (below)
         for kk in kK.values():
             v.insert(kk, np.array([1.0]))
-            n1 = gtsam.noiseModel.Isotropic.Sigma(1, ks)
-            g.add(gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
     if cfg.registration:
         for i in frames:
             cov = res.qTp_cov[i]
@@ -708,6 +704,15 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
                     )
                 )
                 counts["landmark_corners"] += 1
+    if calibrating:
+        # the printed marker size is the only metric scale besides the odometry: without
+        # marker-size factors in this graph the odometry scales are held (measured: left free,
+        # the survey shrank by 5 m)
+        metric = counts.get("landmark_sizes", 0) > 0 and counts.get("landmark_corners", 0) > 0
+        ks = cfg.odometry_scale_sigma if (cfg.odometry_scale and metric) else 1e-9
+        for kk in kK.values():
+            n1 = gtsam.noiseModel.Isotropic.Sigma(1, ks)
+            g.add(gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
     t_build = time.perf_counter() - t0
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)

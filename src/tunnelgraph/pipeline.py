@@ -185,6 +185,9 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
         las=cfg.solve.output.las,
     )
     metrics: dict[str, Any] = {}
+    if not has_truth(root):  # the new poses are written: an earlier run's metrics are stale
+        for stale in ("metrics.json", "pose_errors.csv"):
+            (Path(out) / stale).unlink(missing_ok=True)
     if has_truth(root):
         metrics, pe = evaluate_solution(survey, load_truth(root), data, sol, variant, cfg, seconds)
         write_metrics(out, metrics, pe)

@@ -184,6 +184,15 @@ def _img(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
 
 
+def _vec(v: list[float] | None, d: int) -> str:
+    return "—" if v is None else "[" + ", ".join(f"{x:.{d}f}" for x in v) + "]"
+
+
+def _std(ck: dict[str, Any], axis: str) -> str:
+    """The std over checkpoint sections, "—" when there is one section (undefined)."""
+    return "—" if (ck.get("n_sections") or 0) < 2 else _fmt(ck[axis]["std"])
+
+
 def _fmt(x: float | None, d: int = 0) -> str:
     return "—" if x is None else f"{x:.{d}f}"
 
@@ -196,7 +205,7 @@ def summary_rows(results: list[MethodResult]) -> list[list[str]]:
             rows.append([r.name, "—", "—", "—", "—", "—"])
             continue
         ck = r.metrics["checkpoint_error_mm"]
-        cells = [f"{_fmt(ck[a]['mean'])} ± {_fmt(ck[a]['std'])}" for a in AXES]
+        cells = [f"{_fmt(ck[a]['mean'])} ± {_std(ck, a)}" for a in AXES]
         rows.append(
             [
                 r.name,
@@ -259,9 +268,11 @@ def write_report(
             import yaml
 
             info = yaml.safe_load(sol.read_text())
+            bias = info.get("section_bias", {})
             calib = [
                 ["section scale", f"{info.get('section_scale', 1.0):.5f}"],
-                ["section bias rotation (deg)", str(info.get("section_bias", {}))],
+                ["section bias rotation (deg)", _vec(bias.get("rotation_deg"), 3)],
+                ["section bias translation (m)", _vec(bias.get("translation_m"), 4)],
                 ["odometry scales", str(info.get("odometry_scale", {}))],
             ]
     parts = [

@@ -7,10 +7,16 @@ Stages, each a call into `pipeline.py`:
    DIR/METHOD (poses NPZ/TUM/CSV, cloud PLY/LAS, metrics.json);
 4. report: DIR/report/{report.html, summary.md, *.png}.
 
-Re-running with the same config reuses a finished stage when its inputs are unchanged: each
-stage's key (SHA-256 of the config sections it reads and of the keys of the stages it depends
-on) is kept in DIR/stages.yaml, written after the stage succeeds. `force` recomputes every
-stage. A failing stage raises; what earlier stages wrote stays (every file is atomic).
+Re-running reuses a finished stage when its inputs are unchanged, and says so:
+- simulate: its key (SHA-256 of the `simulation` section) is in DIR/stages.yaml;
+- front-end: the survey's measurements are reused when they are newer than its frames and
+  SURVEY/frontend/config.resolved.yaml holds this config's `frontend` section (whoever made
+  them), otherwise recomputed;
+- solve METHOD: its key covers the `solve` and `evaluation` sections and the size and mtime of
+  the measurements and the ground truth it read.
+A stage's key is removed from stages.yaml before the stage writes anything and written back
+when it succeeds, so an interrupted stage never looks finished. `force` recomputes every stage.
+A failing stage raises; what earlier stages wrote stays (every file is atomic).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 import yaml
 
 from .config import Config, config_to_yaml
-from .errors import SurveyFormatError
+from .errors import SurveyFormatError, TunnelgraphError
 from .io.atomic import write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -53,6 +59,33 @@ def _key(*parts: Any) -> str:
 
 def _dump(model: Any) -> Any:
     return model.model_dump(mode="json")
+
+
+def _fingerprint(path: Path) -> list[int] | None:
+    """(size, mtime ns) of a file, None when missing: changes whenever it is rewritten."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _frontend_matches(root: Path, cfg: Config) -> bool:
+    """The survey's measurements exist, are newer than its frames and were made with this
+    front-end config."""
+    from .config import parse_config
+
+    folder = root / "frontend"
+    meas, used = folder / "measurements.npz", folder / "config.resolved.yaml"
+    frames = _fingerprint(root / "frames.npz")
+    mine = _fingerprint(meas)
+    if mine is None or frames is None or not used.exists() or mine[1] < frames[1]:
+        return False
+    try:
+        old = parse_config(yaml.safe_load(used.read_text()) or {}, str(used))
+    except (TunnelgraphError, yaml.YAMLError, OSError):  # unreadable record: recompute
+        return False
+    return bool(_dump(old.frontend) == _dump(cfg.frontend))
 
 
 def _no_progress(label: str, total: int) -> Callable[[int], None]:
@@ -82,9 +115,23 @@ def run(
             raise SurveyFormatError(f"{stamps_path}: not YAML ({exc}); use --force") from None
     result = RunResult(out / "survey")
 
+    def save() -> None:
+        write_text_atomic(stamps_path, yaml.safe_dump(stamps, sort_keys=True))
+
+    def starting(stage: str) -> None:
+        """Forget the stage's key before it writes anything (an interrupted stage must not
+        look finished later), and the keys of every stage after it."""
+        order = ["simulate", "frontend", "solve"]
+        head = stage.split()[0]
+        later = order[order.index(head) :]
+        for k in list(stamps):
+            if k == stage or (head != "solve" and k.split()[0] in later):
+                del stamps[k]
+        save()
+
     def done(stage: str, key: str) -> None:
         stamps[stage] = key
-        write_text_atomic(stamps_path, yaml.safe_dump(stamps, sort_keys=True))
+        save()
 
     def fresh(stage: str, key: str, exists: bool) -> bool:
         ok = exists and not force and stamps.get(stage) == key
@@ -99,32 +146,37 @@ def run(
         manifest = root / "survey.yaml"
         if not manifest.exists():
             raise SurveyFormatError(f"{manifest}: survey: no survey folder there")
-        k_survey = _key("read", manifest.read_text())
         result.stages.append(["survey", f"read {root}", "0.0"])
     else:
         root = out / "survey"
-        k_survey = _key("simulate", _dump(cfg.simulation))
-        if fresh("simulate", k_survey, (root / "survey.yaml").exists()):
+        k_sim = _key("simulate", _dump(cfg.simulation))
+        if fresh("simulate", k_sim, (root / "survey.yaml").exists()):
             result.stages.append(["simulate", "reused", "0.0"])
         else:
+            starting("simulate")
             n = int(plan_timeline(cfg.simulation).duration * cfg.simulation.measurement_camera.fps)
             simulate_survey(cfg, root, name, True, progress("simulate", n + 1))
-            done("simulate", k_survey)
+            done("simulate", k_sim)
             result.stages.append(["simulate", "ran", f"{time.perf_counter() - t0:.1f}"])
     result.survey = root
 
-    # 2. front-end
+    # 2. front-end: the measurements describe themselves (SURVEY/frontend/config.resolved.yaml),
+    # so they are reused only when made with this front-end config from these survey files,
+    # whichever run (or `tunnelgraph frontend`) made them
     t0 = time.perf_counter()
-    k_fe = _key(k_survey, _dump(cfg.frontend))
     meas = root / "frontend" / "measurements.npz"
-    if fresh("frontend", k_fe, meas.exists()):
+    if not force and _frontend_matches(root, cfg):
+        log.info("frontend: reusing the survey's measurements (same front-end config)")
         result.stages.append(["frontend", "reused", "0.0"])
     else:
+        if meas.exists():
+            log.info("frontend: replacing %s (other front-end config or inputs)", meas)
+        starting("frontend")
         survey = load_survey(root)
         passes = 2 if cfg.frontend.stabilization.enabled else 1
         frontend_survey(cfg, survey, progress("frontend", survey.frames.n * passes))
-        done("frontend", k_fe)
         result.stages.append(["frontend", "ran", f"{time.perf_counter() - t0:.1f}"])
+    k_in = _key(_fingerprint(meas), _fingerprint(root / "ground_truth" / "truth.npz"))
 
     # 3. solve, evaluate, export
     solve_cfg = cfg.solve.model_copy(update={"methods": ["none"]})  # methods do not matter
@@ -132,14 +184,14 @@ def run(
     for method in cfg.solve.methods:
         t0 = time.perf_counter()
         folder = out / method
-        k_m = _key(k_fe, method, _dump(solve_cfg), _dump(cfg.evaluation))
+        k_m = _key(k_in, method, _dump(solve_cfg), _dump(cfg.evaluation))
         stage = f"solve {method}"
         if fresh(stage, k_m, (folder / "poses.npz").exists()):
             m_path = folder / "metrics.json"
-            if m_path.exists():
-                result.metrics[method] = json.loads(m_path.read_text())
+            result.metrics[method] = json.loads(m_path.read_text()) if m_path.exists() else {}
             result.stages.append([stage, "reused", "0.0"])
         else:
+            starting(stage)
             result.metrics[method] = solve_one(cfg, root, method, folder)
             done(stage, k_m)
             result.stages.append([stage, "ran", f"{time.perf_counter() - t0:.1f}"])
@@ -172,8 +224,11 @@ def summary_table(result: RunResult) -> str:
             lines.append(f"{method:<12} {'(no ground truth)':>44}")
             continue
         ck = m["checkpoint_error_mm"]
+        one = (ck.get("n_sections") or 0) < 2  # the std of one section is undefined
         cells = [
-            f"{ck[a]['mean']:.0f} ± {ck[a]['std']:.0f}" if ck[a]["mean"] is not None else "—"
+            (f"{ck[a]['mean']:.0f} ± " + ("—" if one else f"{ck[a]['std']:.0f}"))
+            if ck[a]["mean"] is not None
+            else "—"
             for a in ("lateral", "vertical", "axial")
         ]
         secs = m.get("solve_seconds")

@@ -120,8 +120,13 @@ def summary(m: Measurements) -> dict[str, Any]:
 
 
 def write_measurements(survey_root: str | Path, m: Measurements, config_yaml: str) -> Path:
-    """Write measurements.npz, summary.yaml and the resolved config into SURVEY/frontend/."""
+    """Write measurements.npz, summary.yaml and the resolved config into SURVEY/frontend/.
+
+    The old config record goes first and the new one is written last, so an interrupted write
+    never leaves measurements beside a config that did not make them (`tunnelgraph run`
+    trusts that record)."""
     folder = Path(survey_root) / FOLDER
+    (folder / "config.resolved.yaml").unlink(missing_ok=True)
     write_bytes_atomic(folder / FILE, npz_bytes(measurement_arrays(m)))
     write_bytes_atomic(folder / SUMMARY, yaml.safe_dump(summary(m), sort_keys=False).encode())
     write_bytes_atomic(folder / "config.resolved.yaml", config_yaml.encode())

@@ -186,6 +186,10 @@ def write_solution(
     )
     doc = {"method": sol.method, **info, "joints": [_joint_dict(j) for j in sol.joints]}
     write_text_atomic(out / SOLUTION, yaml.safe_dump(doc, sort_keys=False))
+    if cloud is None or not las:  # no stale cloud from an earlier run may stay beside these poses
+        (out / CLOUD_LAS).unlink(missing_ok=True)
+    if cloud is None:
+        (out / CLOUD_PLY).unlink(missing_ok=True)
     if cloud is not None:
         pts, fr = cloud
         assert cycle_of_frame is not None and section_of_frame is not None
