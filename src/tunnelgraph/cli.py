@@ -97,12 +97,9 @@ def _survey_root(args: argparse.Namespace, cfg_survey: Path | None) -> Path:
 
 
 def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
-    ck = m["checkpoint_error_mm"]
-    parts = [
-        f"{a} {ck[a]['mean']:.0f} ± {ck[a]['std']:.0f}"
-        for a in ("lateral", "vertical", "axial")
-        if ck[a]["mean"] is not None
-    ]
+    from .compare import cell, checkpoint_stats
+
+    parts = [f"{a} {cell(*v)}" for a, v in checkpoint_stats(m).items() if v[0] is not None]
     return f"{m['method']}: checkpoint error (mm) " + ", ".join(parts)
 
 

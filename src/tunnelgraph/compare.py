@@ -55,25 +55,37 @@ def ablation_variants(cfg: Config) -> list[tuple[str, Config]]:
     return out
 
 
-def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
+def fmt(x: float | None, digits: int = 0) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def checkpoint_stats(m: dict[str, Any]) -> dict[str, tuple[float | None, float | None]]:
+    """Per axis (mean, std) of a metrics.json's checkpoint error (mm); the std is None with
+    fewer than two checkpoint sections (a sample std of one value is undefined)."""
     ck = m["checkpoint_error_mm"]
+    one = (ck.get("n_sections") or 0) < 2
+    return {a: (ck[a]["mean"], None if one else ck[a]["std"]) for a in AXES}
+
+
+def cell(mean: float | None, std: float | None) -> str:
+    """ "mean ± std" in mm, "—" for what is missing."""
+    return "—" if mean is None else f"{mean:.0f} ± {fmt(std)}"
+
+
+def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
+    stats = checkpoint_stats(m)
     joints = m.get("joints") or []
     jr = [j["joint_rotation_error_deg"] for j in joints]
     return {
         "label": label,
         "method": m["method"],
-        "checkpoint_mm": {a: ck[a]["mean"] for a in AXES},
-        # the std over one checkpoint section is undefined
-        "checkpoint_std_mm": {a: ck[a]["std"] if ck["n_sections"] > 1 else None for a in AXES},
+        "checkpoint_mm": {a: stats[a][0] for a in AXES},
+        "checkpoint_std_mm": {a: stats[a][1] for a in AXES},
         "pose_rms_mm": m["pose_error_mm"]["rms"],
         "joint_rotation_deg": sum(jr) / len(jr) if jr else None,
         "nees": m["nees"]["mean"],
         "solve_seconds": m["solve_seconds"],
     }
-
-
-def _f(x: float | None, digits: int = 0) -> str:
-    return "—" if x is None else f"{x:.{digits}f}"
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -84,13 +96,13 @@ def table(rows: list[dict[str, Any]]) -> str:
     ]
     for r in rows:
         ck, sd = r["checkpoint_mm"], r["checkpoint_std_mm"]
-        cells = [f"{_f(ck[a])} ± {_f(sd[a])}" if ck[a] is not None else "—" for a in AXES]
+        cells = [cell(ck[a], sd[a]) for a in AXES]
         paper = PAPER_II.get(r["label"])
         ptxt = " / ".join(f"{m} ± {s}" for m, s in paper) if paper else ""
         lines.append(
-            f"| {r['label']} | " + " | ".join(cells) + f" | {_f(r['pose_rms_mm'])} | "
-            f"{_f(r['joint_rotation_deg'], 2)} | {_f(r['nees'], 1)} | "
-            f"{_f(r['solve_seconds'], 2)} | {ptxt} |"
+            f"| {r['label']} | " + " | ".join(cells) + f" | {fmt(r['pose_rms_mm'])} | "
+            f"{fmt(r['joint_rotation_deg'], 2)} | {fmt(r['nees'], 1)} | "
+            f"{fmt(r['solve_seconds'], 2)} | {ptxt} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .compare import AXES, PAPER_II
+from .compare import AXES, PAPER_II, cell, checkpoint_stats, fmt
 from .io.atomic import write_bytes_atomic, write_text_atomic
 from .io.results import METRICS, POSE_ERRORS, POSES_NPZ, read_ply
 
@@ -188,15 +188,6 @@ def _vec(v: list[float] | None, d: int) -> str:
     return "—" if v is None else "[" + ", ".join(f"{x:.{d}f}" for x in v) + "]"
 
 
-def _std(ck: dict[str, Any], axis: str) -> str:
-    """The std over checkpoint sections, "—" when there is one section (undefined)."""
-    return "—" if (ck.get("n_sections") or 0) < 2 else _fmt(ck[axis]["std"])
-
-
-def _fmt(x: float | None, d: int = 0) -> str:
-    return "—" if x is None else f"{x:.{d}f}"
-
-
 def summary_rows(results: list[MethodResult]) -> list[list[str]]:
     """Table rows: method, lateral, vertical, axial (mean ± std mm), pose RMS, solve s."""
     rows = []
@@ -204,14 +195,13 @@ def summary_rows(results: list[MethodResult]) -> list[list[str]]:
         if r.metrics is None:
             rows.append([r.name, "—", "—", "—", "—", "—"])
             continue
-        ck = r.metrics["checkpoint_error_mm"]
-        cells = [f"{_fmt(ck[a]['mean'])} ± {_std(ck, a)}" for a in AXES]
+        cells = [cell(*v) for v in checkpoint_stats(r.metrics).values()]
         rows.append(
             [
                 r.name,
                 *cells,
-                _fmt(r.metrics["pose_error_mm"]["rms"]),
-                _fmt(r.metrics.get("solve_seconds"), 2),
+                fmt(r.metrics["pose_error_mm"]["rms"]),
+                fmt(r.metrics.get("solve_seconds"), 2),
             ]
         )
     for m, v in PAPER_II.items():

@@ -216,6 +216,8 @@ def run(
 
 def summary_table(result: RunResult) -> str:
     """The terminal summary: checkpoint error per axis per method and the solve time."""
+    from .compare import cell, checkpoint_stats
+
     lines = [
         f"{'method':<12} {'lateral mm':>14} {'vertical mm':>14} {'axial mm':>14} {'solve s':>8}"
     ]
@@ -223,14 +225,7 @@ def summary_table(result: RunResult) -> str:
         if not m:
             lines.append(f"{method:<12} {'(no ground truth)':>44}")
             continue
-        ck = m["checkpoint_error_mm"]
-        one = (ck.get("n_sections") or 0) < 2  # the std of one section is undefined
-        cells = [
-            (f"{ck[a]['mean']:.0f} ± " + ("—" if one else f"{ck[a]['std']:.0f}"))
-            if ck[a]["mean"] is not None
-            else "—"
-            for a in ("lateral", "vertical", "axial")
-        ]
+        cells = [cell(*v) for v in checkpoint_stats(m).values()]
         secs = m.get("solve_seconds")
         lines.append(
             f"{method:<12} {cells[0]:>14} {cells[1]:>14} {cells[2]:>14} "
