@@ -24,12 +24,16 @@ import time
 
 import numpy as np
 
-from tunnelgraph.compare import ablation_variants
+from tunnelgraph.compare import ablation_variants, cell, checkpoint_stats
 from tunnelgraph.config import Config
-from tunnelgraph.evaluate import evaluate
 from tunnelgraph.frontend import FrontendResult
 from tunnelgraph.graph import LandmarkRays, Odometry
-from tunnelgraph.pipeline import graph_settings, load_solve_input, sequential_settings
+from tunnelgraph.pipeline import (
+    evaluate_solution,
+    graph_settings,
+    load_solve_input,
+    sequential_settings,
+)
 from tunnelgraph.solve import SolveInput, solve
 from tunnelgraph.survey import CycleInfo, load_survey, load_truth
 
@@ -39,10 +43,7 @@ def peak_rss_mb() -> float:
 
 
 def fmt_ck(m: dict) -> str:  # type: ignore[type-arg]
-    ck = m["checkpoint_error_mm"]
-    return " | ".join(
-        f"{ck[a]['mean']:.0f} ± {ck[a]['std']:.0f}" for a in ("lateral", "vertical", "axial")
-    )
+    return " | ".join(cell(*v) for v in checkpoint_stats(m).values())
 
 
 def tile_input(data: SolveInput, copies: int) -> SolveInput:
@@ -183,9 +184,7 @@ def main() -> None:
     rows += [(label, "graph", graph_settings(c)) for label, c in ablation_variants(Config())]
     for name, method, st in rows:
         sol, variant, secs = solve(method, data, seq, st, fps)
-        res = data.stab if variant == "stab" else data.raw
-        assert res is not None
-        m, _ = evaluate(survey, truth, res, sol, data.windows, variant, solve_seconds=secs)
+        m, _ = evaluate_solution(survey, truth, data, sol, variant, Config(), secs)
         nees = m["nees"]["mean"]
         print(
             f"| {name} | {fmt_ck(m)} | {m['pose_error_mm']['rms']:.0f} | "

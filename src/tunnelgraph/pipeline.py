@@ -16,8 +16,9 @@ import numpy as np
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
+from .frontend import FrontendResult
 from .graph import GraphSettings, LandmarkRays, Odometry, calibrated_sections, gravity_in_camera
-from .io.measurements import direction_windows, load_measurement_arrays, load_results
+from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
 from .io.results import load_solution, write_metrics, write_solution
 from .sequential import SequentialSettings, Solution
 from .solve import SolveInput, solve
@@ -79,7 +80,7 @@ def evaluation_settings(cfg: Config) -> EvaluationSettings:
 def load_solve_input(survey: Survey) -> SolveInput:
     """The front-end's registrations and travel-direction windows of a survey."""
     z = load_measurement_arrays(survey.root)
-    raw, stab = load_results(survey.root)
+    raw, stab = results_from_arrays(z, survey.root)
     n = survey.frames.n
     if raw.qTp.shape[0] != n:
         raise SurveyFormatError(
@@ -126,6 +127,11 @@ def has_truth(root: str | Path) -> bool:
     return (Path(root) / TRUTH_NPZ).exists()
 
 
+def solution_sections(data: SolveInput, sol: Solution, variant: str) -> FrontendResult:
+    """The registrations a solution used, their ring points corrected by its calibration."""
+    return calibrated_sections(data.registrations(variant), sol.info)
+
+
 def evaluate_solution(
     survey: Survey,
     truth: Truth,
@@ -134,13 +140,13 @@ def evaluate_solution(
     variant: str,
     cfg: Config,
     solve_seconds: float | None,
+    sections: FrontendResult | None = None,
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    res = data.stab if variant == "stab" else data.raw
-    assert res is not None
+    """Metrics of a solution; `sections`: `solution_sections`, when already computed."""
     return evaluate(
         survey,
         truth,
-        calibrated_sections(res, sol.info),
+        sections if sections is not None else solution_sections(data, sol, variant),
         sol,
         data.windows,
         variant,
@@ -158,14 +164,11 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
     data = load_solve_input(survey)
     seq = sequential_settings(cfg)
     sol, variant, seconds = solve(method, data, seq, graph_settings(cfg), survey.fps)
-    res = data.stab if variant == "stab" else data.raw
-    assert res is not None
+    sections = solution_sections(data, sol, variant)  # once, for the cloud and the metrics
     cloud = None
     cyc, sec = frame_labels(survey)
     if cfg.solve.output.cloud:
-        cloud = merged_cloud(
-            calibrated_sections(res, sol.info), sol.frames, sol.poses, cfg.solve.output.cloud_every
-        )
+        cloud = merged_cloud(sections, sol.frames, sol.poses, cfg.solve.output.cloud_every)
     info = {
         "variant": variant,
         "survey": str(Path(root)),
@@ -185,12 +188,13 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
         las=cfg.solve.output.las,
     )
     metrics: dict[str, Any] = {}
-    if not has_truth(root):  # the new poses are written: an earlier run's metrics are stale
+    if has_truth(root):
+        truth = load_truth(root)
+        metrics, pe = evaluate_solution(survey, truth, data, sol, variant, cfg, seconds, sections)
+        write_metrics(out, metrics, pe)
+    else:  # the new poses are written: an earlier run's metrics are stale
         for stale in ("metrics.json", "pose_errors.csv"):
             (Path(out) / stale).unlink(missing_ok=True)
-    if has_truth(root):
-        metrics, pe = evaluate_solution(survey, load_truth(root), data, sol, variant, cfg, seconds)
-        write_metrics(out, metrics, pe)
     log.info(
         "%s: %d sections solved in %.2f s (%.1f s with IO) -> %s",
         method,

@@ -99,7 +99,8 @@ def run(
     force: bool = False,
     progress: Progress = _no_progress,
 ) -> RunResult:
-    from .pipeline import frontend_survey, has_truth, load_solve_input, simulate_survey
+    from .io.measurements import load_direction_windows
+    from .pipeline import frontend_survey, has_truth, simulate_survey
     from .pipeline import solve_survey as solve_one
     from .report import write_report
     from .simulate import plan_timeline
@@ -199,10 +200,9 @@ def run(
 
     # 4. report (always rewritten: a few seconds)
     t0 = time.perf_counter()
-    data = load_solve_input(load_survey(root))
     angles = {
         v: np.degrees(np.concatenate([w.angles for w in ws] + [np.zeros(0)]))
-        for v, ws in data.windows.items()
+        for v, ws in load_direction_windows(root).items()
     }
     if not has_truth(root):
         log.info("report: no ground truth, so no errors to show; poses and clouds only")

@@ -36,6 +36,16 @@ class SolveInput:
     gravity: dict[str, Gravity] = field(default_factory=dict)
     landmarks: LandmarkRays | None = None
 
+    def registrations(self, variant: str) -> FrontendResult:
+        """The raw or the landmark-stabilised registrations ("raw" / "stab")."""
+        res = self.stab if variant == "stab" else self.raw
+        if res is None:
+            raise TunnelgraphError(
+                "the measurements have no stabilised registrations (front-end ran with "
+                "frontend.stabilization.enabled: false); set solve.sequential.stabilization: false"
+            )
+        return res
+
 
 def variant_of(method: str, settings: SequentialSettings) -> str:
     """Which registration variant a method uses: "raw" or "stab"."""
@@ -54,12 +64,7 @@ def solve(
     if method not in METHODS:
         raise TunnelgraphError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
     variant = variant_of(method, cfg)
-    res = data.stab if variant == "stab" else data.raw
-    if res is None:
-        raise TunnelgraphError(
-            "the measurements have no stabilised registrations (front-end ran with "
-            "frontend.stabilization.enabled: false); set solve.sequential.stabilization: false"
-        )
+    res = data.registrations(variant)
     t0 = time.perf_counter()
     if method == "none":
         sol = solve_none(res, data.cycles)

@@ -141,12 +141,13 @@ def _result(z: dict[str, np.ndarray], prefix: str) -> FrontendResult | None:
     )
 
 
-def load_measurement_arrays(survey_root: str | Path) -> dict[str, np.ndarray]:
-    """All arrays of SURVEY/frontend/measurements.npz; SurveyFormatError when absent/corrupt."""
+def load_measurement_arrays(survey_root: str | Path, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays of SURVEY/frontend/measurements.npz (those whose name starts with `prefix`);
+    SurveyFormatError when absent/corrupt."""
     path = Path(survey_root) / FOLDER / FILE
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files if k.startswith(prefix)}
     except FileNotFoundError:
         raise SurveyFormatError(
             f"{path}: no front-end measurements (run `tunnelgraph frontend`)"
@@ -157,11 +158,23 @@ def load_measurement_arrays(survey_root: str | Path) -> dict[str, np.ndarray]:
 
 def load_results(survey_root: str | Path) -> tuple[FrontendResult, FrontendResult | None]:
     """The raw and stabilised registration results stored by `write_measurements`."""
-    z = load_measurement_arrays(survey_root)
+    return results_from_arrays(load_measurement_arrays(survey_root), survey_root)
+
+
+def results_from_arrays(
+    z: dict[str, np.ndarray], survey_root: str | Path
+) -> tuple[FrontendResult, FrontendResult | None]:
+    """`load_results` on arrays already read by `load_measurement_arrays`."""
     raw = _result(z, "raw")
     if raw is None:
         raise SurveyFormatError(f"{Path(survey_root) / FOLDER / FILE}: raw_qTp: missing array")
     return raw, _result(z, "stab")
+
+
+def load_direction_windows(survey_root: str | Path) -> dict[str, tuple[DirectionWindow, ...]]:
+    """Only the travel-direction windows per variant (reads just their arrays)."""
+    z = load_measurement_arrays(survey_root, prefix="dir_")
+    return {v: direction_windows(z, v) for v in ("raw", "stab") if f"dir_{v}_window" in z}
 
 
 def direction_windows(z: dict[str, np.ndarray], variant: str) -> tuple[DirectionWindow, ...]:
