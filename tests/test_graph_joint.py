@@ -4,6 +4,7 @@ variant) on constructed straight and curved surveys."""
 import numpy as np
 import pytest
 from test_graph import factor_jacobians_match_numerical, numerical_jacobians, rand_pose
+from test_graph_families import NATIVE_ONLY
 from test_sequential import result, ring, wRp
 
 from tunnelgraph import geometry as geo
@@ -13,12 +14,8 @@ from tunnelgraph.survey import CycleInfo
 pytest.importorskip("gtsam")
 
 ONLY_LINEARITY = dict(  # registrations, hover, hand-off and the family under test
-    telemetry_odometry=False,
-    section_bias=False,
-    section_scale=False,
-    odometry_scale=False,
+    **NATIVE_ONLY,
     landmarks=False,
-    marginals=False,
     joint_linearity_step_m=0.2,
     joint_linearity_length_m=0.8,
 )

@@ -366,12 +366,11 @@ def joint_samples(
                 out.append(int(fr[j]))
         return out
 
-    before = frames[frames < a]
-    after = frames[frames > b]
-    pa = np.array([pos[int(i)] for i in before]) if before.size else np.zeros((0, 3))
-    pb = np.array([pos[int(i)] for i in after]) if after.size else np.zeros((0, 3))
-    near_a = before[np.linalg.norm(pa - pos[a], axis=1) <= 2 * length] if before.size else before
-    near_b = after[np.linalg.norm(pb - pos[b], axis=1) <= 2 * length] if after.size else after
+    def near(fr: NDArray[np.int64], ref: int) -> NDArray[np.int64]:
+        P = np.array([pos[int(i)] for i in fr]).reshape(-1, 3)
+        return fr[np.linalg.norm(P - pos[ref], axis=1) <= 2 * length]
+
+    near_a, near_b = near(frames[frames < a], a), near(frames[frames > b], b)
     return side(np.r_[near_a, a], a)[::-1] + [a] + side(np.r_[b, near_b], b)
 
 
