@@ -1,61 +1,128 @@
-"""Laser-line extraction benchmark: accuracy (RMS distance of the centres to the true centre
-curve) and speed of the radial grey barycentre and Steger's detector on rendered rings.
+"""Laser-line extraction benchmark on rendered frames: accuracy against the renderer's true
+centre line and speed, per camera, method and compression.
 
-    .venv/bin/python tools/bench_laserline.py [--repeat 3]
+    .venv/bin/python tools/bench_laserline.py [--config configs/sim/paper_model_tunnel.yaml]
+        [--frames 6] [--repeat 3]
 
-Rings are rendered as in tests/test_laserline.py (a Gaussian cross-profile across a wavy
-circle on a dark background, white noise, optional saturation), at the registration camera's
-full resolution (2720 x 1530) and the fisheye's (2880 x 2880). Timings are single-process wall
-clock; target (issue 7): >= 30 frames/s at the registration camera's resolution on one core.
+Frames of both cameras are rendered (`render.py`, the config's resolution: the real sizes for
+the paper config) at `--frames` instants spread over the survey, then JPEG-compressed at the
+render config's quality and decoded again, as the video chapters are. For each frame the
+extracted centres are compared with the true centre line (distance to the densified polyline);
+"matched" counts centres within 3 px of it, the RMS is over those, and "outliers" counts the
+others. Timings are single-process wall clock of `laser_centres` on a decoded frame (decoding
+itself not included); target (issue 7): >= 30 frames/s at the registration camera's full
+resolution on one core.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
+from dataclasses import replace
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from tunnelgraph.config import load_config
+from tunnelgraph.laserline import LineSettings, laser_centres
+from tunnelgraph.media import build_scene, exposure_on, look_from_config
+from tunnelgraph.render import LaserView, arm_mask, densify, render_view
+from tunnelgraph.simulate import (
+    body_T_cameras,
+    build_cameras,
+    build_lasers,
+    build_motion,
+    build_tunnel,
+    place_landmarks,
+    plan_timeline,
+    ring_world,
+)
 
-import test_laserline as T  # noqa: E402
-from test_laserline import normal_error  # noqa: E402
 
-from tunnelgraph.laserline import radial_centres, steger_centres  # noqa: E402
-
-
-def ring_image(shape, peak, sigma, noise, clip, seed=0):
-    T.C = np.array([shape[1] / 2, shape[0] / 2])
-    return T.render(peak=peak, sigma=sigma, noise=noise, clip=clip, seed=seed, shape=shape)
+def truth_distance(uv: np.ndarray, line: np.ndarray) -> np.ndarray:
+    if len(uv) == 0 or len(line) < 2:
+        return np.full(len(uv), np.inf)
+    d, _ = cKDTree(densify(line, closed=False, step=0.05)).query(uv)
+    return d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="configs/sim/paper_model_tunnel.yaml")
+    ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    print("| image | line sigma px | noise | saturated | method | centres | RMS px | ms/frame |")
-    print("|---|---|---|---|---|---|---|---|")
-    for shape in ((1530, 2720), (2880, 2880)):
-        for sigma, noise, clip in ((1.5, 2.0, None), (1.5, 8.0, None), (3.0, 2.0, 120.0)):
-            img = ring_image(shape, 200.0, sigma, noise, clip)
-            for name, fn in (
-                ("barycentre", lambda im: radial_centres(im, T.C, 200, 360, n_rays=720)),
-                ("steger", lambda im, s=sigma * (2 if clip else 1): steger_centres(im, s, 5.0)),
-            ):
-                fn(img)  # warm-up (imports, caches)
-                t = time.perf_counter()
+    cfg = load_config(args.config).simulation
+    tunnel = build_tunnel(cfg)
+    p_cam, _, q_cam, _ = build_cameras(cfg)
+    laser, _ = build_lasers(cfg)
+    bTp, bTq = body_T_cameras(cfg)
+    tl = plan_timeline(cfg)
+    motion = build_motion(cfg, tunnel, tl)
+    ids, wTm, _ = place_landmarks(cfg, tunnel, tl)
+    scene = build_scene(cfg, tunnel, ids, wTm)
+    look = look_from_config(cfg.render)
+    sectors = np.array(
+        [
+            [np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2]
+            for s in cfg.measurement_camera.body_occlusion
+        ]
+    )
+    arms = arm_mask(p_cam, sectors)
+    times = np.linspace(0.05, 0.95, args.frames) * tl.duration
+    phi = 2 * np.pi * np.arange(cfg.render.ring_points) / cfg.render.ring_points
+    frames = {"measurement": [], "registration": []}
+    for k, t in enumerate(times):
+        wTp = motion.measurement(np.array([t]))[0] @ bTp
+        wTq = motion.registration(np.array([t]))[0] @ bTq
+        ring = ring_world(tunnel, wTp[None], laser, phi[None])[0]
+        n_w = wTp[:3, :3] @ np.asarray(laser.normal)
+        o_w = wTp[:3, :3] @ (np.asarray(laser.normal) * laser.offset) + wTp[:3, 3]
+        on = float(exposure_on(cfg, np.array([t]))[0])
+        view = LaserView(np.nan_to_num(ring), np.isfinite(ring).all(axis=1), o_w, n_w, on)
+        for cam, T, a, name in (
+            (p_cam, wTp, arms, "measurement"),
+            (q_cam, wTq, None, "registration"),
+        ):
+            img, line = render_view(cam, T, scene, look, view, 100 + k, a)
+            if a is not None:
+                iv = np.clip(np.round(line).astype(int), 0, [cam.width - 1, cam.height - 1])
+                line = line[~a[iv[:, 1], iv[:, 0]]]
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.render.jpeg_quality])
+            frames[name].append((cv2.imdecode(buf, cv2.IMREAD_COLOR), line))
+    print(f"config {args.config}: {args.frames} frames per camera, JPEG q{cfg.render.jpeg_quality}")
+    print(
+        "| camera | size | method | centres/frame | matched | outliers | RMS px | ms/frame | fps |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    base = LineSettings()
+    for name, cam in (("registration", q_cam), ("measurement", p_cam)):
+        r_img = 0.5 * min(cam.width, cam.height)
+        centre = (cam.cx, cam.cy) if name == "measurement" else None
+        rr = (0.05 * r_img, r_img) if name == "measurement" else None
+        for method in ("barycentre", "steger"):
+            s = replace(base, method=method)
+            errs, n_out, n_all, dt = [], 0, 0, 0.0
+            for img, line in frames[name]:
+                laser_centres(img, s, centre, rr)  # warm-up
+                t0 = time.perf_counter()
                 for _ in range(args.repeat):
-                    got = fn(img)
-                ms = 1000 * (time.perf_counter() - t) / args.repeat
-                e = normal_error(got.uv)
-                rms = float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
-                print(
-                    f"| {shape[1]}x{shape[0]} | {sigma} | {noise} | {clip is not None} | {name} "
-                    f"| {len(got.uv)} | {rms:.3f} | {ms:.0f} |",
-                    flush=True,
-                )
+                    res = laser_centres(img, s, centre, rr)
+                dt += (time.perf_counter() - t0) / args.repeat
+                d = truth_distance(res.uv, line)
+                errs.append(d[d < 3.0])
+                n_out += int(np.sum(d >= 3.0))
+                n_all += len(d)
+            e = np.concatenate(errs)
+            nf = len(frames[name])
+            ms = 1000 * dt / nf
+            rms = np.sqrt(np.mean(e**2))
+            print(
+                f"| {name} | {cam.width}x{cam.height} | {method} | {n_all / nf:.0f} "
+                f"| {len(e)} | {n_out} | {rms:.3f} | {ms:.0f} | {1000 / ms:.0f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

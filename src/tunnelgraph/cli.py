@@ -37,8 +37,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     resolved = cfg.model_copy(update={"simulation": sim_cfg})
     n = int(plan_timeline(sim_cfg).duration * sim_cfg.measurement_camera.fps) + 1
     t0 = time.perf_counter()
-    with tqdm(total=n, unit="frame", desc="simulate", disable=args.quiet or None) as bar:
-        sim = simulate_survey(resolved, out, Path(args.config).stem, args.force, bar.update)
+    rendering = sim_cfg.render.enabled
+    with (
+        tqdm(total=n, unit="frame", desc="simulate", disable=args.quiet or None) as bar,
+        tqdm(
+            total=n, unit="frame", desc="render", disable=(args.quiet or not rendering) or None
+        ) as rbar,
+    ):
+        sim = simulate_survey(
+            resolved, out, Path(args.config).stem, args.force, bar.update, rbar.update
+        )
     f = sim.survey.frames
     log.info(
         "wrote %s: %d frames, %d cycles, %d registration and %d measurement laser pixels, "
@@ -73,10 +81,22 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
         fe = cfg.frontend.model_copy(update={"workers": args.workers})
         cfg = cfg.model_copy(update={"frontend": fe})
     passes = 2 if cfg.frontend.stabilization.enabled else 1
-    with tqdm(
-        total=survey.frames.n * passes, unit="frame", desc="frontend", disable=args.quiet or None
-    ) as bar:
-        m = frontend_survey(cfg, survey, bar.update)
+    media = bool(survey.media) and cfg.frontend.media.source != "pixels"
+    with (
+        tqdm(
+            total=2 * survey.frames.n,
+            unit="frame",
+            desc="extract",
+            disable=(args.quiet or not media) or None,
+        ) as mbar,
+        tqdm(
+            total=survey.frames.n * passes,
+            unit="frame",
+            desc="frontend",
+            disable=args.quiet or None,
+        ) as bar,
+    ):
+        m = frontend_survey(cfg, survey, bar.update, mbar.update)
     ok = float(m.raw.ok.mean())
     log.info(
         "wrote %s: %d frames, %.1f %% registered, %d landmark observations in %.1f s",

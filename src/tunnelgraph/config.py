@@ -296,6 +296,44 @@ class TelemetryConfig(Model):
     range_max_m: Pos = Field(12.0, description="rangefinder maximum distance (m)")
 
 
+class RenderConfig(Model):
+    """Camera frames rendered from the true scene (`render.py`); off by default."""
+
+    enabled: bool = Field(False, description="also render both cameras' frames (media/)")
+    format: Literal["video", "images"] = Field(
+        "video", description="video chapters of `chapter_frames` frames, or JPEG images"
+    )
+    codec: Literal["mjpg", "mp4v"] = Field(
+        "mjpg",
+        description="video codec: Motion-JPEG .avi at jpeg_quality, or MPEG-4 part 2 .mp4 at "
+        "OpenCV's fixed bitrate (blurs the markers' corners to ~1 px)",
+    )
+    jpeg_quality: int = Field(92, ge=10, le=100, description="JPEG quality (images, mjpg)")
+    chapter_frames: int = Field(128, ge=16, description="frames per video chapter / work unit")
+    registration_delay_s: float = Field(
+        0.0, description="the registration camera starts recording this much later (s)"
+    )
+    exposure_s: NonNeg = Field(0.008, description="exposure time (s); the blink is integrated")
+    ring_points: int = Field(1440, ge=64, description="ring samples drawn per frame")
+    laser_peak_dn: Pos = Field(2500.0, description="line brightness at 1 m from the laser (DN)")
+    line_thickness_m: Pos = Field(0.01, description="laser sheet thickness on the lining (m)")
+    lining_albedo: Pos = Field(0.35, description="mean lining albedo")
+    texture_contrast: NonNeg = Field(0.25, description="relative albedo variation")
+    ambient_dn: NonNeg = Field(8.0, description="light without lamps (DN at albedo 1)")
+    lamp_spacing_m: Pos = Field(10.0, description="lamps on alternate walls every ... (m)")
+    lamp_angle_deg: float = Field(
+        25.0, description="lamp polar angle about the profile centre on the left wall (deg)"
+    )
+    lamp_power: NonNeg = Field(2500.0, description="lamp light at 1 m (DN at albedo 1)")
+    sign_spacing_m: NonNeg = Field(
+        7.0, description="green exit signs on the walls every ... (m); 0 = none"
+    )
+    blur_px: NonNeg = Field(0.7, description="optical blur (px, Gaussian sigma)")
+    read_noise_dn: NonNeg = Field(1.5, description="sensor read noise (DN)")
+    shot_gain: NonNeg = Field(0.08, description="shot-noise variance per DN")
+    grid_px: int = Field(24, ge=4, description="lining ray grid spacing (px)")
+
+
 class SimulationConfig(Model):
     seed: int = Field(7, ge=0, description="seed of every random draw")
     tunnel: TunnelConfig = Field(default_factory=TunnelConfig)
@@ -307,6 +345,7 @@ class SimulationConfig(Model):
     landmarks: LandmarkConfig = Field(default_factory=LandmarkConfig)
     checkpoints: CheckpointConfig = Field(default_factory=CheckpointConfig)
     telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    render: RenderConfig = Field(default_factory=RenderConfig, description="rendered frames")
     workers: int = Field(2, ge=1, le=64, description="processes for ray casting (same bytes)")
 
     @model_validator(mode="after")
@@ -405,6 +444,32 @@ class FrontendTelemetryConfig(Model):
     range_noise_m: NonNeg = Field(0.01, description="rangefinder noise (m)")
 
 
+class MediaConfig(Model):
+    """Extraction from camera frames (surveys with `files.media`; `laserline.py`, `sync.py`)."""
+
+    source: Literal["auto", "pixels", "media"] = Field(
+        "auto", description="auto: the frames when the survey has media, else its pixel lists"
+    )
+    method: Literal["barycentre", "steger"] = Field(
+        "barycentre", description="sub-pixel line centre across the line"
+    )
+    rays: int = Field(720, ge=32, description="line centres sought per ring (radial rays)")
+    min_score_dn: Pos = Field(12.0, description="laser colour score G - max(R, B) threshold")
+    min_area_px: int = Field(6, ge=1, description="smaller connected components are dropped")
+    max_width_px: Pos = Field(
+        8.0, description="components wider than this (area / length) are blobs, dropped"
+    )
+    laser_on_fraction: float = Field(
+        0.3, gt=0, lt=1, description="laser on when a frame has this fraction of the median count"
+    )
+    sync_search_s: tuple[float, float] = Field(
+        (-4.0, 4.0), description="camera offsets searched (s); keep within half a blink period"
+    )
+    registration_offset_s: float | None = Field(
+        None, description="registration camera clock minus measurement camera's; null = blink"
+    )
+
+
 class FrontendConfig(Model):
     lightsection: LightSectionConfig = Field(default_factory=LightSectionConfig)
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
@@ -412,6 +477,7 @@ class FrontendConfig(Model):
     stabilization: StabilizationConfig = Field(default_factory=StabilizationConfig)
     direction: DirectionConfig = Field(default_factory=DirectionConfig)
     telemetry: FrontendTelemetryConfig = Field(default_factory=FrontendTelemetryConfig)
+    media: MediaConfig = Field(default_factory=MediaConfig)
     workers: int = Field(2, ge=1, le=64, description="processes for the per-frame work")
 
 

@@ -137,3 +137,149 @@ def steger_centres(img: ArrayLike, sigma: float, threshold: float) -> LineCentre
     vv, uu = np.nonzero(ok)
     uv = np.stack([uu + (t * nu)[ok], vv + (t * nv)[ok]], axis=1)
     return LineCentres(uv, -lam[ok])
+
+
+# --- colour frames ---
+
+
+@dataclass(frozen=True)
+class LineSettings:
+    """Laser-line extraction from colour frames (see `laser_centres`)."""
+
+    method: str = "barycentre"  # or "steger"
+    rays: int = 720
+    min_score_dn: float = 12.0
+    min_area_px: int = 6
+    max_width_px: float = 8.0
+
+
+def laser_score(bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The colour test: G - max(R, B) (saturating at 0), high only on green light. Grey lining,
+    white or warm lamps and black-and-white markers score ~0."""
+    import cv2
+
+    b, g, r = cv2.split(bgr)
+    return cv2.subtract(g, cv2.max(r, b))
+
+
+def line_mask(score: NDArray[np.uint8], s: LineSettings) -> NDArray[np.bool_]:
+    """`line_and_blobs`' line pixels."""
+    return line_and_blobs(score, s)[0]
+
+
+def line_and_blobs(
+    score: NDArray[np.uint8], s: LineSettings
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Pixels of the line-like parts of score > min_score_dn, and of the blobs cut out.
+
+    Blobs (green signs, a reflection) are cut out first: pixels farther than max_width_px / 2
+    from the background are blob cores, and the cores grown by that distance are removed, so a
+    line touching a blob loses only the blob's footprint. Of the connected components left,
+    those smaller than min_area_px (noise) or less than three times longer (bounding box) than
+    wide (twice their largest distance to the background) are dropped."""
+    import cv2
+
+    none = np.zeros(score.shape, bool)
+    m = (score > s.min_score_dn).astype(np.uint8)
+    if not m.any():
+        return none, none
+    dt = cv2.distanceTransform(m, cv2.DIST_L2, 3)
+    half = 0.5 * s.max_width_px
+    core = (dt > half).astype(np.uint8)
+    blob = none
+    if core.any():
+        k = 2 * int(np.ceil(half)) + 3
+        grown = cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        m &= 1 - grown
+        blob = grown.astype(bool)
+    n, lab, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return none, blob
+    vv, uu = np.nonzero(m)
+    width = np.zeros(n)
+    np.maximum.at(width, lab[vv, uu], 2.0 * dt[vv, uu])
+    area = st[:, cv2.CC_STAT_AREA]
+    length = np.maximum(st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT])
+    keep = (area >= s.min_area_px) & (length >= 3.0 * width)
+    keep[0] = False
+    return keep[lab], blob
+
+
+def polar_centres(
+    uv: ArrayLike,
+    weight: ArrayLike,
+    centre: ArrayLike,
+    n_rays: int = 720,
+    max_spread_px: float = 4.0,
+) -> LineCentres:
+    """One line centre per angular bin of `n_rays` around `centre` (u, v): the barycentre of
+    the bin's line pixels uv (N, 2) weighted by `weight` (N,) (the score). It uses the line's
+    pixels only (no resampling, so its cost is the line's length, not the frame's size). A bin
+    whose pixels spread more than `max_spread_px` along the bin's ray (weighted RMS about
+    their mean radius: across the line for a ring around the centre) holds two crossings or a
+    blob and gives no centre."""
+    p = np.asarray(uv, float).reshape(-1, 2)
+    w = np.asarray(weight, float).reshape(-1)
+    c = np.asarray(centre, float).reshape(2)
+    if p.shape[0] == 0:
+        return LineCentres(np.zeros((0, 2)), np.zeros(0))
+    du, dv = p[:, 0] - c[0], p[:, 1] - c[1]
+    b = (np.floor(np.mod(np.arctan2(dv, du), 2 * np.pi) / (2 * np.pi) * n_rays)).astype(int)
+    b = np.minimum(b, n_rays - 1)
+    rho = np.hypot(du, dv)
+    sw = np.bincount(b, w, n_rays)
+    ok = sw > 0
+    inv = 1.0 / np.where(ok, sw, 1.0)
+    cu = np.bincount(b, w * p[:, 0], n_rays) * inv
+    cv = np.bincount(b, w * p[:, 1], n_rays) * inv
+    mean_r = np.bincount(b, w * rho, n_rays) * inv
+    var = np.bincount(b, w * rho * rho, n_rays) * inv - mean_r**2
+    ok &= var <= max_spread_px**2
+    peak = sw / np.maximum(np.bincount(b, None, n_rays), 1)
+    return LineCentres(np.stack([cu, cv], axis=1)[ok], peak[ok])
+
+
+def laser_centres(
+    bgr: NDArray[np.uint8],
+    s: LineSettings,
+    centre: ArrayLike | None = None,
+    r_range: tuple[float, float] | None = None,
+) -> LineCentres:
+    """Sub-pixel laser centres (N, 2) of one colour frame (BGR uint8).
+
+    Colour test and blob filtering (`line_mask`), grown by 2 px so that the line's flanks
+    count; then the centre across the line: the score barycentre in `rays` angular bins around
+    `centre` (default: the score-weighted centroid of the line pixels, inside the ring;
+    `polar_centres`), or Steger's detector. Pixels outside the radii `r_range` about the centre
+    are ignored."""
+    import cv2
+
+    if bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise TunnelgraphError(
+            f"laser_centres: expected an (H, W, 3) colour frame, got {bgr.shape}"
+        )
+    score = laser_score(bgr)
+    mask, blob = line_and_blobs(score, s)
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8))
+    if blob.any():
+        grown[blob] = 0
+    if s.method == "steger":
+        img = np.where(grown > 0, score, 0).astype(np.float64)
+        res = steger_centres(img, sigma=1.2, threshold=2.0)
+        iv = np.round(res.uv).astype(int)
+        keep = mask[iv[:, 1], iv[:, 0]] if len(iv) else np.zeros(0, bool)
+        return LineCentres(res.uv[keep], res.strength[keep])
+    pts = cv2.findNonZero(grown)
+    if pts is None:
+        return LineCentres(np.zeros((0, 2)), np.zeros(0))
+    uv = pts.reshape(-1, 2)
+    w = score[uv[:, 1], uv[:, 0]].astype(np.float64)
+    uv = uv.astype(np.float64)
+    if centre is None:
+        centre = (w @ uv) / max(float(w.sum()), 1e-9)
+    c = np.asarray(centre, float)
+    if r_range is not None:
+        r2 = np.sum((uv - c) ** 2, axis=1)
+        keep = (r2 >= r_range[0] ** 2) & (r2 <= r_range[1] ** 2)
+        uv, w = uv[keep], w[keep]
+    return polar_centres(uv, w, c, s.rays)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .config import Config, config_to_yaml
-from .errors import SurveyFormatError
+from .errors import SurveyFormatError, TunnelgraphError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
 from .frontend import FrontendResult
 from .graph import GraphSettings, LandmarkRays, Odometry, calibrated_sections, gravity_in_camera
@@ -37,30 +37,124 @@ def simulate_survey(
     name: str,
     force: bool = False,
     progress: Callable[[int], None] | None = None,
+    render_progress: Callable[[int], None] | None = None,
 ) -> SimulatedSurvey:
-    """Simulate `cfg.simulation` into the survey folder `out` (with the resolved config)."""
+    """Simulate `cfg.simulation` into the survey folder `out` (with the resolved config); with
+    `simulation.render.enabled` also render both cameras' frames into out/media/."""
+    import dataclasses
+    import shutil
+    import tempfile
+
     from .simulate import simulate
     from .survey import write_survey
 
     sim = simulate(cfg.simulation, name=name, progress=progress)
     extra = dict(sim.tlogs)
     extra["ground_truth/config.resolved.yaml"] = config_to_yaml(cfg).encode()
-    write_survey(out, sim.survey, sim.truth, extra_files=extra, force=force)
-    return sim
+    if not cfg.simulation.render.enabled:
+        write_survey(out, sim.survey, sim.truth, extra_files=extra, force=force)
+        return sim
+    from .media import render_media
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.render.", dir=out.parent))
+    try:
+        (tmp / "media").mkdir()
+        t = sim.truth
+        extra |= render_media(
+            cfg.simulation,
+            sim.survey,
+            t.wTp,
+            t.landmark_ids,
+            t.landmark_wTm,
+            t.landmark_corners,
+            tmp,
+            render_progress,
+        )
+        media = tmp / "media"
+        survey = dataclasses.replace(
+            sim.survey,
+            media={c: Path("media") / c for c in ("measurement", "registration")},
+            calibration_files={
+                c: Path("media") / f"{c}.yaml" for c in ("measurement", "registration")
+            },
+        )
+        write_survey(out, survey, t, extra_files=extra, force=force, extra_dirs={"media": media})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dataclasses.replace(sim, survey=survey)
 
 
 def frontend_survey(
-    cfg: Config, survey: Survey, progress: Callable[[int], None] | None = None
+    cfg: Config,
+    survey: Survey,
+    progress: Callable[[int], None] | None = None,
+    media_progress: Callable[[int], None] | None = None,
 ) -> Measurements:
     """Run the front-end on a loaded survey and write SURVEY/frontend/ (measurements.npz,
-    summary.yaml, the resolved config)."""
+    summary.yaml, the resolved config). A survey with media (and `frontend.media.source` auto or
+    media) is first extracted from its frames (`media.extract_media`); SURVEY/frontend/media.yaml
+    then records the cameras' sync and the extraction counts."""
+    import dataclasses
+
+    import yaml
+
     from .frontend import run_frontend, settings_from_config
+    from .io.atomic import write_bytes_atomic
     from .io.measurements import write_measurements
 
+    src = cfg.frontend.media.source
+    if src == "media" and not survey.media:
+        raise TunnelgraphError(
+            f"{survey.root}: frontend.media.source is 'media' but the survey has no media"
+        )
+    record = None
+    if survey.media and src != "pixels":
+        from .media import extract_media
+
+        ex = extract_media(survey, cfg.frontend.media, cfg.frontend.workers, media_progress)
+        survey = dataclasses.replace(survey, frames=ex.frames)
+        record = media_record(ex)
     m = run_frontend(survey, settings_from_config(cfg.frontend), progress=progress)
     resolved = cfg.model_copy(update={"survey": Path(survey.root)})
     write_measurements(survey.root, m, config_to_yaml(resolved))
+    media_yaml = Path(survey.root) / "frontend" / "media.yaml"
+    if record is not None:
+        write_bytes_atomic(media_yaml, yaml.safe_dump(record, sort_keys=False).encode())
+    else:
+        media_yaml.unlink(missing_ok=True)
     return m
+
+
+def media_record(ex: Any) -> dict[str, Any]:
+    """What the media extraction found, for SURVEY/frontend/media.yaml."""
+    s = ex.sync
+    c = ex.counts
+    return {
+        "registration_offset_s": float(ex.offset_s),
+        "registration_offset_frames": int(ex.offset_frames),
+        "sync": None
+        if s is None
+        else {
+            "offset_s": s.offset_s,
+            "std_error_s": s.std_error_s,
+            "interval_s": s.interval_s,
+            "edges_used": s.edges_used,
+            "edges_measurement": s.edges_a,
+            "edges_registration": s.edges_b,
+            "ambiguous": s.ambiguous,
+        },
+        "frames": {k: int(v.size) for k, v in c.items()},
+        "median_centres_per_frame": {
+            k: float(np.median(v)) if v.size else 0.0 for k, v in c.items()
+        },
+        "laser_on_frames": {
+            "measurement": int(ex.frames.laser_on.sum()),
+            "registration": int(ex.laser_on_registration.sum()),
+        },
+        "landmark_detections": int(ex.frames.lm_id.size),
+    }
 
 
 def sequential_settings(cfg: Config) -> SequentialSettings:

@@ -133,6 +133,8 @@ class Survey:
     frames: Frames
     telemetry: dict[str, Path] = field(default_factory=dict)
     telemetry_clock_offset_s: dict[str, float | None] = field(default_factory=dict)
+    media: dict[str, Path] = field(default_factory=dict)  # camera frames (io/media.py)
+    calibration_files: dict[str, Path] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -228,7 +230,27 @@ def manifest_dict(s: Survey) -> dict[str, Any]:
             },
         },
         "telemetry_clock_offset_s": dict(s.telemetry_clock_offset_s),
-    }
+    } | (
+        {
+            "media": {
+                k: {
+                    "frames": _rel(v, s.root),
+                    **(
+                        {"calibration": _rel(s.calibration_files[k], s.root)}
+                        if k in s.calibration_files
+                        else {}
+                    ),
+                }
+                for k, v in s.media.items()
+            }
+        }
+        if s.media
+        else {}
+    )
+
+
+def _rel(p: Path, root: Path) -> str:
+    return os.path.relpath(p, root) if Path(p).is_absolute() else str(p)
 
 
 class _Reader:
@@ -541,6 +563,32 @@ def load_survey(root: str | Path) -> Survey:
                 f"telemetry_clock_offset_s.{name}", "expected 'measurement' or 'registration'"
             )
         offsets[name] = None if v is None else r.get(f"telemetry_clock_offset_s.{name}", float)
+    media: dict[str, Path] = {}
+    calib: dict[str, Path] = {}
+    for name, entry in (r.get("media", dict, optional=True) or {}).items():
+        key = f"media.{name}"
+        if name not in ("measurement", "registration"):
+            raise r.fail(key, "expected 'measurement' or 'registration'")
+        p = root / str(r.get(f"{key}.frames", str))
+        if not p.exists():
+            raise r.fail(f"{key}.frames", f"{p} not found")
+        media[name] = p
+        if isinstance(entry, dict) and entry.get("calibration") is not None:
+            from .io.media import read_calibration
+
+            c = root / str(r.get(f"{key}.calibration", str))
+            if not c.is_file():
+                raise r.fail(f"{key}.calibration", f"file {c} not found")
+            calib[name] = c
+            cam = read_calibration(
+                c, "opencv_fisheye" if name == "measurement" else "opencv_pinhole"
+            )
+            if name == "measurement":
+                meas = cam
+            else:
+                reg = cam
+    if media and set(media) != {"measurement", "registration"}:
+        raise r.fail("media", "needs both cameras, measurement and registration")
     return Survey(
         root=root,
         name=str(data.get("name", root.name)),
@@ -556,6 +604,8 @@ def load_survey(root: str | Path) -> Survey:
         frames=frames,
         telemetry=tele,
         telemetry_clock_offset_s=offsets,
+        media=media,
+        calibration_files=calib,
     )
 
 
@@ -610,12 +660,14 @@ def write_survey(
     truth: Truth | None,
     extra_files: dict[str, bytes] | None = None,
     force: bool = False,
+    extra_dirs: dict[str, Path] | None = None,
 ) -> Path:
     """Write a complete survey folder atomically.
 
     Everything goes into a temporary sibling folder first, which then replaces `root`; an
     existing `root` is only removed (with `force`) after the new folder is complete.
-    `extra_files` maps relative paths (e.g. telemetry logs) to their bytes.
+    `extra_files` maps relative paths (e.g. telemetry logs) to their bytes; `extra_dirs` maps
+    relative paths to finished folders (e.g. rendered media) moved in before the swap.
     """
     root = Path(root)
     if root.exists() and not force:
@@ -633,6 +685,9 @@ def write_survey(
         files.update(extra_files or {})
         for rel, data in sorted(files.items()):
             write_bytes_atomic(tmp / rel, data)
+        for rel, src in sorted((extra_dirs or {}).items()):
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, tmp / rel)
         if root.exists():
             old = root.with_name(f".{root.name}.old")
             if old.exists():

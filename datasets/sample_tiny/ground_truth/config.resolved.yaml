@@ -19,6 +19,16 @@ frontend:
     flow_velocity_noise_mps: 0.02
     flow_scale_error: 0.02
     range_noise_m: 0.01
+  media:
+    source: auto
+    method: barycentre
+    rays: 720
+    min_score_dn: 12.0
+    min_area_px: 6
+    max_width_px: 8.0
+    laser_on_fraction: 0.3
+    sync_search_s: [-4.0, 4.0]
+    registration_offset_s: null
   workers: 2
 solve:
   methods: [none, sequential, graph]
@@ -122,5 +132,9 @@ simulation:
     flow_scale_error: 0.02
     range_noise_m: 0.01
     range_max_m: 12.0
+  render: {enabled: false, format: video, codec: mjpg, jpeg_quality: 92, chapter_frames: 128, registration_delay_s: 0.0,
+    exposure_s: 0.008, ring_points: 1440, laser_peak_dn: 2500.0, line_thickness_m: 0.01, lining_albedo: 0.35,
+    texture_contrast: 0.25, ambient_dn: 8.0, lamp_spacing_m: 10.0, lamp_angle_deg: 25.0, lamp_power: 2500.0,
+    sign_spacing_m: 7.0, blur_px: 0.7, read_noise_dn: 1.5, shot_gain: 0.08, grid_px: 24}
   workers: 1
 survey: null

@@ -1,0 +1,553 @@
+"""Surveys as camera frames (issue 7): rendering them in the simulator, and extracting the
+front-end's pixel lists back from them.
+
+Rendering (`render_media`, `tunnelgraph simulate` with `simulation.render.enabled`): both
+cameras' frames from the true geometry (`render.py`), written under SURVEY/media/ as MPEG-4
+chapters or JPEG images with an OpenCV calibration file per camera (the *assumed* calibration,
+as a user has it), and the pixel-level truth in SURVEY/ground_truth/pixels.npz (the laser's
+centre line per frame and camera, the markers' corners). The registration camera may start
+recording later (`registration_delay_s`): its frame k is taken at k / fps + delay on the
+measurement camera's clock, so the two videos are offset as real recordings are.
+
+Extraction (`extract_media`, the front-end on a survey with `files.media`): per frame, the laser
+centres (`laserline.laser_centres`) and, in the registration camera, the ArUco corners; the
+laser's blink seen by both cameras gives their time offset (`sync.estimate_offset`), and each
+measurement frame is paired with the registration frame nearest in time. The result is the
+survey's `Frames` with pixel lists, so every later stage runs unchanged.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import geometry as geo
+from .cameras import FisheyeCamera, PinholeCamera
+from .config import MediaConfig, RenderConfig, SimulationConfig
+from .errors import TunnelgraphError
+from .io import media as mio
+from .laserline import LineSettings, laser_centres
+from .render import LaserView, Look, Marker, Scene, arm_mask, aruco_sheet, make_scene, render_view
+from .survey import Frames, LaserPlane, Survey
+from .sync import SyncResult, estimate_offset
+from .tunnel import Tunnel, line_of_sight_clear
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+CAMERAS = ("measurement", "registration")
+
+
+# --- rendering ---
+
+
+def look_from_config(r: RenderConfig) -> Look:
+    return Look(
+        laser_peak_dn=r.laser_peak_dn,
+        line_thickness_m=r.line_thickness_m,
+        lining_albedo=r.lining_albedo,
+        texture_contrast=r.texture_contrast,
+        ambient_dn=r.ambient_dn,
+        lamp_power=r.lamp_power,
+        blur_px=r.blur_px,
+        read_noise_dn=r.read_noise_dn,
+        shot_gain=r.shot_gain,
+        grid_px=r.grid_px,
+    )
+
+
+def build_scene(cfg: SimulationConfig, tunnel: Tunnel, ids: Array, wTm: Array) -> Scene:
+    """Lamps on alternate walls, exit signs, and the printed markers at their true poses."""
+    r = cfg.render
+    s0 = cfg.flight.start_chainage_m - 15.0
+    s1 = cfg.flight.start_chainage_m + cfg.tunnel.length + 15.0
+
+    def wall_points(spacing: float, angle_deg: float, inset: float, phase: float) -> Array:
+        if spacing <= 0:
+            return np.zeros((0, 3))
+        s = np.arange(s0 + phase * spacing, s1, spacing)
+        ang = np.deg2rad(np.where(np.arange(len(s)) % 2 == 0, angle_deg, 180.0 - angle_deg))
+        on = tunnel.surface_point(s, ang)
+        ctr = tunnel.alignment.section_to_world(s, tunnel.profile.center_u, tunnel.profile.center_v)
+        d = ctr - on
+        return on + inset * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    lamps = wall_points(r.lamp_spacing_m, r.lamp_angle_deg, 0.15, 0.3)
+    signs = wall_points(r.sign_spacing_m, -8.0, 0.02, 0.7)
+    markers = []
+    for mid, T in zip(ids, wTm, strict=True):
+        albedo, ratio = aruco_sheet(cfg.landmarks.dictionary, int(mid))
+        h = 0.5 * cfg.landmarks.size_m * ratio
+        local = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+        # 2 mm off the lining so that the sheet is in front of its curved surface
+        markers.append(Marker(geo.transform_points(T, local) + 0.002 * T[:3, 2], albedo))
+    look = look_from_config(r)
+    return make_scene(tunnel, lamps, signs, tuple(markers), look, np.random.default_rng(cfg.seed))
+
+
+def exposure_on(cfg: SimulationConfig, t: Array) -> Array:
+    """Fraction of each exposure [t, t + exposure_s] with the laser on (the blink)."""
+    bl = cfg.laser.blink
+    if bl.period_s <= 0 or bl.off_s <= 0:
+        return np.ones(np.shape(t))
+    sub = np.asarray(t, float)[:, None] + cfg.render.exposure_s * (np.arange(16) + 0.5) / 16
+    return np.mean(np.mod(sub, bl.period_s) >= bl.off_s, axis=1)
+
+
+@dataclass(frozen=True)
+class RenderJob:
+    """One chapter: frames start .. start + n - 1 of both cameras."""
+
+    index: int
+    start: int
+    seed: int
+    scene: Scene
+    look: Look
+    p_cam: FisheyeCamera
+    q_cam: PinholeCamera
+    laser: LaserPlane
+    wTp: Array  # (n, 4, 4) measurement camera at its frame times
+    wTq: Array  # (n, 4, 4) registration camera at its frame times
+    wTp_at_q: Array  # (n, 4, 4) measurement camera (the laser) at the registration frame times
+    on_p: Array
+    on_q: Array
+    ring_points: int
+    arm_sectors: Array
+    occlusion: tuple[float, float, float]  # arcs per frame, min, max (rad)
+    marker_ids: NDArray[np.int32]
+    marker_corners: Array  # (L, 4, 3) world
+    min_side_px: float
+    out: dict[str, Path]
+    fmt: str
+    codec: str
+    fps: float
+    jpeg_quality: int
+
+
+@dataclass(frozen=True)
+class ChapterTruth:
+    p_line: list[NDArray[np.float32]]
+    q_line: list[NDArray[np.float32]]
+    lm_frame: NDArray[np.int32]
+    lm_id: NDArray[np.int32]
+    lm_corners: NDArray[np.float32]
+
+
+def _laser_view(job: RenderJob, wTp: Array, on: float, seen: NDArray[np.bool_] | None):
+    from .simulate import ring_world
+
+    phi = 2 * np.pi * np.arange(job.ring_points) / job.ring_points
+    ring = ring_world(job.scene.tunnel, wTp[None], job.laser, phi[None])[0]
+    n_w = wTp[:3, :3] @ np.asarray(job.laser.normal)
+    origin = wTp[:3, :3] @ (np.asarray(job.laser.normal) * job.laser.offset) + wTp[:3, 3]
+    ok = np.isfinite(ring).all(axis=1) if seen is None else seen & np.isfinite(ring).all(axis=1)
+    return LaserView(np.nan_to_num(ring), ok, origin, n_w, on), phi
+
+
+def render_chapter(job: RenderJob) -> ChapterTruth:
+    """Render and write one chapter of both cameras; return its pixel-level truth."""
+    rng = np.random.default_rng([job.seed, 5000 + job.index])
+    arms = arm_mask(job.p_cam, job.arm_sectors)
+    frames: dict[str, list[NDArray[np.uint8]]] = {c: [] for c in CAMERAS}
+    p_line, q_line = [], []
+    lm_f, lm_i, lm_c = [], [], []
+    n = job.wTp.shape[0]
+    rate, lo, hi = job.occlusion
+    for k in range(n):
+        f = job.start + k
+        view, _ = _laser_view(job, job.wTp[k], float(job.on_p[k]), None)
+        img, line = render_view(job.p_cam, job.wTp[k], job.scene, job.look, view, 2 * f, arms)
+        frames["measurement"].append(img)
+        # the measurement camera's truth leaves out the arms' sectors
+        keep = ~arms[
+            np.clip(np.round(line[:, 1]).astype(int), 0, arms.shape[0] - 1),
+            np.clip(np.round(line[:, 0]).astype(int), 0, arms.shape[1] - 1),
+        ]
+        p_line.append(line[keep].astype(np.float32))
+        # registration camera: occluded arcs (as the pixel-list model) and line of sight
+        view, phi = _laser_view(job, job.wTp_at_q[k], float(job.on_q[k]), None)
+        seen = view.seen.copy()
+        for _ in range(rng.poisson(rate)):
+            c, half = rng.uniform(0, 2 * np.pi), 0.5 * rng.uniform(lo, hi)
+            seen &= np.abs(np.angle(np.exp(1j * (phi - c)))) > half
+        eye = job.wTq[k, :3, 3]
+        if seen.any():
+            vis = line_of_sight_clear(job.scene.tunnel, eye, view.ring_w[seen])
+            seen[np.flatnonzero(seen)[~vis]] = False
+        view = replace(view, seen=seen)
+        img, line = render_view(job.q_cam, job.wTq[k], job.scene, job.look, view, 2 * f + 1)
+        frames["registration"].append(img)
+        q_line.append(line.astype(np.float32))
+        # marker corners in the registration camera (the same visibility as the pixel model)
+        qTw = geo.invert_pose(job.wTq[k])
+        for mid, cw in zip(job.marker_ids, job.marker_corners, strict=True):
+            normal = np.cross(cw[3] - cw[0], cw[1] - cw[0])
+            if np.dot(eye - cw.mean(axis=0), normal) <= 0:
+                continue
+            uv, ok = job.q_cam.project(geo.transform_points(qTw, cw))
+            side = np.linalg.norm(uv - np.roll(uv, -1, axis=0), axis=1).min()
+            if ok.all() and side >= job.min_side_px:
+                if line_of_sight_clear(job.scene.tunnel, eye, cw).all():
+                    lm_f.append(f)
+                    lm_i.append(int(mid))
+                    lm_c.append(uv)
+        if job.fmt == "images":
+            for cam in CAMERAS:
+                mio.write_image(job.out[cam] / f"{f:06d}.jpg", frames[cam][-1], job.jpeg_quality)
+                frames[cam].clear()
+    if job.fmt == "video":
+        for cam in CAMERAS:
+            ext = ".avi" if job.codec == "mjpg" else ".mp4"
+            mio.write_chapter(
+                job.out[cam] / f"chapter_{job.index:04d}{ext}",
+                frames[cam],
+                job.fps,
+                job.codec,
+                job.jpeg_quality,
+            )
+    return ChapterTruth(
+        p_line,
+        q_line,
+        np.array(lm_f, np.int32),
+        np.array(lm_i, np.int32),
+        np.array(lm_c, np.float32).reshape(-1, 4, 2),
+    )
+
+
+def render_media(
+    cfg: SimulationConfig,
+    survey: Survey,
+    wTp: Array,
+    marker_ids: Array,
+    marker_wTm: Array,
+    marker_corners: Array,
+    root: Path,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, bytes]:
+    """Render both cameras into root/media/ (which must exist) and return the files to add to
+    the survey: calibration files are written here too; the returned mapping holds the
+    pixel-level truth (ground_truth/pixels.npz)."""
+    from .io.atomic import npz_bytes
+    from .simulate import (
+        body_T_cameras,
+        build_cameras,
+        build_lasers,
+        build_motion,
+        build_tunnel,
+        plan_timeline,
+    )
+
+    r = cfg.render
+    tunnel = build_tunnel(cfg)
+    p_true, _, q_true, _ = build_cameras(cfg)
+    laser_true, _ = build_lasers(cfg)
+    bTp, bTq = body_T_cameras(cfg)
+    motion = build_motion(cfg, tunnel, plan_timeline(cfg))
+    times = survey.frames.time
+    t_q = times + r.registration_delay_s
+    wTq = motion.registration(t_q) @ bTq
+    wTp_q = motion.measurement(t_q) @ bTp
+    scene = build_scene(cfg, tunnel, marker_ids, marker_wTm)
+    look = look_from_config(r)
+    out = {c: root / "media" / c for c in CAMERAS}
+    for c in CAMERAS:
+        out[c].mkdir(parents=True, exist_ok=True)
+    mio.write_calibration(root / "media" / "measurement.yaml", survey.measurement_camera)
+    mio.write_calibration(root / "media" / "registration.yaml", survey.registration_camera)
+    mc, rc = cfg.measurement_camera, cfg.registration_camera
+    sectors = np.array(
+        [[np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2] for s in mc.body_occlusion]
+    ).reshape(-1, 2)
+    on_p, on_q = exposure_on(cfg, times), exposure_on(cfg, t_q)
+    step = r.chapter_frames
+    jobs = [
+        RenderJob(
+            k,
+            a,
+            cfg.seed,
+            scene,
+            look,
+            p_true,
+            q_true,
+            laser_true,
+            wTp[a : a + step],
+            wTq[a : a + step],
+            wTp_q[a : a + step],
+            on_p[a : a + step],
+            on_q[a : a + step],
+            r.ring_points,
+            sectors,
+            (
+                rc.occlusion.arcs_per_frame,
+                np.deg2rad(rc.occlusion.min_deg),
+                np.deg2rad(rc.occlusion.max_deg),
+            ),
+            np.asarray(marker_ids, np.int32),
+            np.asarray(marker_corners, float),
+            cfg.landmarks.min_side_px,
+            out,
+            r.format,
+            r.codec,
+            float(mc.fps),
+            r.jpeg_quality,
+        )
+        for k, a in enumerate(range(0, len(times), step))
+    ]
+    results: list[ChapterTruth] = []
+    if cfg.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=cfg.workers) as ex:
+            for job, res in zip(jobs, ex.map(render_chapter, jobs), strict=True):
+                results.append(res)
+                if progress:
+                    progress(job.wTp.shape[0])
+    else:
+        for job in jobs:
+            results.append(render_chapter(job))
+            if progress:
+                progress(job.wTp.shape[0])
+
+    def ragged(lists: list[NDArray[np.float32]]) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+        off = np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64)
+        arr = np.vstack(lists).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
+        return arr, off
+
+    p_px, p_off = ragged([x for res in results for x in res.p_line])
+    q_px, q_off = ragged([x for res in results for x in res.q_line])
+    truth = {
+        "p_line": p_px,
+        "p_offsets": p_off,
+        "q_line": q_px,
+        "q_offsets": q_off,
+        "q_time": t_q,
+        "lm_frame": np.concatenate([res.lm_frame for res in results]),
+        "lm_id": np.concatenate([res.lm_id for res in results]),
+        "lm_corners": np.concatenate([res.lm_corners for res in results]),
+        "registration_delay_s": np.array(r.registration_delay_s),
+    }
+    return {"ground_truth/pixels.npz": npz_bytes(truth)}
+
+
+# --- extraction ---
+
+
+def line_settings(m: MediaConfig) -> LineSettings:
+    return LineSettings(m.method, m.rays, m.min_score_dn, m.min_area_px, m.max_width_px)
+
+
+@dataclass(frozen=True)
+class ExtractJob:
+    """Frames start .. stop - 1 of one camera."""
+
+    camera: str
+    index: mio.MediaIndex
+    start: int
+    stop: int
+    line: LineSettings
+    centre: tuple[float, float] | None  # ray origin (fisheye: principal point)
+    r_range: tuple[float, float] | None
+    dictionary: str | None  # ArUco dictionary (registration camera) or None
+    size: tuple[int, int]  # (height, width) of the camera; video may pad an odd size by one
+
+
+@dataclass(frozen=True)
+class ExtractResult:
+    camera: str
+    start: int
+    centres: list[NDArray[np.float32]]
+    lm_frame: NDArray[np.int32]
+    lm_id: NDArray[np.int32]
+    lm_corners: NDArray[np.float32]
+
+
+def extract_part(job: ExtractJob) -> ExtractResult:
+    """Laser centres (and marker corners) of every frame of a work unit."""
+    from .landmarks import detect_markers
+
+    centres, lf, li, lc = [], [], [], []
+    h, w = job.size
+    for k, img in enumerate(mio.read_frames(job.index, job.start, job.stop)):
+        img = img[:h, :w]
+        res = laser_centres(img, job.line, job.centre, job.r_range)
+        centres.append(res.uv.astype(np.float32))
+        if job.dictionary is not None:
+            det = detect_markers(img, job.dictionary)
+            lf += [job.start + k] * len(det)
+            li += list(det.ids)
+            lc += list(det.corners)
+    if len(centres) != job.stop - job.start:
+        raise TunnelgraphError(
+            f"{job.index.root}: expected frames {job.start}..{job.stop - 1}, read {len(centres)}"
+        )
+    return ExtractResult(
+        job.camera,
+        job.start,
+        centres,
+        np.array(lf, np.int32),
+        np.array(li, np.int32),
+        np.array(lc, np.float32).reshape(-1, 4, 2),
+    )
+
+
+def _units(index: mio.MediaIndex, chunk: int) -> list[tuple[int, int]]:
+    """Work units: one per video file (decoding is sequential), chunks of images."""
+    out = []
+    for part in index.parts:
+        if part.video:
+            out.append((part.first, part.first + part.count))
+    if not out:
+        out = [(a, min(a + chunk, index.count)) for a in range(0, index.count, chunk)]
+    return out
+
+
+@dataclass(frozen=True)
+class MediaExtraction:
+    """The extracted survey frames, the cameras' offset and what was counted on the way."""
+
+    frames: Frames
+    sync: SyncResult | None
+    offset_s: float  # registration camera clock minus measurement camera clock, used
+    offset_frames: int  # measurement frame i is paired with registration frame i + this
+    laser_on_registration: NDArray[np.bool_]
+    counts: dict[str, NDArray[np.int64]]
+
+
+def laser_states(counts: NDArray[np.int64], fraction: float) -> NDArray[np.bool_]:
+    """Laser on where a frame has at least `fraction` of the median count of the frames with
+    any centre (the blink's off frames have none or a few)."""
+    pos = counts[counts > 0]
+    if pos.size == 0:
+        return np.zeros(counts.shape, bool)
+    return counts >= fraction * float(np.median(pos))
+
+
+def extract_media(
+    survey: Survey,
+    m: MediaConfig,
+    workers: int,
+    progress: Callable[[int], None] | None = None,
+) -> MediaExtraction:
+    """Pixel lists of both cameras from the survey's media, paired in time (see module doc)."""
+    if not survey.media:
+        raise TunnelgraphError(f"{survey.root}: the survey has no media (files.media)")
+    index = {c: mio.index_media(survey.media[c]) for c in CAMERAS}
+    n = survey.frames.n
+    if index["measurement"].count != n:
+        raise TunnelgraphError(
+            f"{survey.media['measurement']}: {index['measurement'].count} frames, but the "
+            f"survey has {n} (frames.npz: time)"
+        )
+    p, q = survey.measurement_camera, survey.registration_camera
+    for c, cam in (("measurement", p), ("registration", q)):
+        first = next(mio.read_frames(index[c], 0, 1))
+        extra = (first.shape[0] - cam.height, first.shape[1] - cam.width)
+        if extra not in ((0, 0), (cam.height % 2, cam.width % 2)):
+            raise TunnelgraphError(
+                f"{survey.media[c]}: frames are {first.shape[1]}x{first.shape[0]} px, the "
+                f"calibration says {cam.width}x{cam.height} (cameras.{c}; an odd size may "
+                "be padded by one row or column for video)"
+            )
+    s = line_settings(m)
+    r_img = 0.5 * min(p.width, p.height)
+    jobs = [
+        ExtractJob(
+            "measurement",
+            index["measurement"],
+            a,
+            b,
+            s,
+            (p.cx, p.cy),
+            (0.05 * r_img, r_img),
+            None,
+            (p.height, p.width),
+        )
+        for a, b in _units(index["measurement"], 128)
+    ] + [
+        ExtractJob(
+            "registration",
+            index["registration"],
+            a,
+            b,
+            s,
+            None,
+            None,
+            survey.landmark_dictionary,
+            (q.height, q.width),
+        )
+        for a, b in _units(index["registration"], 128)
+    ]
+    results: list[ExtractResult] = []
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            for job, res in zip(jobs, ex.map(extract_part, jobs), strict=True):
+                results.append(res)
+                if progress:
+                    progress(job.stop - job.start)
+    else:
+        for job in jobs:
+            results.append(extract_part(job))
+            if progress:
+                progress(job.stop - job.start)
+    cent = {c: [x for r in results if r.camera == c for x in r.centres] for c in CAMERAS}
+    counts = {c: np.array([len(x) for x in cent[c]], np.int64) for c in CAMERAS}
+    on = {c: laser_states(counts[c], m.laser_on_fraction) for c in CAMERAS}
+    fps = survey.fps
+    t_p = np.arange(len(cent["measurement"])) / fps
+    t_q = np.arange(len(cent["registration"])) / fps
+    sync = None
+    if m.registration_offset_s is not None:
+        offset = float(m.registration_offset_s)
+    else:
+        try:
+            sync = estimate_offset(t_p, on["measurement"], t_q, on["registration"], m.sync_search_s)
+        except TunnelgraphError as exc:
+            raise TunnelgraphError(
+                f"{survey.root}: cannot synchronise the cameras from the laser blink ({exc}); "
+                "set frontend.media.registration_offset_s"
+            ) from None
+        offset = sync.offset_s
+        if sync.ambiguous:
+            log.warning(
+                "camera sync: the blink is periodic within frontend.media.sync_search_s %s; "
+                "the offset %.3f s may be off by a period",
+                m.sync_search_s,
+                offset,
+            )
+    shift = int(np.round(offset * fps))
+    # registration frame paired with measurement frame i: same instant, t_q = t_p + offset
+    j = np.arange(n) + shift
+    valid = (j >= 0) & (j < len(cent["registration"]))
+    empty = np.zeros((0, 2), np.float32)
+    q_list = [cent["registration"][jj] if ok else empty for jj, ok in zip(j, valid, strict=True)]
+    reg = [r for r in results if r.camera == "registration"]
+    lf = np.concatenate([r.lm_frame for r in reg]) - shift
+    li = np.concatenate([r.lm_id for r in reg])
+    lc = np.concatenate([r.lm_corners for r in reg])
+    keep = (lf >= 0) & (lf < n)
+    lf, li, lc = lf[keep], li[keep], lc[keep]
+    order = np.lexsort((li, lf))
+
+    def ragged(lists: list[NDArray[np.float32]]) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+        off = np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64)
+        arr = np.vstack(lists).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
+        return arr, off
+
+    p_px, p_off = ragged(cent["measurement"])
+    q_px, q_off = ragged(q_list)
+    frames = replace(
+        survey.frames,
+        laser_on=on["measurement"],
+        p_px=p_px,
+        p_offsets=p_off,
+        q_px=q_px,
+        q_offsets=q_off,
+        lm_frame=lf[order].astype(np.int32),
+        lm_id=li[order].astype(np.int32),
+        lm_corners=lc[order].astype(np.float32),
+        p_points=None,
+    )
+    return MediaExtraction(frames, sync, offset, shift, on["registration"], counts)
