@@ -115,3 +115,23 @@ def test_render_view_is_deterministic_and_the_truth_is_the_projection(tunnel):
     assert len(line_d) == 0
     s = LineSettings()
     assert len(laser_centres(a, s).uv) > 250 and len(laser_centres(d, s).uv) == 0
+
+
+def test_blink_background_cancels_static_green_light():
+    """A green cable is line-like, so no shape test removes it; the laser-off frame of the
+    blink does: its score is subtracted from the laser-on frame's."""
+    h, w = 200, 300
+    base = np.full((h, w, 3), 20, np.uint8)
+    base[40:43, 20:280] = (40, 200, 30)  # the cable, static
+    yy, xx = np.mgrid[0:h, 0:w]
+    prof = np.exp(-0.5 * (np.hypot(xx - 150, yy - 100) - 80) ** 2)  # the ring, sigma 1 px
+    on = base + prof[..., None] * np.array([20.0, 180.0, 10.0])  # light adds (and saturates)
+    on = np.clip(np.round(on), 0, 255).astype(np.uint8)
+    s = LineSettings()
+    plain = laser_centres(on, s, centre=(150.0, 100.0))
+    blinked = laser_centres(on, s, centre=(150.0, 100.0), background=laser_score(base))
+    r_plain = np.hypot(plain.uv[:, 0] - 150, plain.uv[:, 1] - 100)
+    r_blink = np.hypot(blinked.uv[:, 0] - 150, blinked.uv[:, 1] - 100)
+    assert np.mean(np.abs(r_plain - 80) > 2) > 0.05  # the cable pulls some bins off the ring
+    # all but the few bins where the ring saturates on the cable
+    assert len(blinked.uv) > 230 and np.mean(np.abs(r_blink - 80) < 0.2) > 0.98

@@ -459,6 +459,11 @@ class MediaConfig(Model):
     max_width_px: Pos = Field(
         8.0, description="components wider than this (area / length) are blobs, dropped"
     )
+    blink_background_s: NonNeg = Field(
+        0.0,
+        description="subtract the colour score of the last laser-off frame at most this old "
+        "(s; 0 = off): static green light cancels (for a hovering camera)",
+    )
     laser_on_fraction: float = Field(
         0.3, gt=0, lt=1, description="laser on when a frame has this fraction of the median count"
     )

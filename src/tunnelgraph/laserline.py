@@ -244,14 +244,17 @@ def laser_centres(
     s: LineSettings,
     centre: ArrayLike | None = None,
     r_range: tuple[float, float] | None = None,
+    background: NDArray[np.uint8] | None = None,
 ) -> LineCentres:
     """Sub-pixel laser centres (N, 2) of one colour frame (BGR uint8).
 
-    Colour test and blob filtering (`line_mask`), grown by 2 px so that the line's flanks
-    count; then the centre across the line: the score barycentre in `rays` angular bins around
-    `centre` (default: the score-weighted centroid of the line pixels, inside the ring;
-    `polar_centres`), or Steger's detector. Pixels outside the radii `r_range` about the centre
-    are ignored."""
+    Colour test (`laser_score`), minus the score of a laser-off frame when `background` is
+    given (the blink pair: static green light, a cable or a sign, cancels), blob cutting and
+    filtering (`line_and_blobs`), grown by 2 px so that the line's flanks count; then the
+    centre across the line: the score barycentre in `rays` angular bins around `centre`
+    (default: the score-weighted centroid of the line pixels, inside the ring;
+    `polar_centres`), or Steger's detector. Pixels outside the radii `r_range` about the
+    centre are ignored."""
     import cv2
 
     if bgr.ndim != 3 or bgr.shape[2] != 3:
@@ -259,6 +262,24 @@ def laser_centres(
             f"laser_centres: expected an (H, W, 3) colour frame, got {bgr.shape}"
         )
     score = laser_score(bgr)
+    if background is not None:
+        if background.shape != score.shape:
+            raise TunnelgraphError(
+                f"laser_centres: background {background.shape} and frame {score.shape} differ"
+            )
+        score = cv2.subtract(score, background)
+    return centres_from_score(score, s, centre, r_range)
+
+
+def centres_from_score(
+    score: NDArray[np.uint8],
+    s: LineSettings,
+    centre: ArrayLike | None = None,
+    r_range: tuple[float, float] | None = None,
+) -> LineCentres:
+    """`laser_centres` on a score image (uint8)."""
+    import cv2
+
     mask, blob = line_and_blobs(score, s)
     grown = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8))
     if blob.any():
@@ -282,4 +303,10 @@ def laser_centres(
         r2 = np.sum((uv - c) ** 2, axis=1)
         keep = (r2 >= r_range[0] ** 2) & (r2 <= r_range[1] ** 2)
         uv, w = uv[keep], w[keep]
-    return polar_centres(uv, w, c, s.rays)
+    if len(uv) == 0:
+        return LineCentres(np.zeros((0, 2)), np.zeros(0))
+    # bins at least 2 px wide along the line: a narrower wedge holds too few pixel centres
+    # to be symmetric about the line (0.2-0.5 px errors on an 80 px ring at 720 bins)
+    r_med = float(np.median(np.hypot(uv[:, 0] - c[0], uv[:, 1] - c[1])))
+    n = int(max(8, min(s.rays, np.floor(2 * np.pi * r_med / 2.0))))
+    return polar_centres(uv, w, c, n)

@@ -32,7 +32,7 @@ from .cameras import FisheyeCamera, PinholeCamera
 from .config import MediaConfig, RenderConfig, SimulationConfig
 from .errors import TunnelgraphError
 from .io import media as mio
-from .laserline import LineSettings, laser_centres
+from .laserline import LineSettings, centres_from_score, laser_score
 from .render import LaserView, Look, Marker, Scene, arm_mask, aruco_sheet, make_scene, render_view
 from .survey import Frames, LaserPlane, Survey
 from .sync import SyncResult, estimate_offset
@@ -335,6 +335,10 @@ def render_media(
 # --- extraction ---
 
 
+def _background_frames(m: MediaConfig, fps: float) -> int:
+    return int(np.floor(m.blink_background_s * fps))
+
+
 def line_settings(m: MediaConfig) -> LineSettings:
     return LineSettings(m.method, m.rays, m.min_score_dn, m.min_area_px, m.max_width_px)
 
@@ -352,6 +356,7 @@ class ExtractJob:
     r_range: tuple[float, float] | None
     dictionary: str | None  # ArUco dictionary (registration camera) or None
     size: tuple[int, int]  # (height, width) of the camera; video may pad an odd size by one
+    background_frames: int = 0  # blink background: laser-off frames at most this old
 
 
 @dataclass(frozen=True)
@@ -366,13 +371,22 @@ class ExtractResult:
 
 def extract_part(job: ExtractJob) -> ExtractResult:
     """Laser centres (and marker corners) of every frame of a work unit."""
+    import cv2
+
     from .landmarks import detect_markers
 
     centres, lf, li, lc = [], [], [], []
     h, w = job.size
+    bg, bg_at = None, -(10**9)  # the last laser-off frame's score (blink background)
     for k, img in enumerate(mio.read_frames(job.index, job.start, job.stop)):
         img = img[:h, :w]
-        res = laser_centres(img, job.line, job.centre, job.r_range)
+        score = laser_score(img)
+        use = bg if k - bg_at <= job.background_frames else None
+        res = centres_from_score(
+            score if use is None else cv2.subtract(score, use), job.line, job.centre, job.r_range
+        )
+        if job.background_frames > 0 and len(res.uv) < 0.05 * job.line.rays:
+            bg, bg_at = score, k  # the laser is off: this is the background
         centres.append(res.uv.astype(np.float32))
         if job.dictionary is not None:
             det = detect_markers(img, job.dictionary)
@@ -464,6 +478,7 @@ def extract_media(
             (0.05 * r_img, r_img),
             None,
             (p.height, p.width),
+            _background_frames(m, survey.fps),
         )
         for a, b in _units(index["measurement"], 128)
     ] + [
@@ -477,6 +492,7 @@ def extract_media(
             None,
             survey.landmark_dictionary,
             (q.height, q.width),
+            _background_frames(m, survey.fps),
         )
         for a, b in _units(index["registration"], 128)
     ]
