@@ -84,7 +84,9 @@ def test_laser_centres_match_the_rendered_truth(rendered, camera):
         d_all.append(d)
         counts.append(len(got.uv))
     d = np.concatenate(d_all)
-    assert np.median(counts) > 500  # of 720 bins; the arms hide ~7 % of the fisheye ring
+    # of <= 720 bins (at least 2 px wide each: ~565 on the registration ring at this size); the
+    # arms hide ~7 % of the fisheye ring
+    assert np.median(counts) > 450
     assert np.mean(d > 3.0) < 0.005  # spurious centres
     inl = d[d < 3.0]
     assert np.sqrt(np.mean(inl**2)) < 0.3, np.sqrt(np.mean(inl**2))

@@ -4,7 +4,7 @@ centre line and speed, per camera, method and compression.
     .venv/bin/python tools/bench_laserline.py [--config configs/sim/paper_model_tunnel.yaml]
         [--frames 6] [--repeat 3]
 
-Frames of both cameras are rendered (`render.py`, the config's resolution: the real sizes for
+Frames of both cameras are rendered (render time per frame is printed too) (`render.py`, the config's resolution: the real sizes for
 the paper config) at `--frames` instants spread over the survey, then JPEG-compressed at the
 render config's quality and decoded again, as the video chapters are. For each frame the
 extracted centres are compared with the true centre line (distance to the densified polyline);
@@ -73,6 +73,7 @@ def main() -> None:
     times = np.linspace(0.05, 0.95, args.frames) * tl.duration
     phi = 2 * np.pi * np.arange(cfg.render.ring_points) / cfg.render.ring_points
     frames = {"measurement": [], "registration": []}
+    render_s = {"measurement": 0.0, "registration": 0.0}
     for k, t in enumerate(times):
         wTp = motion.measurement(np.array([t]))[0] @ bTp
         wTq = motion.registration(np.array([t]))[0] @ bTq
@@ -85,13 +86,17 @@ def main() -> None:
             (p_cam, wTp, arms, "measurement"),
             (q_cam, wTq, None, "registration"),
         ):
+            t0 = time.perf_counter()
             img, line = render_view(cam, T, scene, look, view, 100 + k, a)
+            render_s[name] += time.perf_counter() - t0
             if a is not None:
                 iv = np.clip(np.round(line).astype(int), 0, [cam.width - 1, cam.height - 1])
                 line = line[~a[iv[:, 1], iv[:, 0]]]
             ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.render.jpeg_quality])
             frames[name].append((cv2.imdecode(buf, cv2.IMREAD_COLOR), line))
     print(f"config {args.config}: {args.frames} frames per camera, JPEG q{cfg.render.jpeg_quality}")
+    for name, sec in render_s.items():
+        print(f"rendering the {name} camera: {1000 * sec / args.frames:.0f} ms/frame")
     print(
         "| camera | size | method | centres/frame | matched | outliers | RMS px | ms/frame | fps |"
     )

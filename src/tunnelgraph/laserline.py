@@ -177,32 +177,47 @@ def line_and_blobs(
     line touching a blob loses only the blob's footprint. Of the connected components left,
     those smaller than min_area_px (noise) or less than three times longer (bounding box) than
     wide (twice their largest distance to the background) are dropped."""
+    mask, blob = _line_and_blobs(score, s)
+    return mask.view(bool), (np.zeros(score.shape, bool) if blob is None else blob.view(bool))
+
+
+def _line_and_blobs(
+    score: NDArray[np.uint8], s: LineSettings
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None]:
+    """`line_and_blobs` as 0/1 uint8 images (blobs None when there are none); full-frame passes
+    are OpenCV's, per-pixel work only on the thresholded pixels."""
     import cv2
 
-    none = np.zeros(score.shape, bool)
-    m = (score > s.min_score_dn).astype(np.uint8)
-    if not m.any():
-        return none, none
+    out = np.zeros(score.shape, np.uint8)
+    _, m = cv2.threshold(score, s.min_score_dn, 1, cv2.THRESH_BINARY)
+    pts = cv2.findNonZero(m)
+    if pts is None:
+        return out, None
     dt = cv2.distanceTransform(m, cv2.DIST_L2, 3)
     half = 0.5 * s.max_width_px
-    core = (dt > half).astype(np.uint8)
-    blob = none
-    if core.any():
+    _, core = cv2.threshold(dt, half, 1, cv2.THRESH_BINARY)
+    blob = None
+    if cv2.countNonZero(core):
         k = 2 * int(np.ceil(half)) + 3
-        grown = cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-        m &= 1 - grown
-        blob = grown.astype(bool)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        blob = cv2.dilate(core.astype(np.uint8), kernel)
+        m = cv2.subtract(m, blob)
+        pts = cv2.findNonZero(m)
+        if pts is None:
+            return out, blob
     n, lab, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    if n <= 1:
-        return none, blob
-    vv, uu = np.nonzero(m)
+    pts = pts.reshape(-1, 2)
+    uu, vv = pts[:, 0], pts[:, 1]
+    lab_p = lab[vv, uu]
     width = np.zeros(n)
-    np.maximum.at(width, lab[vv, uu], 2.0 * dt[vv, uu])
+    np.maximum.at(width, lab_p, 2.0 * dt[vv, uu])
     area = st[:, cv2.CC_STAT_AREA]
     length = np.maximum(st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT])
     keep = (area >= s.min_area_px) & (length >= 3.0 * width)
     keep[0] = False
-    return keep[lab], blob
+    k = keep[lab_p]
+    out[vv[k], uu[k]] = 1
+    return out, blob
 
 
 def polar_centres(
@@ -280,15 +295,15 @@ def centres_from_score(
     """`laser_centres` on a score image (uint8)."""
     import cv2
 
-    mask, blob = line_and_blobs(score, s)
-    grown = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8))
-    if blob.any():
-        grown[blob] = 0
+    mask, blob = _line_and_blobs(score, s)
+    grown = cv2.dilate(mask, np.ones((5, 5), np.uint8))
+    if blob is not None:
+        grown = cv2.subtract(grown, blob)
     if s.method == "steger":
         img = np.where(grown > 0, score, 0).astype(np.float64)
         res = steger_centres(img, sigma=1.2, threshold=2.0)
         iv = np.round(res.uv).astype(int)
-        keep = mask[iv[:, 1], iv[:, 0]] if len(iv) else np.zeros(0, bool)
+        keep = mask[iv[:, 1], iv[:, 0]] > 0 if len(iv) else np.zeros(0, bool)
         return LineCentres(res.uv[keep], res.strength[keep])
     pts = cv2.findNonZero(grown)
     if pts is None:
