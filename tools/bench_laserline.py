@@ -4,14 +4,14 @@ centre line and speed, per camera, method and compression.
     .venv/bin/python tools/bench_laserline.py [--config configs/sim/paper_model_tunnel.yaml]
         [--frames 6] [--repeat 3]
 
-Frames of both cameras are rendered (render time per frame is printed too) (`render.py`, the config's resolution: the real sizes for
-the paper config) at `--frames` instants spread over the survey, then JPEG-compressed at the
-render config's quality and decoded again, as the video chapters are. For each frame the
-extracted centres are compared with the true centre line (distance to the densified polyline);
-"matched" counts centres within 3 px of it, the RMS is over those, and "outliers" counts the
-others. Timings are single-process wall clock of `laser_centres` on a decoded frame (decoding
-itself not included); target (issue 7): >= 30 frames/s at the registration camera's full
-resolution on one core.
+Frames of both cameras are rendered (`render.py`, at the config's resolution: the real sizes
+for the paper config; the render time per frame is printed too) at `--frames` instants spread
+over the survey, then JPEG-compressed at the render config's quality and decoded again, as the
+video chapters are. The extracted centres are compared with the true centre line (distance to
+the densified polyline): "matched" counts centres within 3 px of it, the RMS is over those, and
+"outliers" counts the others. Timings are single-process wall clock of `laser_centres` on a
+decoded frame (decoding not included); target (issue 7): >= 30 frames/s at the registration
+camera's full resolution on one core.
 """
 
 from __future__ import annotations
