@@ -677,25 +677,35 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
         n = _robust(gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma), cfg)
         use = set(int(i) for i in frames[:: max(1, cfg.landmark_every)])
+        rows = np.nonzero(np.isin(lm.frame, list(use)))[0]
+        rows = rows[np.all(np.isfinite(lm.corners[rows]), axis=(1, 2))]
+        # each marker's corners start from its largest view (the shortest side longest): a
+        # small, distant view gives a poor first placement (measured: at half resolution the
+        # first views from the previous hover left a 2 deg joint error from cycle 3 on)
+        side = np.linalg.norm(lm.corners[rows] - np.roll(lm.corners[rows], -1, axis=1), axis=2)
+        largest: dict[int, int] = {}
+        for j in np.argsort(-side.min(axis=1), kind="stable"):
+            largest.setdefault(int(lm.id[rows[j]]), int(rows[j]))
         placed: set[int] = set()
-        for k in np.nonzero(np.isin(lm.frame, list(use)))[0]:
-            f, mid = int(lm.frame[k]), int(lm.id[k])
-            if not np.all(np.isfinite(lm.corners[k])):
+        for mid, k in sorted(largest.items()):
+            cam = corners_in_camera(lm.corners[k], lm.size_m)
+            if cam is None:
                 continue
             keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
+            for c in range(4):
+                v.insert(keys[c], geo.transform_points(R0[int(lm.frame[k])], cam[c : c + 1])[0])
+            placed.add(mid)
+            # the printed size: sides and diagonals, the survey's metric scale
+            ns = gtsam.noiseModel.Isotropic.Sigma(1, cfg.landmark_size_sigma_m)
+            for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)):
+                d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
+                g.add(gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
+            counts["landmark_sizes"] = counts.get("landmark_sizes", 0) + 6
+        for k in rows:
+            f, mid = int(lm.frame[k]), int(lm.id[k])
             if mid not in placed:
-                cam = corners_in_camera(lm.corners[k], lm.size_m)
-                if cam is None:
-                    continue
-                for c in range(4):
-                    v.insert(keys[c], geo.transform_points(R0[f], cam[c : c + 1])[0])
-                placed.add(mid)
-                # the printed size: sides and diagonals, the survey's metric scale
-                ns = gtsam.noiseModel.Isotropic.Sigma(1, cfg.landmark_size_sigma_m)
-                for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)):
-                    d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
-                    g.add(gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
-                counts["landmark_sizes"] = counts.get("landmark_sizes", 0) + 6
+                continue
+            keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
             for c in range(4):
                 g.add(
                     gtsam.GenericProjectionFactorCal3_S2(
