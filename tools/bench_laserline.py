@@ -9,9 +9,9 @@ for the paper config; the render time per frame is printed too) at `--frames` in
 over the survey, then JPEG-compressed at the render config's quality and decoded again, as the
 video chapters are. The extracted centres are compared with the true centre line (distance to
 the densified polyline): "matched" counts centres within 3 px of it, the RMS is over those, and
-"outliers" counts the others. Timings are single-process wall clock of `laser_centres` on a
-decoded frame (decoding not included); target (issue 7): >= 30 frames/s at the registration
-camera's full resolution on one core.
+"outliers" counts the others. Timings are wall clock of `laser_centres` on a decoded frame,
+one process, OpenCV on one thread (decoding not included); target (issue 7): >= 30 frames/s
+at the registration camera's full resolution on one core.
 """
 
 from __future__ import annotations
@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
+    cv2.setNumThreads(1)  # the target is per core
     cfg = load_config(args.config).simulation
     tunnel = build_tunnel(cfg)
     p_cam, _, q_cam, _ = build_cameras(cfg)

@@ -457,7 +457,9 @@ class MediaConfig(Model):
     min_score_dn: Pos = Field(12.0, description="laser colour score G - max(R, B) threshold")
     min_area_px: int = Field(6, ge=1, description="smaller connected components are dropped")
     max_width_px: Pos = Field(
-        8.0, description="components wider than this (area / length) are blobs, dropped"
+        12.0,
+        description="parts wider than this are blobs, cut out (px; JPEG's half-resolution "
+        "chroma widens the line's colour score: 8 px cut the near fisheye ring at 4K)",
     )
     blink_background_s: NonNeg = Field(
         0.0,

@@ -150,7 +150,7 @@ class LineSettings:
     rays: int = 720
     min_score_dn: float = 12.0
     min_area_px: int = 6
-    max_width_px: float = 8.0
+    max_width_px: float = 12.0
 
 
 def laser_score(bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -178,46 +178,69 @@ def line_and_blobs(
     those smaller than min_area_px (noise) or less than three times longer (bounding box) than
     wide (twice their largest distance to the background) are dropped."""
     mask, blob = _line_and_blobs(score, s)
-    return mask.view(bool), (np.zeros(score.shape, bool) if blob is None else blob.view(bool))
+    if blob is None:
+        return mask.view(bool), np.zeros(score.shape, bool)
+    f = score.shape[0] // blob.shape[0]
+    full = np.repeat(np.repeat(blob, f, axis=0), f, axis=1)[: score.shape[0], : score.shape[1]]
+    return mask.view(bool), full.view(bool)
 
 
 def _line_and_blobs(
     score: NDArray[np.uint8], s: LineSettings
 ) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None]:
-    """`line_and_blobs` as 0/1 uint8 images (blobs None when there are none); full-frame passes
-    are OpenCV's, per-pixel work only on the thresholded pixels."""
+    """`line_and_blobs` as 0/1 uint8 images, the blobs at the analysis scale (full, or half
+    for frames of 2 Mpx or more: `_blob_at`; None when there are none). Full-frame passes
+    are OpenCV's and per-pixel work is done on the thresholded pixels only; frames of 2 Mpx or
+    more are analysed (distances, components) on a 2x2 max-pooled mask, which is 4x cheaper
+    and changes widths and lengths by at most a pixel."""
     import cv2
 
-    out = np.zeros(score.shape, np.uint8)
+    h, w = score.shape
+    out = np.zeros((h, w), np.uint8)
     _, m = cv2.threshold(score, s.min_score_dn, 1, cv2.THRESH_BINARY)
     pts = cv2.findNonZero(m)
     if pts is None:
         return out, None
-    dt = cv2.distanceTransform(m, cv2.DIST_L2, 3)
-    half = 0.5 * s.max_width_px
+    pts = pts.reshape(-1, 2)
+    uu, vv = pts[:, 0], pts[:, 1]
+    f = 2 if h * w >= 2_000_000 else 1
+    if f == 2:  # max-pool 2x2 (odd sizes padded by one)
+        mp = cv2.copyMakeBorder(m, 0, h % 2, 0, w % 2, cv2.BORDER_CONSTANT, value=0)
+        mc = np.ascontiguousarray(
+            cv2.dilate(mp, np.ones((2, 2), np.uint8), anchor=(0, 0))[::2, ::2]
+        )
+    else:
+        mc = m
+    uc, vc = uu // f, vv // f
+    dt = cv2.distanceTransform(mc, cv2.DIST_L2, 3)
+    half = 0.5 * s.max_width_px / f + 0.5 * (f - 1)  # pooling widens a line by <= 1 px
     _, core = cv2.threshold(dt, half, 1, cv2.THRESH_BINARY)
-    blob = None
+    blob_c = None
     if cv2.countNonZero(core):
         k = 2 * int(np.ceil(half)) + 3
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-        blob = cv2.dilate(core.astype(np.uint8), kernel)
-        m = cv2.subtract(m, blob)
-        pts = cv2.findNonZero(m)
-        if pts is None:
-            return out, blob
-    n, lab, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    pts = pts.reshape(-1, 2)
-    uu, vv = pts[:, 0], pts[:, 1]
-    lab_p = lab[vv, uu]
+        blob_c = cv2.dilate(core.astype(np.uint8), kernel)
+        mc = cv2.subtract(mc, blob_c)
+    n, lab, st, _ = cv2.connectedComponentsWithStats(mc, connectivity=8)
+    lab_p = lab[vc, uc]  # 0 for pixels cut out with a blob
+    # each component's largest distance to the background (on the pooled pixels)
+    cc = cv2.findNonZero(mc)
     width = np.zeros(n)
-    np.maximum.at(width, lab_p, 2.0 * dt[vv, uu])
-    area = st[:, cv2.CC_STAT_AREA]
-    length = np.maximum(st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT])
+    if cc is not None:
+        cc = cc.reshape(-1, 2)
+        lab_c = lab[cc[:, 1], cc[:, 0]]
+        d_c = dt[cc[:, 1], cc[:, 0]]
+        order = np.argsort(lab_c, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(lab_c[order]) != 0])
+        width[lab_c[order][starts]] = np.maximum.reduceat(d_c[order], starts)
+    width = 2.0 * f * np.maximum(width - 0.5 * (f - 1), 0.5)
+    area = st[:, cv2.CC_STAT_AREA] * f * f
+    length = np.maximum(st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT]) * f
     keep = (area >= s.min_area_px) & (length >= 3.0 * width)
     keep[0] = False
-    k = keep[lab_p]
-    out[vv[k], uu[k]] = 1
-    return out, blob
+    kp = keep[lab_p]
+    out[vv[kp], uu[kp]] = 1
+    return out, blob_c
 
 
 def polar_centres(
@@ -297,9 +320,11 @@ def centres_from_score(
 
     mask, blob = _line_and_blobs(score, s)
     grown = cv2.dilate(mask, np.ones((5, 5), np.uint8))
-    if blob is not None:
-        grown = cv2.subtract(grown, blob)
     if s.method == "steger":
+        if blob is not None:
+            f = score.shape[0] // blob.shape[0]
+            big = np.repeat(np.repeat(blob, f, axis=0), f, axis=1)
+            grown = cv2.subtract(grown, big[: score.shape[0], : score.shape[1]])
         img = np.where(grown > 0, score, 0).astype(np.float64)
         res = steger_centres(img, sigma=1.2, threshold=2.0)
         iv = np.round(res.uv).astype(int)
@@ -309,6 +334,9 @@ def centres_from_score(
     if pts is None:
         return LineCentres(np.zeros((0, 2)), np.zeros(0))
     uv = pts.reshape(-1, 2)
+    if blob is not None:  # the line's flanks stop at a blob
+        f = score.shape[0] // blob.shape[0]
+        uv = uv[blob[uv[:, 1] // f, uv[:, 0] // f] == 0]
     w = score[uv[:, 1], uv[:, 0]].astype(np.float64)
     uv = uv.astype(np.float64)
     if centre is None:

@@ -25,7 +25,7 @@ frontend:
     rays: 720
     min_score_dn: 12.0
     min_area_px: 6
-    max_width_px: 8.0
+    max_width_px: 12.0
     blink_background_s: 0.0
     laser_on_fraction: 0.3
     sync_search_s: [-4.0, 4.0]
