@@ -34,7 +34,7 @@ from .errors import TunnelgraphError
 from .io import media as mio
 from .laserline import LineSettings, centres_from_score, laser_score
 from .render import LaserView, Look, Marker, Scene, arm_mask, aruco_sheet, make_scene, render_view
-from .survey import Frames, LaserPlane, Survey
+from .survey import Frames, LaserPlane, Survey, csr
 from .sync import SyncResult, estimate_offset
 from .tunnel import Tunnel, line_of_sight_clear
 
@@ -311,13 +311,8 @@ def render_media(
             if progress:
                 progress(job.wTp.shape[0])
 
-    def ragged(lists: list[NDArray[np.float32]]) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
-        off = np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64)
-        arr = np.vstack(lists).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
-        return arr, off
-
-    p_px, p_off = ragged([x for res in results for x in res.p_line])
-    q_px, q_off = ragged([x for res in results for x in res.q_line])
+    p_px, p_off = csr([x for res in results for x in res.p_line])
+    q_px, q_off = csr([x for res in results for x in res.q_line])
     truth = {
         "p_line": p_px,
         "p_offsets": p_off,
@@ -547,13 +542,8 @@ def extract_media(
     lf, li, lc = lf[keep], li[keep], lc[keep]
     order = np.lexsort((li, lf))
 
-    def ragged(lists: list[NDArray[np.float32]]) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
-        off = np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64)
-        arr = np.vstack(lists).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
-        return arr, off
-
-    p_px, p_off = ragged(cent["measurement"])
-    q_px, q_off = ragged(q_list)
+    p_px, p_off = csr(cent["measurement"])
+    q_px, q_off = csr(q_list)
     frames = replace(
         survey.frames,
         laser_on=on["measurement"],

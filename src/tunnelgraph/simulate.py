@@ -32,7 +32,7 @@ from .cameras import (
 from .config import SimulationConfig, WanderConfig
 from .errors import TunnelgraphError
 from .io.tlog import TelemetryLog, tlog_bytes
-from .survey import CycleInfo, Frames, LaserPlane, Survey, Truth
+from .survey import CycleInfo, Frames, LaserPlane, Survey, Truth, csr
 from .tunnel import (
     Alignment,
     Bump,
@@ -740,13 +740,8 @@ def simulate(
     lm_f, lm_id, lm_c = observe_landmarks(cfg, tunnel, q_true, wTq, ids, wTm, corners)
     ck_s, ck_pts = place_checkpoints(cfg, tunnel)
 
-    def ragged(lst: list[Array]) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
-        off = np.concatenate([[0], np.cumsum([len(x) for x in lst])]).astype(np.int64)
-        arr = np.vstack(lst).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
-        return arr, off
-
-    q_px, q_off = ragged(q_list)
-    p_px, p_off = ragged(p_list)
+    q_px, q_off = csr(q_list)
+    p_px, p_off = csr(p_list)
     frames = Frames(
         time=times,
         cycle=cycle,

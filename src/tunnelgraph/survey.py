@@ -56,6 +56,14 @@ I64 = NDArray[np.int64]
 B = NDArray[np.bool_]
 
 
+def csr(lists: list[NDArray]) -> tuple[F32, I64]:
+    """Ragged (k_i, 2) pixel lists as one float32 array plus offsets (frame i owns rows
+    offsets[i]:offsets[i+1])."""
+    off = np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64)
+    arr = np.vstack(lists).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
+    return arr, off
+
+
 @dataclass(frozen=True)
 class LaserPlane:
     """Laser plane in the measurement-camera frame P: points x with normal . x = offset (m)."""

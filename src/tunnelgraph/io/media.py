@@ -14,8 +14,6 @@ Calibration files are OpenCV FileStorage YAML as `cv2.FileStorage` writes them: 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +23,7 @@ from numpy.typing import NDArray
 
 from ..cameras import FisheyeCamera, PinholeCamera
 from ..errors import SurveyFormatError, TunnelgraphError
+from .atomic import atomic_file, write_bytes_atomic
 
 VIDEO_EXT = (".mp4", ".avi", ".mkv", ".mov", ".m4v")
 IMAGE_EXT = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
@@ -140,12 +139,10 @@ def write_chapter(
     # 4:2:0 video needs even sizes: one replicated row / column, cropped by the reader
     pad = ((0, h % 2), (0, w % 2), (0, 0))
     h, w = h + h % 2, w + w % 2
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_file(path) as tmp:
         if codec == "mjpg":  # OpenCV's own AVI writer, which honours the quality
             vw = cv2.VideoWriter(
-                tmp,
+                str(tmp),
                 cv2.CAP_OPENCV_MJPEG,
                 cv2.VideoWriter_fourcc(*"MJPG"),
                 fps,
@@ -153,17 +150,12 @@ def write_chapter(
                 [cv2.VIDEOWRITER_PROP_QUALITY, int(quality)],
             )
         else:
-            vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+            vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
         if not vw.isOpened():
             raise TunnelgraphError(f"{path}: OpenCV cannot write {codec} video here")
         for f in frames:
             vw.write(np.pad(f, pad, mode="edge") if any(pad[0] + pad[1]) else f)
         vw.release()
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_image(path: Path, frame: NDArray[np.uint8], jpeg_quality: int = 92) -> None:
@@ -173,15 +165,7 @@ def write_image(path: Path, frame: NDArray[np.uint8], jpeg_quality: int = 92) ->
     ok, buf = cv2.imencode(path.suffix, frame, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise TunnelgraphError(f"{path}: cannot encode the image")
-    from .atomic import write_bytes_atomic
-
     write_bytes_atomic(path, buf.tobytes())
-
-
-def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
 
 
 # --- calibration files ---------------------------------------------------------------------------
@@ -191,10 +175,8 @@ def write_calibration(path: Path, cam: FisheyeCamera | PinholeCamera) -> None:
     """An OpenCV FileStorage YAML calibration file for one camera (atomic)."""
     import cv2
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".yaml", dir=path.parent)
-    os.close(fd)
-    try:
-        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
+    with atomic_file(path) as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
         fisheye = isinstance(cam, FisheyeCamera)
         fs.write("model", "opencv_fisheye" if fisheye else "opencv_pinhole")
         fs.write("image_width", int(cam.width))
@@ -206,11 +188,6 @@ def write_calibration(path: Path, cam: FisheyeCamera | PinholeCamera) -> None:
         if isinstance(cam, FisheyeCamera):
             fs.write("fov_deg", float(cam.fov_deg))
         fs.release()
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_calibration(path: str | Path, model: str) -> FisheyeCamera | PinholeCamera:
