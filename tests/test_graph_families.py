@@ -146,3 +146,20 @@ def test_landmarks_seen_from_two_hover_positions_tie_the_cycles():
         later = sol.frames > 10  # the sections after the bent one (its own error stays)
         err[on] = float(np.degrees(geo.rotation_angle(d[later, :3, :3])).max())
     assert err[False] > 1.4 and err[True] < 0.05, err
+
+
+def test_marker_corners_start_from_each_markers_largest_view():
+    """The initial corners come from the largest view (a small, distant first view gave a
+    poor start that LM did not leave on the half-resolution paper survey)."""
+    from tunnelgraph.graph import largest_views
+
+    def quad(side, at=(0.0, 0.0)):
+        return np.array([[0, 0], [side, 0], [side, side], [0, side]], float) + at
+
+    ids = np.array([3, 3, 5, 3, 5])
+    corners = np.array([quad(0.01), quad(0.05), quad(0.02), quad(0.04, (1, 1)), quad(0.03)])
+    rows = np.array([10, 11, 12, 13, 14])
+    assert largest_views(ids, corners, rows) == {3: 11, 5: 14}
+    skew = quad(0.05)
+    skew[2:, 1] = 0.004  # long but thin: its shortest side counts
+    assert largest_views(np.array([1, 1]), np.array([skew, quad(0.02)]), np.array([0, 1])) == {1: 1}

@@ -55,7 +55,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from . import geometry as geo
 from .errors import TunnelgraphError
@@ -148,6 +148,17 @@ class LandmarkRays:
     corners: Array  # (K, 4, 2) normalised coordinates, ArUco order TL, TR, BR, BL
     size_m: float  # marker side (m), for the initial corner positions only
     sigma: float  # corner noise in normalised units (px / focal length)
+
+
+def largest_views(ids: ArrayLike, corners: ArrayLike, rows: ArrayLike) -> dict[int, int]:
+    """For each marker id, the row (of `rows`) of its largest view: the longest shortest side
+    of the corner quadrilateral (K, 4, 2); the first such row on ties."""
+    c = np.asarray(corners, float)
+    side = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).min(axis=1)
+    out: dict[int, int] = {}
+    for j in np.argsort(-side, kind="stable"):
+        out.setdefault(int(np.asarray(ids)[j]), int(np.asarray(rows)[j]))
+    return out
 
 
 def marker_corners_3d(size: float) -> Array:
@@ -682,10 +693,7 @@ def _solve_graph(data: GraphInput, cfg: GraphSettings, fps: float) -> Solution:
         # each marker's corners start from its largest view (the shortest side longest): a
         # small, distant view gives a poor first placement (measured: at half resolution the
         # first views from the previous hover left a 2 deg joint error from cycle 3 on)
-        side = np.linalg.norm(lm.corners[rows] - np.roll(lm.corners[rows], -1, axis=1), axis=2)
-        largest: dict[int, int] = {}
-        for j in np.argsort(-side.min(axis=1), kind="stable"):
-            largest.setdefault(int(lm.id[rows[j]]), int(rows[j]))
+        largest = largest_views(lm.id[rows], lm.corners[rows], rows)
         placed: set[int] = set()
         for mid, k in sorted(largest.items()):
             cam = corners_in_camera(lm.corners[k], lm.size_m)
