@@ -674,3 +674,16 @@ def test_stabilize_cycle_tiny_sim(tiny_sim):
                 l1 = marker_rays(obs.unique_corners(int(res.frames[i]), pair.id1)[None], cam)
                 x = stabilize_rays(l1, res.s_r[i], res.t_r[i], about="landmark", x_L1_ref=l1_ref)
                 np.testing.assert_allclose(x[0], l1_ref, atol=1e-12)
+
+
+def test_edge_refinement_on_real_photographs_keeps_every_marker():
+    """On the real photographs the edge-fitted corners find the same markers and stay within
+    a module of OpenCV's (measured: median 0.3-0.5 px apart, at most 2 px on 24 px markers)."""
+    for name in ("singlemarkersoriginal.jpg", "choriginal.jpg"):
+        img = _read_image(name)
+        a = detect_markers(img, "DICT_6X6_250")
+        b = detect_markers(img, "DICT_6X6_250", refine="edges")
+        assert list(a.ids) == list(b.ids) and len(a) >= 6
+        d = np.linalg.norm(a.corners - b.corners, axis=2)
+        side = np.linalg.norm(a.corners - np.roll(a.corners, -1, axis=1), axis=2).mean(axis=1)
+        assert np.median(d) < 0.8 and np.all(d < side[:, None] / 8)

@@ -135,3 +135,25 @@ def test_blink_background_cancels_static_green_light():
     assert np.mean(np.abs(r_plain - 80) > 2) > 0.05  # the cable pulls some bins off the ring
     # all but the few bins where the ring saturates on the cable
     assert len(blinked.uv) > 230 and np.mean(np.abs(r_blink - 80) < 0.2) > 0.98
+
+
+@pytest.mark.parametrize("ahead,subpix_min", [(3.0, 0.15), (7.0, 1.0)])
+def test_edge_corners_remove_the_blur_bias_of_small_markers(tunnel, ahead, subpix_min):
+    """OpenCV's corner refinement pulls a blurred marker's corners into the black square (the
+    marker measures small: the survey's metric scale); corners from the fitted edges do not
+    (tools/bench_markers.py: 0.27 / 1.86 px inward for 40 / 17 px markers, edges <= 0.05)."""
+    albedo, ratio = aruco_sheet("DICT_4X4_50", 7)
+    c = np.array([5.0 + ahead, 0.3, 3.2])
+    sq = np.array([[0, 1, 1], [0, -1, 1], [0, -1, -1], [0, 1, -1]], float)
+    scene = _scene(tunnel, [Marker(c + 0.2 * ratio * sq, albedo)])
+    look = Look(lamp_power=3000.0)  # blur 0.7 px, noise on
+    img, _ = render_view(CAM, WTC, scene, look, None, seed=2)
+    want, _ = CAM.project(geo.transform_points(geo.invert_pose(WTC), c + 0.2 * sq))
+    inward = want.mean(axis=0) - want
+    inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+    bias = {}
+    for refine in ("subpix", "edges"):
+        det = detect_markers(img, "DICT_4X4_50", refine=refine)
+        assert list(det.ids) == [7]
+        bias[refine] = float(np.sum((det.corners[0] - want) * inward, axis=1).mean())
+    assert bias["subpix"] > subpix_min and abs(bias["edges"]) < 0.1, bias

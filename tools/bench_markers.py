@@ -4,10 +4,11 @@ detected corners lie, against marker size, optical blur, noise and JPEG.
     .venv/bin/python tools/bench_markers.py [--seeds 5]
 
 One printed marker (DICT_4X4_50, 0.4 m, white quiet zone) faces a 480 x 270 pinhole camera
-(f = 300 px) at 3, 7 and 11 m in the default tunnel, lit by one lamp, not saturated; it is
-rendered by `render.render_view` and detected by `landmarks.detect_markers` (OpenCV, sub-pixel
-corner refinement). The bias is the mean over the 4 corners and the seeds of the error's
-component towards the marker's centre (px); positive = the marker measures small.
+(f = 300 px) at 3, 7 and 11 m in the default tunnel, lit by one lamp, not saturated. It is
+rendered by `render.render_view` and detected by `landmarks.detect_markers`, with OpenCV's
+sub-pixel corner refinement ("subpix") and with the corners of the fitted edges ("edges").
+The bias is the mean over the 4 corners and the seeds of the error's component towards the
+marker's centre (px); positive = the marker measures small.
 """
 
 from __future__ import annotations
@@ -36,8 +37,10 @@ def main() -> None:
     albedo, ratio = aruco_sheet("DICT_4X4_50", 7)
     cases = (("sharp", 0.0, 0, False), ("blur 0.7 px", 0.7, 0, False))
     cases += (("blur, noise", 0.7, 1, False), ("blur, noise, JPEG q92", 0.7, 1, True))
-    print("| marker side px | " + " | ".join(c[0] for c in cases) + " |")
-    print("|---" * (len(cases) + 1) + "|")
+    refines = ("subpix", "edges")
+    heads = [f"{c[0]}, {r}" for c in cases for r in refines]
+    print("| marker side px | " + " | ".join(heads) + " |")
+    print("|---" * (len(heads) + 1) + "|")
     for ahead in (3.0, 7.0, 11.0):
         c = np.array([5.0 + ahead, 0.3, 3.2])
         h, hs = 0.2, 0.2 * ratio
@@ -58,19 +61,22 @@ def main() -> None:
             look = Look(
                 blur_px=blur, read_noise_dn=1.5 * noise, shot_gain=0.08 * noise, lamp_power=3000.0
             )
-            bias = []
+            bias: dict[str, list[float]] = {r: [] for r in refines}
             for seed in range(args.seeds):
                 img, _ = render_view(CAM, WTC, scene, look, None, seed=seed)
                 if jpeg:
                     _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
                     img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-                det = detect_markers(img, "DICT_4X4_50")
-                if len(det.ids) == 0:
-                    continue
-                u = want.mean(axis=0) - want
-                u /= np.linalg.norm(u, axis=1, keepdims=True)
-                bias.append(float(np.sum((det.corners[0] - want) * u, axis=1).mean()))
-            cells.append(f"{np.mean(bias):.2f} ({len(bias)}/{args.seeds})" if bias else "not found")
+                for r in refines:
+                    det = detect_markers(img, "DICT_4X4_50", refine=r)  # type: ignore[arg-type]
+                    if len(det.ids) == 0:
+                        continue
+                    u = want.mean(axis=0) - want
+                    u /= np.linalg.norm(u, axis=1, keepdims=True)
+                    bias[r].append(float(np.sum((det.corners[0] - want) * u, axis=1).mean()))
+            for r in refines:
+                b = bias[r]
+                cells.append(f"{np.mean(b):.2f} ({len(b)}/{args.seeds})" if b else "not found")
         print(f"| {side:.0f} | " + " | ".join(cells) + " |", flush=True)
 
 

@@ -466,6 +466,11 @@ class MediaConfig(Model):
         description="subtract the colour score of the last laser-off frame at most this old "
         "(s; 0 = off): static green light cancels (for a hovering camera)",
     )
+    marker_refine: Literal["edges", "subpix"] = Field(
+        "edges",
+        description="ArUco corners: from the four fitted edges (unbiased under blur) or "
+        "OpenCV's cornerSubPix (pulls blurred small markers' corners inward, ~2 % of the size)",
+    )
     laser_on_fraction: float = Field(
         0.3, gt=0, lt=1, description="laser on when a frame has this fraction of the median count"
     )

@@ -43,7 +43,7 @@ I32 = NDArray[np.int32]
 F32 = NDArray[np.float32]
 B = NDArray[np.bool_]
 
-RefineMethod = Literal["subpix", "contour", "none"]
+RefineMethod = Literal["subpix", "contour", "none", "edges"]
 StabilizeAbout = Literal["origin", "landmark"]
 
 # Relative tolerance below which two diagonals count as parallel (degenerate quadrilateral).
@@ -135,6 +135,7 @@ _REFINE_NAMES: dict[str, str] = {
     "none": "CORNER_REFINE_NONE",
     "subpix": "CORNER_REFINE_SUBPIX",
     "contour": "CORNER_REFINE_CONTOUR",
+    "edges": "CORNER_REFINE_SUBPIX",  # then `edge_corners`
 }
 
 
@@ -207,6 +208,68 @@ def _grey_uint8(image: object) -> NDArray[np.uint8]:
     return np.ascontiguousarray(img.reshape(img.shape[0], img.shape[1]))
 
 
+def edge_corners(grey: NDArray[np.uint8], quad: ArrayLike, modules: int) -> Array | None:
+    """Corners (4, 2) of a marker's black square refined from its four edges: along each side
+    (its middle 60 %), the grey profile across the edge is sampled between the middles of the
+    black border module and the white quiet-zone module; the edge point is where it crosses
+    halfway between the two levels (unbiased for a symmetric blur, unlike a corner detector on
+    a blurred L-corner, which pulls into the dark square); a line fitted to each side's points
+    and the intersections of neighbouring lines give the corners. `quad` (4, 2): the detector's
+    corners in ArUco order; `modules`: the marker's width in modules (data bits + 2). None when
+    a side has too few usable profiles."""
+    from scipy.ndimage import map_coordinates
+
+    q = np.asarray(quad, float).reshape(4, 2)
+    g = np.asarray(grey, float)
+    centre = q.mean(axis=0)
+    lines = []
+    for i in range(4):
+        a, b = q[i], q[(i + 1) % 4]
+        length = float(np.linalg.norm(b - a))
+        if length < 4.0:
+            return None
+        t = (b - a) / length
+        n = np.array([t[1], -t[0]])
+        if np.dot(n, (a + b) / 2 - centre) < 0:
+            n = -n  # outwards
+        m = length / modules  # module size (px)
+        k = max(5, int(length / 1.5))
+        s = np.linspace(0.2, 0.8, k) * length
+        o = np.linspace(-0.5 * m, 0.5 * m, max(9, int(m / 0.1)))
+        pts = a[None, None, :] + s[:, None, None] * t + o[None, :, None] * n
+        prof = map_coordinates(g, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1)
+        prof = prof.reshape(k, len(o))
+        dark, bright = prof[:, 0], prof[:, -1]
+        ok = bright - dark > 4.0
+        mid = 0.5 * (dark + bright)
+        edge = []
+        for j in np.flatnonzero(ok):
+            above = np.flatnonzero(prof[j] >= mid[j])
+            if above.size == 0 or above[0] == 0:
+                continue
+            c = above[0]
+            f0, f1 = prof[j, c - 1], prof[j, c]
+            oc = o[c - 1] + (mid[j] - f0) / (f1 - f0) * (o[c] - o[c - 1])
+            edge.append(a + s[j] * t + oc * n)
+        if len(edge) < 3:
+            return None
+        e = np.array(edge)
+        ctr = e.mean(axis=0)
+        _, _, vt = np.linalg.svd(e - ctr)
+        lines.append((ctr, vt[0]))  # point, direction
+    out = np.zeros((4, 2))
+    for i in range(4):  # corner i is where side i-1 (from corner i-1) meets side i
+        (p1, d1), (p2, d2) = lines[i - 1], lines[i]
+        A = np.array([d1, -d2]).T
+        if abs(np.linalg.det(A)) < 1e-9:
+            return None
+        u = np.linalg.solve(A, p2 - p1)
+        out[i] = p1 + u[0] * d1
+    if np.max(np.linalg.norm(out - q, axis=1)) > 0.25 * float(np.linalg.norm(q[1] - q[0])):
+        return None  # not the square the detector found
+    return out
+
+
 def detect_markers(
     image: np.ndarray,
     dictionary: str,
@@ -217,8 +280,12 @@ def detect_markers(
 
     Uses `cv2.aruco.ArucoDetector` with corner refinement `refine`: "subpix" (OpenCV's
     CORNER_REFINE_SUBPIX, cornerSubPix on the grey image; the default), "contour" (line fit
-    to the thresholded contour) or "none" (integer contour corners). An extra cv2.cornerSubPix
-    pass after "subpix" was measured and does not help (tests/test_landmarks.py).
+    to the thresholded contour), "none" (integer contour corners) or "edges" ("subpix", then
+    the corners of the four sides' fitted edges, three passes of `edge_corners`: on blurred
+    small markers cornerSubPix lies inside the black square, 0.27 px at 40 px and 1.9 px at
+    17 px with a 0.7 px blur, the edges within 0.05 px; tools/bench_markers.py). An extra
+    cv2.cornerSubPix pass after "subpix" was measured and does not help
+    (tests/test_landmarks.py).
     Returns corners in pixels, ArUco order (TL, TR, BR, BL), sorted by id. Small dictionaries
     decode ordinary printed symbols as markers (a box's "fragile" icon reads as DICT_4X4_50
     id 17 in the real test photo): keep only the survey's landmark ids downstream.
@@ -231,6 +298,18 @@ def detect_markers(
         aruco_dictionary(dictionary), detector_parameters(params, refine)
     )
     corners, ids, rejected = detector.detectMarkers(grey)
+    if refine == "edges" and ids is not None:
+        modules = int(aruco_dictionary(dictionary).markerSize) + 2
+        refined = []
+        for c in corners:
+            q = np.asarray(c, float).reshape(4, 2)
+            for _ in range(3):  # the profiles re-centre on the edges found
+                r = edge_corners(grey, q, modules)
+                if r is None:
+                    break
+                q = r
+            refined.append(q.reshape(1, 4, 2).astype(np.float32))
+        corners = refined
     if ids is None or len(ids) == 0:
         ids_arr = np.zeros(0, dtype=np.int32)
         corners_arr = np.zeros((0, 4, 2), dtype=np.float32)

@@ -352,6 +352,7 @@ class ExtractJob:
     dictionary: str | None  # ArUco dictionary (registration camera) or None
     size: tuple[int, int]  # (height, width) of the camera; video may pad an odd size by one
     background_frames: int = 0  # blink background: laser-off frames at most this old
+    marker_refine: str = "edges"
 
 
 @dataclass(frozen=True)
@@ -384,7 +385,7 @@ def extract_part(job: ExtractJob) -> ExtractResult:
             bg, bg_at = score, k  # the laser is off: this is the background
         centres.append(res.uv.astype(np.float32))
         if job.dictionary is not None:
-            det = detect_markers(img, job.dictionary)
+            det = detect_markers(img, job.dictionary, refine=job.marker_refine)  # type: ignore[arg-type]
             lf += [job.start + k] * len(det)
             li += list(det.ids)
             lc += list(det.corners)
@@ -488,6 +489,7 @@ def extract_media(
             survey.landmark_dictionary,
             (q.height, q.width),
             _background_frames(m, survey.fps),
+            m.marker_refine,
         )
         for a, b in _units(index["registration"], 128)
     ]
