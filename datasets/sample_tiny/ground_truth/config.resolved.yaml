@@ -27,6 +27,7 @@ frontend:
     min_area_px: 6
     max_width_px: 12.0
     blink_background_s: 0.0
+    marker_refine: edges
     laser_on_fraction: 0.3
     sync_search_s: [-4.0, 4.0]
     registration_offset_s: null
