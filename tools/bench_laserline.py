@@ -26,8 +26,8 @@ from scipy.spatial import cKDTree
 
 from tunnelgraph.config import load_config
 from tunnelgraph.laserline import LineSettings, laser_centres
-from tunnelgraph.media import build_scene, exposure_on, look_from_config
-from tunnelgraph.render import LaserView, arm_mask, densify, render_view
+from tunnelgraph.media import build_scene, exposure_on, laser_view, look_from_config
+from tunnelgraph.render import arm_mask, densify, render_view
 from tunnelgraph.simulate import (
     body_T_cameras,
     build_cameras,
@@ -36,7 +36,6 @@ from tunnelgraph.simulate import (
     build_tunnel,
     place_landmarks,
     plan_timeline,
-    ring_world,
 )
 
 
@@ -72,17 +71,13 @@ def main() -> None:
     )
     arms = arm_mask(p_cam, sectors)
     times = np.linspace(0.05, 0.95, args.frames) * tl.duration
-    phi = 2 * np.pi * np.arange(cfg.render.ring_points) / cfg.render.ring_points
     frames = {"measurement": [], "registration": []}
     render_s = {"measurement": 0.0, "registration": 0.0}
     for k, t in enumerate(times):
         wTp = motion.measurement(np.array([t]))[0] @ bTp
         wTq = motion.registration(np.array([t]))[0] @ bTq
-        ring = ring_world(tunnel, wTp[None], laser, phi[None])[0]
-        n_w = wTp[:3, :3] @ np.asarray(laser.normal)
-        o_w = wTp[:3, :3] @ (np.asarray(laser.normal) * laser.offset) + wTp[:3, 3]
         on = float(exposure_on(cfg, np.array([t]))[0])
-        view = LaserView(np.nan_to_num(ring), np.isfinite(ring).all(axis=1), o_w, n_w, on)
+        view, _ = laser_view(tunnel, laser, wTp, cfg.render.ring_points, on)
         for cam, T, a, name in (
             (p_cam, wTp, arms, "measurement"),
             (q_cam, wTq, None, "registration"),

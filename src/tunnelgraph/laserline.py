@@ -180,9 +180,13 @@ def line_and_blobs(
     mask, blob = _line_and_blobs(score, s)
     if blob is None:
         return mask.view(bool), np.zeros(score.shape, bool)
-    f = score.shape[0] // blob.shape[0]
-    full = np.repeat(np.repeat(blob, f, axis=0), f, axis=1)[: score.shape[0], : score.shape[1]]
-    return mask.view(bool), full.view(bool)
+    return mask.view(bool), _full_size(blob, score.shape).view(bool)
+
+
+def _full_size(blob: NDArray[np.uint8], shape: tuple[int, ...]) -> NDArray[np.uint8]:
+    """A blob mask at the analysis scale (`_line_and_blobs`) at the frame's size."""
+    f = shape[0] // blob.shape[0]
+    return np.repeat(np.repeat(blob, f, axis=0), f, axis=1)[: shape[0], : shape[1]]
 
 
 def _line_and_blobs(
@@ -322,9 +326,7 @@ def centres_from_score(
     grown = cv2.dilate(mask, np.ones((5, 5), np.uint8))
     if s.method == "steger":
         if blob is not None:
-            f = score.shape[0] // blob.shape[0]
-            big = np.repeat(np.repeat(blob, f, axis=0), f, axis=1)
-            grown = cv2.subtract(grown, big[: score.shape[0], : score.shape[1]])
+            grown = cv2.subtract(grown, np.ascontiguousarray(_full_size(blob, score.shape)))
         img = np.where(grown > 0, score, 0).astype(np.float64)
         res = steger_centres(img, sigma=1.2, threshold=2.0)
         iv = np.round(res.uv).astype(int)

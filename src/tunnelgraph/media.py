@@ -138,15 +138,20 @@ class ChapterTruth:
     lm_corners: NDArray[np.float32]
 
 
-def _laser_view(job: RenderJob, wTp: Array, on: float, seen: NDArray[np.bool_] | None):
+def laser_view(
+    tunnel: Tunnel, laser: LaserPlane, wTp: Array, points: int, on: float
+) -> tuple[LaserView, Array]:
+    """The laser ring of a measurement camera at wTp as the renderer draws it: `points` rays
+    evenly around the ring cast to the lining (rays that miss it are not seen), the emitter
+    on the camera axis at the plane's offset, the plane's world normal; and the ring angles."""
     from .simulate import ring_world
 
-    phi = 2 * np.pi * np.arange(job.ring_points) / job.ring_points
-    ring = ring_world(job.scene.tunnel, wTp[None], job.laser, phi[None])[0]
-    n_w = wTp[:3, :3] @ np.asarray(job.laser.normal)
-    origin = wTp[:3, :3] @ (np.asarray(job.laser.normal) * job.laser.offset) + wTp[:3, 3]
-    ok = np.isfinite(ring).all(axis=1) if seen is None else seen & np.isfinite(ring).all(axis=1)
-    return LaserView(np.nan_to_num(ring), ok, origin, n_w, on), phi
+    phi = 2 * np.pi * np.arange(points) / points
+    ring = ring_world(tunnel, wTp[None], laser, phi[None])[0]
+    normal = np.asarray(laser.normal)
+    origin = wTp[:3, :3] @ (normal * laser.offset) + wTp[:3, 3]
+    seen = np.isfinite(ring).all(axis=1)
+    return LaserView(np.nan_to_num(ring), seen, origin, wTp[:3, :3] @ normal, on), phi
 
 
 def render_chapter(job: RenderJob) -> ChapterTruth:
@@ -160,7 +165,9 @@ def render_chapter(job: RenderJob) -> ChapterTruth:
     rate, lo, hi = job.occlusion
     for k in range(n):
         f = job.start + k
-        view, _ = _laser_view(job, job.wTp[k], float(job.on_p[k]), None)
+        view, _ = laser_view(
+            job.scene.tunnel, job.laser, job.wTp[k], job.ring_points, float(job.on_p[k])
+        )
         img, line = render_view(job.p_cam, job.wTp[k], job.scene, job.look, view, 2 * f, arms)
         frames["measurement"].append(img)
         # the measurement camera's truth leaves out the arms' sectors
@@ -170,7 +177,9 @@ def render_chapter(job: RenderJob) -> ChapterTruth:
         ]
         p_line.append(line[keep].astype(np.float32))
         # registration camera: occluded arcs (as the pixel-list model) and line of sight
-        view, phi = _laser_view(job, job.wTp_at_q[k], float(job.on_q[k]), None)
+        view, phi = laser_view(
+            job.scene.tunnel, job.laser, job.wTp_at_q[k], job.ring_points, float(job.on_q[k])
+        )
         seen = view.seen.copy()
         for _ in range(rng.poisson(rate)):
             c, half = rng.uniform(0, 2 * np.pi), 0.5 * rng.uniform(lo, hi)

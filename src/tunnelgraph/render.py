@@ -500,8 +500,8 @@ def render_view(
     if laser is not None:
         segs, truth = _laser_segments(cam, wTc, laser, scene, look)
         draw_lines(img, segs, look.laser_bgr)
-    if arms is not None:
-        img *= _keep(arms)
+    if arms is not None:  # dark: zero where the mask is set
+        cv2.subtract(img, img, dst=img, mask=arms.view(np.uint8))
     if look.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), look.blur_px)
     # shot and read noise: sigma^2 = read^2 + gain * signal
@@ -512,16 +512,3 @@ def render_view(
     cv2.randn(noise, 0.0, 1.0)
     img += cv2.multiply(noise, sd)
     return cv2.convertScaleAbs(cv2.max(img, 0.0)), truth
-
-
-_KEEP: dict[int, NDArray[np.float32]] = {}
-
-
-def _keep(arms: NDArray[np.bool_]) -> NDArray[np.float32]:
-    """(H, W, 3) float factor 0 on the dark pixels, 1 elsewhere (cached per mask object)."""
-    k = _KEEP.get(id(arms))
-    if k is None:
-        _KEEP.clear()
-        k = np.repeat((~arms).astype(np.float32)[..., None], 3, axis=2)
-        _KEEP[id(arms)] = k
-    return k

@@ -111,17 +111,14 @@ def read_frames(index: MediaIndex, start: int, stop: int) -> Iterator[NDArray[np
         try:
             k = part.first
             while k < b:
-                ok = cap.grab() if k < a else cap.read()[0]
-                if not ok:
+                # grab() reads a frame, retrieve() decodes it: frames before `a` only the first
+                ok = cap.grab()
+                img = cap.retrieve()[1] if ok and k >= a else None
+                if not ok or (k >= a and img is None):
                     raise SurveyFormatError(
                         f"{part.path}: cannot decode frame {k - part.first} (camera frame {k})"
                     )
-                if k >= a:
-                    ok, img = cap.retrieve()
-                    if not ok:
-                        raise SurveyFormatError(
-                            f"{part.path}: cannot decode frame {k - part.first} (camera frame {k})"
-                        )
+                if img is not None:
                     yield img
                 k += 1
         finally:
