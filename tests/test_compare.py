@@ -2,8 +2,9 @@
 
 import json
 
+from tunnelgraph.backend.graph import ablation_switches
 from tunnelgraph.cli import main
-from tunnelgraph.compare import FAMILY_SWITCHES, PAPER_II
+from tunnelgraph.compare import PAPER_II
 
 
 def test_compare_runs_every_method_and_the_ablation(sample_measured, tmp_path, capsys):
@@ -16,7 +17,7 @@ def test_compare_runs_every_method_and_the_ablation(sample_measured, tmp_path, c
     rows = json.loads((out / "comparison.json").read_text())
     labels = [r["label"] for r in rows]
     assert labels[:3] == ["none", "sequential", "graph"]
-    assert len(rows) == 3 + len(FAMILY_SWITCHES)
+    assert len(rows) == 3 + len(ablation_switches())
     for r in rows:
         assert all(r["checkpoint_mm"][a] is not None for a in ("lateral", "vertical", "axial"))
         assert r["label"] in md

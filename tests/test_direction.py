@@ -16,19 +16,9 @@ import numpy as np
 import pytest
 
 from tunnelgraph.direction import (
-    CpdResult,
     DirectionSettings,
-    angles_to_mean,
-    cpd_translation,
     cycle_directions,
     joint_directions,
-    knn_inliers,
-    mean_direction,
-    ring_order,
-    section_pairs,
-    subsample,
-    subsample_indices,
-    travel_axis,
     window_inlier_angles,
     window_sections,
 )
@@ -41,6 +31,18 @@ from tunnelgraph.geometry import (
     rot_y,
     rot_z,
     transform_points,
+)
+from tunnelgraph.rings import (
+    CpdResult,
+    angles_to_mean,
+    cpd_translation,
+    knn_inliers,
+    mean_direction,
+    ring_order,
+    section_pairs,
+    subsample,
+    subsample_indices,
+    travel_axis,
 )
 
 Z = np.array([0.0, 0.0, 1.0])

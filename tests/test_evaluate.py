@@ -16,8 +16,8 @@ from tunnelgraph.evaluate import (
     surface_distances,
     tunnel_from_truth,
 )
-from tunnelgraph.frontend import DirectionWindow
-from tunnelgraph.survey import LaserPlane, load_truth
+from tunnelgraph.records import DirectionWindow, LaserPlane
+from tunnelgraph.survey import load_truth
 from tunnelgraph.tunnel import Alignment
 
 from conftest import ROOT

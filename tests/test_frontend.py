@@ -6,8 +6,9 @@ import pytest
 from tunnelgraph import geometry as geo
 from tunnelgraph.cli import main
 from tunnelgraph.config import Config
-from tunnelgraph.frontend import STATUS_CODES, run_frontend, settings_from_config
+from tunnelgraph.frontend import run_frontend, settings_from_config
 from tunnelgraph.io.measurements import direction_windows, load_measurement_arrays, load_results
+from tunnelgraph.records import STATUS_CODES
 from tunnelgraph.survey import load_survey, load_truth
 
 

@@ -5,9 +5,11 @@ import pytest
 from test_sequential import survey_case
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.frontend import FrontendResult
-from tunnelgraph.graph import GraphInput, GraphSettings, Odometry, compose_relative, solve_graph
-from tunnelgraph.sequential import solve_none
+from tunnelgraph.backend.graph import GraphInput, solve_graph
+from tunnelgraph.backend.graph.families import compose_relative
+from tunnelgraph.backend.sequential import solve_none
+from tunnelgraph.config import GraphConfig
+from tunnelgraph.records import FrontendResult, Odometry
 
 pytest.importorskip("gtsam")
 
@@ -42,7 +44,7 @@ def test_compose_relative_is_the_product_with_propagated_covariance():
 
 def test_without_odometry_the_graph_is_the_chaining():
     _, _, res, cycles = case()
-    sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), {}), GraphSettings())
+    sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), {}), GraphConfig())
     ref = solve_none(res, cycles)
     assert np.array_equal(sol.frames, ref.frames)
     assert np.allclose(sol.poses, ref.poses, atol=1e-6)
@@ -54,7 +56,7 @@ def test_odometry_straightens_the_bend_of_one_bad_registration():
     across the joint outvotes it (chaining alone cannot)."""
     wTp, wTq, res, cycles = case(bend_deg=1.5)
     od = {"measurement": exact_odometry(wTp), "registration": exact_odometry(wTq)}
-    sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), od), GraphSettings())
+    sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), od), GraphConfig())
     ref = solve_none(res, cycles)
     far = list(sol.frames).index(19)
     e_graph = np.linalg.norm((geo.invert_pose(wTp[19]) @ sol.poses[far])[:3, 3])
@@ -71,7 +73,7 @@ def test_a_gross_outlier_registration_is_down_weighted_by_the_robust_loss():
     od = {"measurement": exact_odometry(wTp, 1e-3, 2e-3), "registration": exact_odometry(wTq)}
     err = {}
     for loss in ("none", "huber"):
-        s = GraphSettings(robust=loss, marginals=False)
+        s = GraphConfig(robust={"loss": loss}, marginals=False)
         sol = solve_graph(GraphInput(bad, cycles, np.zeros(20, bool), od), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
         err[loss] = np.linalg.norm(d[:, :3, 3], axis=1).max()
@@ -105,7 +107,7 @@ def rand_pose(rng, s_rot=0.5, s_t=2.0):
 def test_calibrated_registration_jacobians_match_numerical_derivatives():
     import gtsam
 
-    from tunnelgraph.graph import calibrated_registration_error
+    from tunnelgraph.backend.graph.factors import calibrated_registration_error
 
     rng = np.random.default_rng(3)
     for _ in range(5):
@@ -166,7 +168,7 @@ def factor_jacobians_match_numerical(factor, values, eps=1e-6):
 def test_graph_custom_factors_jacobians_through_gtsam():
     import gtsam
 
-    from tunnelgraph.graph import _calibrated_factor, _scaled_odometry_factor
+    from tunnelgraph.backend.graph.factors import calibrated_factor, scaled_odometry_factor
 
     rng = np.random.default_rng(5)
     v = gtsam.Values()
@@ -175,8 +177,8 @@ def test_graph_custom_factors_jacobians_through_gtsam():
     v.insert(3, gtsam.Pose3(rand_pose(rng, 0.05, 0.1)))
     v.insert(4, np.array([1.03]))
     n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 0.05)])
-    factor_jacobians_match_numerical(_calibrated_factor(n, 0, 1, 3, 4, rand_pose(rng)), v)
-    factor_jacobians_match_numerical(_scaled_odometry_factor(n, 1, 2, 4, rand_pose(rng)), v)
+    factor_jacobians_match_numerical(calibrated_factor(n, 0, 1, 3, 4, rand_pose(rng)), v)
+    factor_jacobians_match_numerical(scaled_odometry_factor(n, 1, 2, 4, rand_pose(rng)), v)
 
 
 def test_section_scale_is_recovered_from_the_registration_uavs_motion():
@@ -190,12 +192,17 @@ def test_section_scale_is_recovered_from_the_registration_uavs_motion():
     od = {"registration": exact_odometry(wTq)}
     err = {}
     for on in (False, True):
-        s = GraphSettings(section_scale=on, section_bias=False, odometry_scale=False)
+        s = GraphConfig(
+            section_scale={"enabled": on},
+            section_bias={"enabled": False},
+            odometry_scale={"enabled": False},
+        )
         sol = solve_graph(GraphInput(scaled, cycles, np.zeros(20, bool), od), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
         err[on] = np.linalg.norm(d[:, :3, 3], axis=1).max()
         if on:
-            assert abs(sol.info["section_scale"] - 1.02) < 1e-3
+            assert sol.calibration is not None
+            assert abs(sol.calibration.section_scale - 1.02) < 1e-3
     assert err[False] > 0.05 and err[True] < 2e-3, err
 
 
@@ -210,25 +217,24 @@ def test_section_bias_is_recovered_from_odometry_and_registrations():
     od = {"measurement": exact_odometry(wTp), "registration": exact_odometry(wTq)}
     err = {}
     for on in (False, True):
-        s = GraphSettings(
-            section_bias=on,
-            section_bias_sigma_deg=30.0,
-            section_bias_sigma_m=3.0,
-            hover=False,
+        s = GraphConfig(
+            section_bias={"enabled": on, "sigma_deg": 30.0, "sigma_m": 3.0},
+            hover={"enabled": False},
             marginals=False,
         )
         sol = solve_graph(GraphInput(biased, cycles, np.zeros(20, bool), od), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
         err[on] = np.degrees(geo.rotation_angle(d[:, :3, :3])).max()
         if on:
-            got = sol.info["section_bias"]["rotation_deg"]
-            assert np.allclose(got, [0.0, 1.0, 0.0], atol=0.01)
-            assert np.allclose(sol.info["section_bias"]["translation_m"], [0.02, 0, 0], atol=1e-3)
+            assert sol.calibration is not None
+            got = sol.calibration.to_dict()["section_bias"]
+            assert np.allclose(got["rotation_deg"], [0.0, 1.0, 0.0], atol=0.01)
+            assert np.allclose(got["translation_m"], [0.02, 0, 0], atol=1e-3)
     assert err[False] > 0.5 and err[True] < 0.01
 
 
 def test_marker_corners_by_planar_pnp():
-    from tunnelgraph.graph import corners_in_camera, marker_corners_3d
+    from tunnelgraph.backend.graph.families import corners_in_camera, marker_corners_3d
 
     cTm = geo.make_pose(geo.rot_x(0.3) @ geo.rot_y(-0.2), [0.5, -0.3, 6.0])
     pts = geo.transform_points(cTm, marker_corners_3d(0.4))
@@ -241,14 +247,15 @@ def test_calibrated_sections_undo_the_ring_scale_and_bias():
     """A ring triangulated as p = s B^-1 p_true (the registration's model) comes back exact."""
     from test_sequential import result, ring
 
-    from tunnelgraph.graph import calibrated_sections
+    from tunnelgraph.backend.graph import calibrated_sections
+    from tunnelgraph.records import Calibration
 
     true = ring()
     B = geo.make_pose(geo.exp_so3(np.radians([0.5, -0.7, 0.0])), [0.0, 0.0, 0.0])
     s = 0.989
     meas = s * geo.transform_points(geo.invert_pose(B), true)
     res = result(np.tile(np.eye(4), (2, 1, 1)), meas)
-    info = {"section_scale": s, "section_bias_pose": B.tolist()}
-    got = calibrated_sections(res, info).section(1)
+    got = calibrated_sections(res, Calibration(B, s)).section(1)
     assert np.allclose(got, true, atol=1e-5)
-    assert calibrated_sections(res, {}) is res
+    assert calibrated_sections(res, None) is res
+    assert calibrated_sections(res, Calibration()) is res

@@ -6,25 +6,22 @@ import pytest
 from test_sequential import result, ring, wRp
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.frontend import FrontendResult
-from tunnelgraph.graph import (
-    GraphInput,
-    GraphSettings,
-    LandmarkRays,
+from tunnelgraph.backend.graph import GraphInput, solve_graph
+from tunnelgraph.backend.graph.families import (
     marker_corners_3d,
     ring_alignment,
-    solve_graph,
     travel_information,
 )
-from tunnelgraph.survey import CycleInfo
+from tunnelgraph.config import GraphConfig
+from tunnelgraph.records import CycleInfo, FrontendResult, LandmarkRays
 
 pytest.importorskip("gtsam")
 
 NATIVE_ONLY = dict(
-    telemetry_odometry=False,
-    section_bias=False,
-    section_scale=False,
-    odometry_scale=False,
+    telemetry_odometry={"enabled": False},
+    section_bias={"enabled": False},
+    section_scale={"enabled": False},
+    odometry_scale={"enabled": False},
     marginals=False,
 )
 
@@ -99,12 +96,11 @@ def test_travel_factors_remove_the_registrations_lateral_jitter():
     wTp, res, cycles = survey_with_rings(0.01)
     err = {}
     for on in (False, True):
-        s = GraphSettings(
+        s = GraphConfig(
             **NATIVE_ONLY,
-            travel=on,
-            travel_every=1,
-            registration_sigma_scale=1.0,
-            hover_sigma_m_per_sqrt_s=1e-4,
+            travel={"enabled": on, "every": 1},
+            registration={"sigma_scale": 1.0},
+            hover={"sigma_m_per_sqrt_s": 1e-4},
         )
         sol = solve_graph(GraphInput(res, cycles, np.zeros(40, bool), {}), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
@@ -140,7 +136,7 @@ def test_landmarks_seen_from_two_hover_positions_tie_the_cycles():
     lm = LandmarkRays(np.array(frames), np.array(ids), np.array(obs), 0.4, 0.5 / 1000.0)
     err = {}
     for on in (False, True):
-        s = GraphSettings(**NATIVE_ONLY, landmarks=on, landmark_every=1)
+        s = GraphConfig(**NATIVE_ONLY, landmarks={"enabled": on, "every": 1})
         sol = solve_graph(GraphInput(res, cycles, np.zeros(20, bool), {}, landmarks=lm), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses
         later = sol.frames > 10  # the sections after the bent one (its own error stays)
@@ -151,7 +147,7 @@ def test_landmarks_seen_from_two_hover_positions_tie_the_cycles():
 def test_marker_corners_start_from_each_markers_largest_view():
     """The initial corners come from the largest view (a small, distant first view gave a
     poor start that LM did not leave on the half-resolution paper survey)."""
-    from tunnelgraph.graph import largest_views
+    from tunnelgraph.backend.graph.families import largest_views
 
     def quad(side, at=(0.0, 0.0)):
         return np.array([[0, 0], [side, 0], [side, side], [0, side]], float) + at

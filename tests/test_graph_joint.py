@@ -8,16 +8,16 @@ from test_graph_families import NATIVE_ONLY
 from test_sequential import result, ring, wRp
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.graph import GraphInput, GraphSettings, joint_samples, solve_graph
-from tunnelgraph.survey import CycleInfo
+from tunnelgraph.backend.graph import GraphInput, solve_graph
+from tunnelgraph.backend.graph.families import joint_samples
+from tunnelgraph.config import GraphConfig
+from tunnelgraph.records import CycleInfo
 
 pytest.importorskip("gtsam")
 
 ONLY_LINEARITY = dict(  # registrations, hover, hand-off and the family under test
     **NATIVE_ONLY,
-    landmarks=False,
-    joint_linearity_step_m=0.2,
-    joint_linearity_length_m=0.8,
+    landmarks={"enabled": False},
 )
 
 
@@ -49,9 +49,8 @@ def survey(radius: float | None, bend_deg: float = 0.0):
 def far_error(mode: str | None, radius: float | None, bend_deg: float) -> tuple[float, float]:
     """(position m, rotation deg) error of the last section."""
     wTp, res, cycles = survey(radius, bend_deg)
-    s = GraphSettings(
-        **ONLY_LINEARITY, joint_linearity=mode is not None, joint_linearity_mode=mode or "straight"
-    )
+    jl = {"enabled": mode is not None, "mode": mode or "straight", "step_m": 0.2, "length_m": 0.8}
+    s = GraphConfig(**ONLY_LINEARITY, joint_linearity=jl)
     sol = solve_graph(GraphInput(res, cycles, np.zeros(24, bool), {}), s)
     d = geo.invert_pose(wTp[23]) @ sol.poses[list(sol.frames).index(23)]
     return float(np.linalg.norm(d[:3, 3])), float(np.degrees(geo.rotation_angle(d[:3, :3])))
@@ -60,7 +59,7 @@ def far_error(mode: str | None, radius: float | None, bend_deg: float) -> tuple[
 def test_smoothness_jacobians_match_numerical_derivatives():
     import gtsam
 
-    from tunnelgraph.graph import _smoothness_factor, smoothness_error
+    from tunnelgraph.backend.graph.factors import smoothness_error, smoothness_factor
 
     rng = np.random.default_rng(11)
     for _ in range(5):
@@ -76,7 +75,7 @@ def test_smoothness_jacobians_match_numerical_derivatives():
     for k in range(3):
         v.insert(k, gtsam.Pose3(rand_pose(rng)))
     n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 0.02)])
-    factor_jacobians_match_numerical(_smoothness_factor(n, 0, 1, 2), v)
+    factor_jacobians_match_numerical(smoothness_factor(n, 0, 1, 2), v)
 
 
 def test_joint_samples_are_evenly_spaced_on_both_sides():

@@ -11,7 +11,6 @@ from tunnelgraph.cameras import PinholeCamera
 from tunnelgraph.errors import TunnelgraphError
 from tunnelgraph.landmarks import (
     DetectorSettings,
-    LandmarkObservations,
     LandmarkPair,
     choose_landmark_pair,
     detect_markers,
@@ -23,6 +22,7 @@ from tunnelgraph.landmarks import (
     stabilize_cycle,
     stabilize_rays,
 )
+from tunnelgraph.records import LandmarkObservations
 
 from conftest import shared_file
 

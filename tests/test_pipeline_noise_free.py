@@ -77,9 +77,9 @@ def metrics(tmp_path_factory):
         meth: solve_survey(cfg, root, meth, root.parent / meth)
         for meth in ("none", "sequential", "graph")
     }
-    fixed = cfg.solve.graph.model_copy(
-        update={"section_scale": False, "odometry_scale": False, "section_bias": False}
-    )
+    fixed = cfg.solve.graph
+    for family in ("section_scale", "odometry_scale", "section_bias"):
+        fixed = fixed.toggled(family, False)
     cfg_fixed = cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": fixed})})
     out["graph_no_calibration"] = solve_survey(cfg_fixed, root, "graph", root.parent / "g0")
     return out

@@ -148,7 +148,7 @@ def test_rerun_reuses_finished_stages_and_recomputes_what_changed(ran, caplog):
     assert all((out / m / "poses.npz").stat().st_mtime_ns == t for m, t in before.items())
     # a graph setting changes only the solves
     changed = cfg.parent / "changed.yaml"
-    changed.write_text(TINY + "solve: {graph: {robust_k: 2.0}}\n")
+    changed.write_text(TINY + "solve: {graph: {robust: {k: 2.0}}}\n")
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="tunnelgraph"):
         assert main(["run", str(changed), "--out", str(out), "-q"]) == 0
@@ -167,7 +167,7 @@ def test_a_failing_stage_exits_2_and_keeps_what_was_written(ran, tmp_path, capsy
     meas.write_bytes(b"not a zip")
     metrics = (copy / "none" / "metrics.json").read_text()
     changed = tmp_path / "c.yaml"
-    changed.write_text(TINY + "solve: {graph: {robust_k: 3.0}}\n")  # the solves must rerun
+    changed.write_text(TINY + "solve: {graph: {robust: {k: 3.0}}}\n")  # the solves must rerun
     assert main(["run", str(changed), "--out", str(copy), "-q"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "measurements.npz" in err

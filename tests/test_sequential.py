@@ -4,9 +4,7 @@ import numpy as np
 import pytest
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.errors import TunnelgraphError
-from tunnelgraph.frontend import DirectionWindow, FrontendResult
-from tunnelgraph.sequential import (
+from tunnelgraph.backend.sequential import (
     SequentialSettings,
     adjust_joint,
     chain,
@@ -14,7 +12,8 @@ from tunnelgraph.sequential import (
     solve_none,
     solve_sequential,
 )
-from tunnelgraph.survey import CycleInfo
+from tunnelgraph.errors import TunnelgraphError
+from tunnelgraph.records import CycleInfo, DirectionWindow, FrontendResult
 
 AXIS = np.array([1.0, 0.0, 0.0])  # tunnel axis in the world (= true Q_1)
 wRp = geo.rot_y(np.pi / 2)  # P's z (laser-plane normal) along the tunnel axis

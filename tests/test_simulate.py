@@ -7,13 +7,7 @@ import yaml
 from tunnelgraph import geometry as geo
 from tunnelgraph.config import parse_config
 from tunnelgraph.io.tlog import read_tlog
-from tunnelgraph.simulate import (
-    build_cameras,
-    build_lasers,
-    build_tunnel,
-    simulate,
-    world_R_ned,
-)
+from tunnelgraph.simulate import build_cameras, build_lasers, build_tunnel, simulate, world_R_ned
 from tunnelgraph.survey import write_survey
 from tunnelgraph.tunnel import cast_rays
 

@@ -21,16 +21,8 @@ import yaml
 
 from tunnelgraph.errors import SurveyFormatError
 from tunnelgraph.io.atomic import write_npz_atomic
-from tunnelgraph.survey import (
-    FRAMES,
-    MANIFEST,
-    Frames,
-    Survey,
-    Truth,
-    load_survey,
-    load_truth,
-    write_survey,
-)
+from tunnelgraph.records import Frames, Survey, Truth
+from tunnelgraph.survey import FRAMES, MANIFEST, load_survey, load_truth, write_survey
 
 # dtypes `load_survey` promises for every frames array (see the `Frames` annotations)
 FRAME_DTYPES = {

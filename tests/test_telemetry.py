@@ -11,7 +11,8 @@ import pytest
 from tunnelgraph import geometry as geo
 from tunnelgraph import telemetry as tm
 from tunnelgraph.config import TelemetryConfig
-from tunnelgraph.io.tlog import Gap, TelemetryLog, read_tlog
+from tunnelgraph.io.tlog import TelemetryLog, read_tlog
+from tunnelgraph.records import Gap
 from tunnelgraph.simulate import build_tunnel, world_R_ned
 
 from conftest import shared_file

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from tunnelgraph.direction import angles_to_mean, cpd_translation, mean_direction, subsample
+from tunnelgraph.rings import angles_to_mean, cpd_translation, mean_direction, subsample
 
 Array = NDArray[np.float64]
 HALF_WIDTH, WALL, RADIUS = 4.4, 2.0, 4.4  # m; arch centre at (0, WALL)

@@ -24,18 +24,16 @@ import time
 
 import numpy as np
 
+from tunnelgraph.backend.solve import solve
 from tunnelgraph.compare import ablation_variants, cell, checkpoint_stats
 from tunnelgraph.config import Config
-from tunnelgraph.frontend import FrontendResult
-from tunnelgraph.graph import LandmarkRays, Odometry
 from tunnelgraph.pipeline import (
     evaluate_solution,
-    graph_settings,
     load_solve_input,
     sequential_settings,
 )
-from tunnelgraph.solve import SolveInput, solve
-from tunnelgraph.survey import CycleInfo, load_survey, load_truth
+from tunnelgraph.records import CycleInfo, FrontendResult, LandmarkRays, Odometry, SolveInput
+from tunnelgraph.survey import load_survey, load_truth
 
 
 def peak_rss_mb() -> float:
@@ -113,7 +111,7 @@ def length_run(survey_dir: str, copies: int) -> dict:  # type: ignore[type-arg]
     survey = load_survey(survey_dir)
     data = tile_input(load_solve_input(survey), copies)
     t0 = time.perf_counter()
-    sol, _, total = solve("graph", data, None, graph_settings(Config()), survey.fps)
+    sol, _, total = solve("graph", data, None, Config().solve.graph, survey.fps)
     i = sol.info
     return {
         "copies": copies,
@@ -170,7 +168,7 @@ def main() -> None:
 
     truth = load_truth(args.survey)
     data = load_solve_input(survey)
-    base = graph_settings(Config())
+    base = Config().solve.graph
     fps = survey.fps
     print("\n## Ablation of the graph's factor families (checkpoint error, mm)\n")
     print(
@@ -181,7 +179,7 @@ def main() -> None:
     seq = sequential_settings(Config())
     rows = [("none (chaining)", "none", base), ("sequential (paper)", "sequential", base)]
     rows += [("graph, defaults", "graph", base)]
-    rows += [(label, "graph", graph_settings(c)) for label, c in ablation_variants(Config())]
+    rows += [(label, "graph", c.solve.graph) for label, c in ablation_variants(Config())]
     for name, method, st in rows:
         sol, variant, secs = solve(method, data, seq, st, fps)
         m, _ = evaluate_solution(survey, truth, data, sol, variant, Config(), secs)

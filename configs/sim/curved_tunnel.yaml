@@ -17,4 +17,4 @@ simulation:
   checkpoints: {start_m: 0.0, spacing_m: 5.0, count: 7}
 solve:
   graph:
-    joint_linearity_mode: constant_curvature
+    joint_linearity: {mode: constant_curvature}

@@ -13,7 +13,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from .config import Config
+from .config import Config, GraphConfig
 from .errors import SurveyFormatError
 from .io.atomic import write_text_atomic
 from .pipeline import has_truth, solve_survey
@@ -26,32 +26,23 @@ PAPER_II: dict[str, tuple[tuple[int, int], ...]] = {
     "none": ((675, 360), (59, 38), (139, 55)),
     "sequential": ((212, 138), (55, 33), (127, 91)),
 }
-# graph factor families (config switches); each ablation row toggles one of them
-FAMILY_SWITCHES = (
-    "telemetry_odometry",
-    "hover",
-    "handoff",
-    "landmarks",
-    "section_bias",
-    "section_scale",
-    "odometry_scale",
-    "joint_linearity",
-    "travel",
-    "gravity",
-)
 
 
-def with_graph(cfg: Config, **update: Any) -> Config:
-    graph = cfg.solve.graph.model_copy(update=update)
+def with_graph(cfg: Config, graph: GraphConfig) -> Config:
+    """`cfg` with another `solve.graph`."""
     return cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": graph})})
 
 
 def ablation_variants(cfg: Config) -> list[tuple[str, Config]]:
-    """(label, config) with one graph family toggled from the config's setting."""
+    """(label, config) with one graph family toggled from the config's setting, for every
+    family of the registry (`backend.graph.ablation_switches`)."""
+    from .backend.graph import ablation_switches
+
     out = []
-    for f in FAMILY_SWITCHES:
-        on = bool(getattr(cfg.solve.graph, f))
-        out.append((f"graph, {f} {'off' if on else 'on'}", with_graph(cfg, **{f: not on})))
+    for f in ablation_switches():
+        on = bool(getattr(cfg.solve.graph, f).enabled)
+        label = f"graph, {f} {'off' if on else 'on'}"
+        out.append((label, with_graph(cfg, cfg.solve.graph.toggled(f, not on))))
     return out
 
 

@@ -518,106 +518,158 @@ class OutputConfig(Model):
     las: bool = Field(True, description="also write the merged cloud as LAS 1.4 (laspy)")
 
 
-class GraphConfig(Model):
-    """The joint factor graph; every factor family can be switched off (ablation)."""
+class Family(Model):
+    """A factor family of the graph: `enabled` switches it (ablation, `compare --ablation`)."""
 
-    registration: bool = Field(True, description="2D-3D registration factors")
-    registration_sigma_scale: Pos = Field(
+    enabled: bool = Field(True, description="build this family's factors")
+
+
+class RegistrationFamily(Family):
+    """2D-3D registration factors between R(i) and X(i)."""
+
+    sigma_scale: Pos = Field(
         3.0,
         description="scale of the front-end's registration sigmas (its Hessian covariance is "
         "2-3x optimistic, measured)",
     )
-    telemetry_odometry: bool = Field(
-        True, description="relative-motion factors from each UAV's autopilot log"
-    )
-    odometry_sigma_scale: Pos = Field(1.0, description="scale of the telemetry sigmas")
-    hover: bool = Field(True, description="random walk of the hovering registration camera")
-    hover_sigma_m_per_sqrt_s: Pos = Field(0.01, description="its position sigma (m/sqrt(s))")
-    hover_sigma_deg_per_sqrt_s: Pos = Field(0.05, description="its rotation sigma (deg/sqrt(s))")
-    handoff: bool = Field(True, description="measurement camera still across each hand-off")
-    handoff_sigma_m: Pos = Field(0.03, description="its position sigma (hover wander, m)")
-    handoff_sigma_deg: Pos = Field(0.5, description="its rotation sigma (deg)")
-    gravity: bool = Field(
-        False,
-        description="same gravity direction in every cycle (roll/pitch); off by default: its "
-        "reference, taken from cycle 1's registered poses, stops the section bias from "
-        "absorbing the registrations' pitch bias (see README)",
-    )
-    gravity_sigma_deg: Pos = Field(
+
+
+class OdometryFamily(Family):
+    """Relative-motion factors from each UAV's autopilot log."""
+
+    sigma_scale: Pos = Field(1.0, description="scale of the telemetry sigmas")
+
+
+class HoverFamily(Family):
+    """Random walk of the hovering registration camera."""
+
+    sigma_m_per_sqrt_s: Pos = Field(0.01, description="its position sigma (m/sqrt(s))")
+    sigma_deg_per_sqrt_s: Pos = Field(0.05, description="its rotation sigma (deg/sqrt(s))")
+
+
+class HandoffFamily(Family):
+    """The measurement camera holds still across each hand-off."""
+
+    sigma_m: Pos = Field(0.03, description="its position sigma (hover wander, m)")
+    sigma_deg: Pos = Field(0.5, description="its rotation sigma (deg)")
+
+
+class GravityFamily(Family):
+    """Same gravity direction in every cycle (roll/pitch); off by default: its reference, taken
+    from cycle 1's registered poses, stops the section bias from absorbing the registrations'
+    pitch bias (see README)."""
+
+    enabled: bool = Field(False, description="build this family's factors")
+    sigma_deg: Pos = Field(
         0.1, description="tilt sigma of a whole cycle relative to cycle 1 (attitude-bias drift)"
     )
-    gravity_every_s: Pos = Field(1.0, description="one gravity factor per this many seconds")
-    section_bias: bool = Field(
-        True, description="estimate the cross-section's systematic pose error (calibration)"
-    )
-    section_bias_sigma_deg: Pos = Field(3.0, description="prior sigma of its rotation (deg)")
-    section_bias_sigma_m: Pos = Field(
+    every_s: Pos = Field(1.0, description="one gravity factor per this many seconds")
+
+
+class SectionBiasFamily(Family):
+    """The cross-section's systematic pose error (calibration)."""
+
+    sigma_deg: Pos = Field(3.0, description="prior sigma of its rotation (deg)")
+    sigma_m: Pos = Field(
         0.001, description="prior sigma of its translation (m; ~0 = rotation only)"
     )
-    section_bias_stride: int = Field(
+
+
+class SectionScaleFamily(Family):
+    """The cross-section's scale error (a fisheye focal error scales the ring, hence the
+    registered depth); observable from the hand-off sections registered from two distances."""
+
+    sigma: Pos = Field(0.05, description="prior sigma of that scale (fraction)")
+
+
+class OdometryScaleFamily(Family):
+    """Each UAV's optical-flow (odometry translation) scale."""
+
+    sigma: Pos = Field(0.05, description="prior sigma of those scales (fraction)")
+
+
+class JointLinearityFamily(Family):
+    """The paper's joint assumptions: within L of each joint the sections move with equal steps
+    (a line, or a constant-curvature arc) and keep their rotation."""
+
+    enabled: bool = Field(False, description="build this family's factors")
+    mode: Literal["straight", "constant_curvature"] = Field(
+        "straight",
+        description="straight: one line, equal rotations; constant_curvature: equal relative "
+        "motion per step (an arc), for curved alignments",
+    )
+    length_m: Pos = Field(1.0, description="L: window on each side of a joint")
+    step_m: Pos = Field(0.25, description="spacing of the tied sections (m)")
+    sigma_deg: Pos = Field(
+        0.1, description="per step: rotation change (straight) / turn-rate change (curved)"
+    )
+    sigma_m: Pos = Field(0.005, description="per step: off the line (m)")
+    axial_sigma_m: Pos = Field(0.02, description="per step: uneven advance along the line (m)")
+
+
+class TravelFamily(Family):
+    """Travel-direction factors: translation-only CPD (eq. 8) of neighbouring rings in their own
+    frames, constraining only where one ring lands across the tunnel (rank-2 information;
+    rotation and the axial advance left to the other factors); off by default: measured no gain
+    on the paper survey at ~6 s of CPD."""
+
+    enabled: bool = Field(False, description="build this family's factors")
+    every: int = Field(30, ge=1, description="pair sections this many usable frames apart")
+    sigma_m: Pos = Field(0.003, description="lateral sigma of one ring alignment (m)")
+    points: int = Field(300, ge=20, description="ring points per section for the CPD")
+
+
+class LandmarksFamily(Family):
+    """Marker-corner projection factors (landmark rays) and the printed marker size."""
+
+    every: int = Field(10, ge=1, description="use the marker observations of every n-th frame")
+    size_sigma_m: Pos = Field(
+        0.0005,
+        description="tolerance of the printed marker size (sides, diagonals): the survey's "
+        "metric scale once the odometry scales are free",
+    )
+
+
+class CalibrationStageConfig(Model):
+    """The calibration stage (section bias and scale, odometry scales): estimated first on a
+    thinned graph with custom factors, then applied before the full-rate native solve."""
+
+    stride: int = Field(
         30,
         ge=1,
-        description="the calibration (bias, scales) is estimated on every n-th frame (custom "
-        "factors are slow), then applied before the full-rate solve",
+        description="the calibration is estimated on every n-th frame (custom factors are slow)",
     )
-    calibration_cycles: int = Field(
+    cycles: int = Field(
         5,
         ge=1,
         description="the calibration stage uses the survey's first n cycles (the calibration is "
         "constant; its custom factors cost superlinearly inside GTSAM, so the stage is bounded)",
     )
-    section_scale: bool = Field(
-        True,
-        description="estimate the cross-section's scale error (a fisheye focal error scales the "
-        "ring, hence the registered depth); observable from the hand-off sections registered "
-        "from two distances",
-    )
-    section_scale_sigma: Pos = Field(0.05, description="prior sigma of that scale (fraction)")
-    odometry_scale: bool = Field(
-        True, description="estimate each UAV's optical-flow (odometry translation) scale"
-    )
-    odometry_scale_sigma: Pos = Field(0.05, description="prior sigma of those scales (fraction)")
-    joint_linearity: bool = Field(
-        False,
-        description="the paper's joint assumptions: within L of each joint the sections move "
-        "with equal steps (a line, or a constant-curvature arc) and keep their rotation",
-    )
-    joint_linearity_mode: Literal["straight", "constant_curvature"] = Field(
-        "straight",
-        description="straight: one line, equal rotations; constant_curvature: equal relative "
-        "motion per step (an arc), for curved alignments",
-    )
-    joint_linearity_length_m: Pos = Field(1.0, description="L: window on each side of a joint")
-    joint_linearity_step_m: Pos = Field(0.25, description="spacing of the tied sections (m)")
-    joint_linearity_sigma_deg: Pos = Field(
-        0.1, description="per step: rotation change (straight) / turn-rate change (curved)"
-    )
-    joint_linearity_sigma_m: Pos = Field(0.005, description="per step: off the line (m)")
-    joint_linearity_axial_sigma_m: Pos = Field(
-        0.02, description="per step: uneven advance along the line (m)"
-    )
-    travel: bool = Field(
-        False,
-        description="travel-direction factors: translation-only CPD (eq. 8) of neighbouring "
-        "rings in their own frames, constraining only where one ring lands across the tunnel "
-        "(rank-2 information; rotation and the axial advance left to the other factors); off "
-        "by default: measured no gain on the paper survey at ~6 s of CPD",
-    )
-    travel_every: int = Field(30, ge=1, description="pair sections this many usable frames apart")
-    travel_sigma_m: Pos = Field(0.003, description="lateral sigma of one ring alignment (m)")
-    travel_points: int = Field(300, ge=20, description="ring points per section for the CPD")
-    landmarks: bool = Field(True, description="marker-corner projection factors (landmark rays)")
-    landmark_every: int = Field(
-        10, ge=1, description="use the marker observations of every n-th graph frame"
-    )
-    landmark_size_sigma_m: Pos = Field(
-        0.0005,
-        description="tolerance of the printed marker size (sides, diagonals): the survey's "
-        "metric scale once the odometry scales are free",
-    )
+
+
+class RobustConfig(Model):
+    loss: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
+    k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
+
+
+class GraphConfig(Model):
+    """The joint factor graph: one model per factor family (`enabled` plus its sigmas), in the
+    order the graph builds them (`backend/graph/families.py`)."""
+
+    registration: RegistrationFamily = Field(default_factory=RegistrationFamily)
+    telemetry_odometry: OdometryFamily = Field(default_factory=OdometryFamily)
+    hover: HoverFamily = Field(default_factory=HoverFamily)
+    handoff: HandoffFamily = Field(default_factory=HandoffFamily)
+    gravity: GravityFamily = Field(default_factory=GravityFamily)
+    section_bias: SectionBiasFamily = Field(default_factory=SectionBiasFamily)
+    section_scale: SectionScaleFamily = Field(default_factory=SectionScaleFamily)
+    odometry_scale: OdometryScaleFamily = Field(default_factory=OdometryScaleFamily)
+    joint_linearity: JointLinearityFamily = Field(default_factory=JointLinearityFamily)
+    travel: TravelFamily = Field(default_factory=TravelFamily)
+    landmarks: LandmarksFamily = Field(default_factory=LandmarksFamily)
+    calibration: CalibrationStageConfig = Field(default_factory=CalibrationStageConfig)
+    robust: RobustConfig = Field(default_factory=RobustConfig)
     frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
-    robust: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
-    robust_k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
     max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")
     relative_tolerance: Pos = Field(
         1e-4,
@@ -625,6 +677,20 @@ class GraphConfig(Model):
         "1e-6's on the paper survey, in 7 instead of 11 iterations)",
     )
     marginals: bool = Field(True, description="compute every section's marginal covariance")
+
+    def toggled(self, family: str, enabled: bool) -> GraphConfig:
+        """This config with one family switched on or off."""
+        fam = getattr(self, family)
+        if not isinstance(fam, Family):
+            raise ValueError(f"{family!r} is not a factor family of solve.graph")
+        return self.model_copy(update={family: fam.model_copy(update={"enabled": enabled})})
+
+    @property
+    def calibrating(self) -> bool:
+        """Whether any calibration family (section bias, section scale, odometry scale) is on."""
+        return (
+            self.section_bias.enabled or self.section_scale.enabled or self.odometry_scale.enabled
+        )
 
 
 class SolveConfig(Model):

@@ -35,9 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import geometry as geo
-from .frontend import DirectionWindow, FrontendResult
-from .sequential import Solution
-from .survey import LaserPlane, Survey, Truth
+from .records import DirectionWindow, FrontendResult, LaserPlane, Solution, Survey, Truth
 from .tunnel import Alignment, Bump, Profile, Tunnel
 
 Array = NDArray[np.float64]

@@ -22,45 +22,26 @@ from numpy.typing import NDArray
 from . import geometry as geo
 from .cameras import FisheyeCamera
 from .config import FrontendConfig
-from .direction import (
-    DirectionSettings,
-    angles_to_mean,
-    cycle_directions,
-    knn_inliers,
-    mean_direction,
-    window_sections,
-)
+from .direction import DirectionSettings, cycle_directions, window_sections
 from .errors import TunnelgraphError
-from .landmarks import (
-    LandmarkObservations,
-    choose_landmark_pair,
-    marker_rays,
-    observations_from_survey,
-    stabilize_cycle,
-)
+from .landmarks import choose_landmark_pair, marker_rays, observations_from_survey, stabilize_cycle
 from .lightsection import LightSectionSettings, cross_section
-from .registration import (
-    RegistrationResult,
-    RegistrationSettings,
-    initial_guess,
-    register,
+from .records import (
+    STATUS_CODES,
+    DirectionWindow,
+    FrontendResult,
+    LandmarkObservations,
+    LaserPlane,
+    Measurements,
+    Survey,
+    TelemetryPriors,
 )
-from .survey import LaserPlane, Survey
-from .telemetry import TelemetryNoise, TelemetryPriors, estimate_clock_offset, telemetry_priors
+from .registration import RegistrationResult, RegistrationSettings, initial_guess, register
+from .rings import knn_inliers, mean_direction
+from .telemetry import TelemetryNoise, estimate_clock_offset, telemetry_priors
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
-
-STATUS_CODES = (
-    "ok",
-    "too_few_points",
-    "not_converged",
-    "poor_fit",
-    "ambiguous",
-    "behind_camera",
-    "no_laser",
-    "jump",
-)
 
 
 @dataclass(frozen=True)
@@ -145,30 +126,6 @@ def track_chunk(job: ChunkInput) -> list[FrameResult]:
 def _is_jump(a: Array, b: Array, tr: TrackingSettings) -> bool:
     dist, ang = _jump(a, b)
     return dist > tr.max_jump_m or ang > tr.max_jump_deg
-
-
-@dataclass(frozen=True)
-class FrontendResult:
-    """Per-frame front-end outputs for a whole survey (arrays indexed by frame)."""
-
-    p_y: NDArray[np.float32]  # (Np, 3) all cross-section points, ragged by p_offsets
-    p_phi: NDArray[np.float32]
-    p_offsets: NDArray[np.int64]
-    qTp: Array  # (F, 4, 4)
-    qTp_cov: Array  # (F, 6, 6) tangent (rot, trans) at qTp
-    status: NDArray[np.int8]  # (F,) index into STATUS_CODES
-    n_obs: NDArray[np.int32]
-    n_inliers: NDArray[np.int32]
-    rms_px: NDArray[np.float32]
-    iterations: NDArray[np.int32]
-    coverage: NDArray[np.float32]
-
-    @property
-    def ok(self) -> NDArray[np.bool_]:
-        return self.status == 0
-
-    def section(self, i: int) -> NDArray[np.float32]:
-        return self.p_y[self.p_offsets[i] : self.p_offsets[i + 1]]
 
 
 def nominal_qRp(survey: Survey) -> Array:
@@ -268,43 +225,6 @@ class FrontendSettings:
     telemetry_noise: TelemetryNoise = TelemetryNoise()
     clock_offsets: tuple[tuple[str, float], ...] = ()  # overrides of the manifest's offsets
     clock_search_s: tuple[float, float] = (-300.0, 300.0)
-
-
-@dataclass(frozen=True)
-class DirectionWindow:
-    """Travel directions d (eq. 8) in the first or last L metres of one cycle, in Q_c."""
-
-    cycle: int
-    side: str  # "begin" | "end"
-    frames: NDArray[np.int64]  # (K, 2) frame indices of each ell-pair
-    d: Array  # (K, 3) unit
-    t: Array  # (K, 3) m
-    inlier: NDArray[np.bool_]
-    mean: Array  # (3,) unit, NaN when the window has too few pairs
-
-    @property
-    def angles(self) -> Array:
-        """Angles (rad) between the inlier directions and their mean (Table I)."""
-        if self.d.shape[0] == 0 or not np.all(np.isfinite(self.mean)):
-            return np.zeros(0)
-        return angles_to_mean(self.d[self.inlier], self.mean)
-
-
-@dataclass(frozen=True)
-class Measurements:
-    """All front-end outputs of a survey (see datasets/README.md, 'Measurements')."""
-
-    raw: FrontendResult  # registration on raw rays
-    stab: FrontendResult | None  # registration on landmark-stabilised rays (eq. 5-7)
-    stab_ok: NDArray[np.bool_]  # (F,) frame's rays were stabilised
-    stab_s_r: Array  # (F,) eq. 6 (NaN where not stabilised)
-    stab_t_r: Array  # (F, 2) eq. 7
-    landmarks: LandmarkObservations
-    lm_rays: Array  # (K, 2) marker-centre rays on z = 1
-    directions: dict[str, tuple[DirectionWindow, ...]]  # "raw" / "stab"
-    telemetry: dict[str, TelemetryPriors]
-    clock_offset_source: dict[str, str]
-    seconds: dict[str, float]
 
 
 def _windows(

@@ -32,6 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .cameras import PinholeCamera
 from .errors import TunnelgraphError
+from .records import LandmarkObservations
 
 if TYPE_CHECKING:  # pragma: no cover - typing only; cv2 is imported lazily at run time
     import cv2
@@ -328,58 +329,6 @@ def detect_markers(
 
 
 # --- 2. observations --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class LandmarkObservations:
-    """Raw marker detections of the registration camera over a survey, sorted by frame then id.
-
-    frame: (K,) int32 0-based frame indices. id: (K,) int32 marker ids.
-    corners: (K, 4, 2) float64 distorted pixels in ArUco order (TL, TR, BR, BL).
-    time: (K,) float64 frame times (s, camera clock).
-    """
-
-    frame: I32
-    id: I32
-    corners: Array
-    time: Array
-
-    def __post_init__(self) -> None:
-        k = np.shape(self.frame)[0] if np.ndim(self.frame) == 1 else -1
-        if (
-            k < 0
-            or np.shape(self.id) != (k,)
-            or np.shape(self.corners) != (k, 4, 2)
-            or np.shape(self.time) != (k,)
-        ):
-            raise TunnelgraphError(
-                "LandmarkObservations: expected frame (K,), id (K,), corners (K, 4, 2) and "
-                f"time (K,), got {np.shape(self.frame)}, {np.shape(self.id)}, "
-                f"{np.shape(self.corners)}, {np.shape(self.time)}"
-            )
-        if not (np.all(np.isfinite(self.corners)) and np.all(np.isfinite(self.time))):
-            raise TunnelgraphError("LandmarkObservations: corners and times must be finite")
-        object.__setattr__(self, "frame", _readonly(self.frame, np.int32))
-        object.__setattr__(self, "id", _readonly(self.id, np.int32))
-        object.__setattr__(self, "corners", _readonly(self.corners, np.float64))
-        object.__setattr__(self, "time", _readonly(self.time, np.float64))
-
-    def __len__(self) -> int:
-        return int(self.frame.shape[0])
-
-    def between(self, first_frame: int, last_frame: int) -> LandmarkObservations:
-        """The observations of frames first_frame..last_frame (inclusive)."""
-        m = (self.frame >= first_frame) & (self.frame <= last_frame)
-        return LandmarkObservations(self.frame[m], self.id[m], self.corners[m], self.time[m])
-
-    def unique_corners(self, frame: int, marker_id: int) -> Array | None:
-        """Corners (4, 2) px of `marker_id` in `frame`, or None if absent or seen twice.
-
-        A marker reported twice in one frame (a duplicate print or a false decode) is
-        ambiguous and treated as not seen.
-        """
-        idx = np.flatnonzero((self.frame == frame) & (self.id == marker_id))
-        return self.corners[idx[0]] if idx.size == 1 else None
 
 
 def observations_from_survey(

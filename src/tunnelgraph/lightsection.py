@@ -16,7 +16,7 @@ from scipy.ndimage import median_filter
 from scipy.signal import savgol_filter
 
 from .cameras import FisheyeCamera
-from .survey import LaserPlane
+from .records import LaserPlane
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]

@@ -33,8 +33,8 @@ from .config import MediaConfig, RenderConfig, SimulationConfig
 from .errors import TunnelgraphError
 from .io import media as mio
 from .laserline import LineSettings, centres_from_score, laser_score
+from .records import Frames, LaserPlane, Survey, csr
 from .render import LaserView, Look, Marker, Scene, arm_mask, aruco_sheet, make_scene, render_view
-from .survey import Frames, LaserPlane, Survey, csr
 from .sync import SyncResult, estimate_offset
 from .tunnel import Tunnel, line_of_sight_clear
 

@@ -13,19 +13,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .backend.graph import calibrated_sections, gravity_in_camera
+from .backend.sequential import SequentialSettings
+from .backend.solve import solve
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError, TunnelgraphError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
-from .frontend import FrontendResult
-from .graph import GraphSettings, LandmarkRays, Odometry, calibrated_sections, gravity_in_camera
 from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
 from .io.results import load_solution, write_metrics, write_solution
-from .sequential import SequentialSettings, Solution
-from .solve import SolveInput, solve
-from .survey import TRUTH_NPZ, Survey, Truth, load_survey, load_truth
+from .records import FrontendResult, LandmarkRays, Odometry, Solution, SolveInput, Survey, Truth
+from .survey import TRUTH_NPZ, load_survey, load_truth
 
 if TYPE_CHECKING:
-    from .frontend import Measurements
+    from .records import Measurements
     from .simulate import SimulatedSurvey
 
 log = logging.getLogger(__name__)
@@ -162,10 +162,6 @@ def sequential_settings(cfg: Config) -> SequentialSettings:
     return SequentialSettings(s.stabilization, s.pose_adjustment, s.joint_translation)
 
 
-def graph_settings(cfg: Config) -> GraphSettings:
-    return GraphSettings(**cfg.solve.graph.model_dump())
-
-
 def evaluation_settings(cfg: Config) -> EvaluationSettings:
     e = cfg.evaluation
     return EvaluationSettings(e.relative_length_m, e.max_checkpoint_distance_m, e.cloud_points)
@@ -223,7 +219,7 @@ def has_truth(root: str | Path) -> bool:
 
 def solution_sections(data: SolveInput, sol: Solution, variant: str) -> FrontendResult:
     """The registrations a solution used, their ring points corrected by its calibration."""
-    return calibrated_sections(data.registrations(variant), sol.info)
+    return calibrated_sections(data.registrations(variant), sol.calibration)
 
 
 def evaluate_solution(
@@ -257,7 +253,7 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
     survey = load_survey(root)
     data = load_solve_input(survey)
     seq = sequential_settings(cfg)
-    sol, variant, seconds = solve(method, data, seq, graph_settings(cfg), survey.fps)
+    sol, variant, seconds = solve(method, data, seq, cfg.solve.graph, survey.fps)
     sections = solution_sections(data, sol, variant)  # once, for the cloud and the metrics
     cloud = None
     cyc, sec = frame_labels(survey)

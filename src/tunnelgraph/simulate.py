@@ -23,16 +23,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import geometry as geo
-from .cameras import (
-    FisheyeCamera,
-    PinholeCamera,
-    fisheye_focal_for_fov,
-    pinhole_focal_for_hfov,
-)
+from .cameras import FisheyeCamera, PinholeCamera, fisheye_focal_for_fov, pinhole_focal_for_hfov
 from .config import SimulationConfig, WanderConfig
 from .errors import TunnelgraphError
 from .io.tlog import TelemetryLog, tlog_bytes
-from .survey import CycleInfo, Frames, LaserPlane, Survey, Truth, csr
+from .records import CycleInfo, Frames, LaserPlane, Survey, Truth, csr
 from .tunnel import (
     Alignment,
     Bump,

@@ -19,7 +19,6 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,144 +30,18 @@ from .cameras import FisheyeCamera, PinholeCamera
 from .config import aruco_dictionary_size
 from .errors import SurveyFormatError
 from .io.atomic import npz_bytes, write_bytes_atomic
+from .records import TRUTH_ARRAYS, CycleInfo, Frames, LaserPlane, Survey, Truth
 
 FORMAT_VERSION = 1
 MANIFEST = "survey.yaml"
 FRAMES = "frames.npz"
 TRUTH_NPZ = "ground_truth/truth.npz"
 TRUTH_YAML = "ground_truth/truth.yaml"
-TRUTH_ARRAYS = (
-    "wTp",
-    "wTq",
-    "landmark_ids",
-    "landmark_wTm",
-    "landmark_corners",
-    "checkpoint_chainage",
-    "checkpoint_points",
-    "profile_rho",
-    "bumps",
-)
-
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
 I64 = NDArray[np.int64]
 B = NDArray[np.bool_]
-
-
-def csr(lists: list[NDArray]) -> tuple[F32, I64]:
-    """Ragged (k_i, 2) pixel lists as one float32 array plus offsets (frame i owns rows
-    offsets[i]:offsets[i+1])."""
-    off = np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64)
-    arr = np.vstack(lists).astype(np.float32) if off[-1] else np.zeros((0, 2), np.float32)
-    return arr, off
-
-
-@dataclass(frozen=True)
-class LaserPlane:
-    """Laser plane in the measurement-camera frame P: points x with normal . x = offset (m)."""
-
-    normal: tuple[float, float, float]
-    offset: float
-
-
-@dataclass(frozen=True)
-class CycleInfo:
-    """Frame ranges of one measurement cycle (inclusive, 0-based frame indices).
-
-    Frames first_frame..last_frame are sections 1..S of the cycle (registration UAV hovering).
-    handoff_first..handoff_last are the frames just before the cycle while the registration UAV
-    moves up to this cycle's hover point (-1, -1 for the first cycle).
-    """
-
-    index: int
-    first_frame: int
-    last_frame: int
-    handoff_first: int = -1
-    handoff_last: int = -1
-
-
-@dataclass(frozen=True)
-class Frames:
-    """Per-frame arrays. Ragged pixel lists: frame i owns rows offsets[i]:offsets[i+1]."""
-
-    time: F64
-    cycle: I32
-    section: I32
-    handoff: B
-    laser_on: B
-    q_px: F32
-    q_offsets: I64
-    p_px: F32
-    p_offsets: I64
-    lm_frame: I32
-    lm_id: I32
-    lm_corners: F32
-    p_points: F32 | None = None
-
-    @property
-    def n(self) -> int:
-        return int(self.time.shape[0])
-
-    def q_pixels(self, i: int) -> F32:
-        """Registration-camera laser pixels (n, 2) of frame i."""
-        return self.q_px[self.q_offsets[i] : self.q_offsets[i + 1]]
-
-    def p_pixels(self, i: int) -> F32:
-        """Measurement-camera laser pixels (n, 2) of frame i."""
-        return self.p_px[self.p_offsets[i] : self.p_offsets[i + 1]]
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        out = {k: v for k, v in self.__dict__.items() if v is not None}
-        return out
-
-
-@dataclass(frozen=True)
-class Survey:
-    """A loaded survey: manifest contents plus frame arrays (no ground truth)."""
-
-    root: Path
-    name: str
-    fps: float
-    measurement_camera: FisheyeCamera
-    registration_camera: PinholeCamera
-    laser: LaserPlane
-    bTp: F64  # measurement UAV body (FRD) <- measurement camera
-    bTq: F64  # registration UAV body (FRD) <- registration camera
-    landmark_dictionary: str
-    landmark_size: float
-    cycles: tuple[CycleInfo, ...]
-    frames: Frames
-    telemetry: dict[str, Path] = field(default_factory=dict)
-    telemetry_clock_offset_s: dict[str, float | None] = field(default_factory=dict)
-    media: dict[str, Path] = field(default_factory=dict)  # camera frames (io/media.py)
-    calibration_files: dict[str, Path] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Truth:
-    """Simulator ground truth (world frame W, see docs). Solvers never read this."""
-
-    wTp: F64  # (F, 4, 4) world <- measurement camera
-    wTq: F64  # (F, 4, 4) world <- registration camera
-    measurement_camera: FisheyeCamera
-    registration_camera: PinholeCamera
-    laser: LaserPlane
-    landmark_ids: I32
-    landmark_wTm: F64  # (L, 4, 4) world <- marker (z into the tunnel)
-    landmark_corners: F64  # (L, 4, 3) world corners in ArUco order
-    checkpoint_chainage: F64  # (K,)
-    checkpoint_points: F64  # (K, 4, 3)
-    profile_center: tuple[float, float]
-    profile_rho: F64  # (n,) polar radius samples from theta = -pi
-    alignment_radius: float | None
-    alignment_grade: float
-    bumps: F64  # (B, 5) chainage, angle rad, amplitude, sigma_axial, sigma_arc
-    clock_offset_s: dict[str, float]
-    tunnel_heading_rad: float
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k) for k in TRUTH_ARRAYS}
 
 
 # --- manifest <-> objects -------------------------------------------------------------------

@@ -52,7 +52,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.io.tlog import Gap, TelemetryLog
+from tunnelgraph.io.tlog import TelemetryLog
+from tunnelgraph.records import Gap
+
+from .records import GravityPriors, HeightPriors, RelativeMotionPriors, TelemetryPriors
 
 logger = logging.getLogger(__name__)
 
@@ -471,89 +474,6 @@ def _second_peak(score: Array, k: int, level: float) -> int | None:
 
 # ----------------------------------------------------------------------------------------------
 # Priors
-
-
-@dataclass(frozen=True, eq=False)
-class RelativeMotionPriors:
-    """Relative motion between consecutive camera frames i -> i+1 ((F-1,) pairs).
-
-    Attributes:
-        t_boot: (F,) boot-clock times of the frames (s).
-        biTbj: (F-1, 4, 4) pose of body frame i+1 in body frame i: rotation ``nRb_i^T nRb_i+1``
-            from ATTITUDE, translation ``nRb_i^T (p_i+1 - p_i)`` from LOCAL_POSITION_NED,
-            expressed in body frame i (FRD, m). NaN where not valid.
-        ciTcj: (F-1, 4, 4) the same motion of the camera: ``cTb biTbj bTc``. NaN where not valid.
-        cov_b: (F-1, 6, 6) covariance of `biTbj` in GTSAM Pose3 tangent order [rotation (rad),
-            translation (m)], right perturbation (see the module doc).
-        cov_c: (F-1, 6, 6) covariance of `ciTcj` (``Ad(cTb) cov_b Ad(cTb)^T``).
-        valid: (F-1,) False where a frame has no attitude or position, or a gap of either
-            stream lies between the two frames.
-    """
-
-    t_boot: Array
-    biTbj: Array
-    ciTcj: Array
-    cov_b: Array
-    cov_c: Array
-    valid: Mask
-
-
-@dataclass(frozen=True, eq=False)
-class GravityPriors:
-    """Absolute roll and pitch (the direction of gravity) per camera frame ((F,)).
-
-    Attributes:
-        t_boot: (F,) boot-clock times (s).
-        roll, pitch: (F,) ATTITUDE roll and pitch (rad) of body FRD in local NED; NaN where not
-            valid.
-        sigma: (F,) standard deviation of each angle (rad): interpolated white noise and the
-            bias bound, ``sqrt(noise**2 * w + bias**2)``.
-        down_b: (F, 3) unit vector of gravity (NED down) in the body frame,
-            ``[-sin p, sin r cos p, cos r cos p]``; for ``gtsam.Pose3AttitudeFactor``.
-        valid: (F,) attitude available (no gap, inside the log).
-    """
-
-    t_boot: Array
-    roll: Array
-    pitch: Array
-    sigma: Array
-    down_b: Array
-    valid: Mask
-
-
-@dataclass(frozen=True, eq=False)
-class HeightPriors:
-    """Height of the rangefinder (body origin) above the floor per camera frame ((F,)).
-
-    Attributes:
-        t_boot: (F,) boot-clock times (s).
-        height_m: (F,) range x cos(roll) x cos(pitch) (m); NaN where not valid.
-        sigma_m: (F,) standard deviation (m): interpolated range noise and the effect of the
-            roll/pitch error.
-        valid: (F,) reading in range, attitude available, no gap.
-    """
-
-    t_boot: Array
-    height_m: Array
-    sigma_m: Array
-    valid: Mask
-
-
-@dataclass(frozen=True, eq=False)
-class TelemetryPriors:
-    """All priors of one UAV, plus the stream gaps that overlap its frames.
-
-    Attributes:
-        relative, gravity, height: See the record types.
-        gaps: Gaps (`stream_gaps`) overlapping the frames' boot-clock span.
-        clock_offset: The offset used (s), ``t_boot = t_cam + offset``.
-    """
-
-    relative: RelativeMotionPriors
-    gravity: GravityPriors
-    height: HeightPriors
-    gaps: tuple[Gap, ...]
-    clock_offset: float
 
 
 def _white_factor(wa: _Where, wb: _Where) -> Array:

@@ -13,7 +13,7 @@ from pymavlink.DFReader import DFReader_binary
 
 from tunnelgraph.errors import TelemetryError
 from tunnelgraph.io.dataflash import gps_to_unix, read_dataflash
-from tunnelgraph.io.tlog import Gap
+from tunnelgraph.records import Gap
 
 from conftest import shared_file
 

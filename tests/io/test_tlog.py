@@ -14,10 +14,12 @@ import pytest
 from pymavlink import mavutil
 
 from tunnelgraph.errors import TelemetryError
-from tunnelgraph.io.tlog import Gap, TelemetryLog, read_tlog, tlog_bytes, write_tlog
+from tunnelgraph.io.tlog import TelemetryLog, read_tlog, tlog_bytes, write_tlog
+from tunnelgraph.records import Gap
 
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-REAL_TLOG = DATA / "telemetry" / "ardusub_small.tlog"
+from conftest import TEST_DATA, shared_file
+
+REAL_TLOG = TEST_DATA / "telemetry" / "ardusub_small.tlog"  # vendored, see tests/data/README.md
 BOOT_UNIX_S = 1_718_000_000.123456  # 2024-06-10
 
 
@@ -493,9 +495,7 @@ def test_empty_streams_have_the_right_shapes(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def real() -> object:
-    if not REAL_TLOG.is_file():
-        pytest.skip(f"real telemetry log not available: {REAL_TLOG} (../shared/data is absent)")
-    return read_tlog(REAL_TLOG)
+    return read_tlog(shared_file("telemetry", "ardusub_small.tlog"))
 
 
 def test_real_log_counts(real) -> None:

@@ -58,7 +58,8 @@ import numpy as np
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.errors import TelemetryError
-from tunnelgraph.io.tlog import Gap, TelemetryLog
+from tunnelgraph.io.tlog import TelemetryLog
+from tunnelgraph.records import Gap
 
 logger = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import numpy as np
 import yaml
 
 from ..errors import SurveyFormatError
-from ..frontend import STATUS_CODES, DirectionWindow, FrontendResult, Measurements
+from ..records import STATUS_CODES, DirectionWindow, FrontendResult, Measurements
 from .atomic import npz_bytes, write_bytes_atomic
 
 FOLDER = "frontend"

@@ -27,8 +27,8 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from ..errors import SurveyFormatError
-from ..sequential import Joint, Solution
+from ..errors import SurveyFormatError, TunnelgraphError
+from ..records import Calibration, Joint, Solution
 from .atomic import npz_bytes, write_bytes_atomic, write_text_atomic
 
 POSES_NPZ = "poses.npz"
@@ -184,7 +184,8 @@ def write_solution(
     write_text_atomic(
         out / POSES_CSV, poses_csv(sol.frames, times[sol.frames], sol.poses, sol.covariances)
     )
-    doc = {"method": sol.method, **info, "joints": [_joint_dict(j) for j in sol.joints]}
+    cal = sol.calibration.to_dict() if sol.calibration is not None else {}
+    doc = {"method": sol.method, **info, **cal, "joints": [_joint_dict(j) for j in sol.joints]}
     write_text_atomic(out / SOLUTION, yaml.safe_dump(doc, sort_keys=False))
     if cloud is None or not las:  # no stale cloud from an earlier run may stay beside these poses
         (out / CLOUD_LAS).unlink(missing_ok=True)
@@ -232,7 +233,11 @@ def load_solution(folder: str | Path) -> Solution:
         joints = tuple(_joint_from_dict(j) for j in doc.get("joints", []))
     except (KeyError, TypeError, ValueError, IndexError):
         raise SurveyFormatError(f"{folder / SOLUTION}: joints: malformed entry") from None
-    return Solution(method, frames.astype(np.int64), poses, cyc, joints, dict(doc), covs)
+    try:
+        cal = Calibration.from_dict(doc)
+    except (TunnelgraphError, TypeError, ValueError, AttributeError) as exc:
+        raise SurveyFormatError(f"{folder / SOLUTION}: calibration: malformed ({exc})") from None
+    return Solution(method, frames.astype(np.int64), poses, cyc, joints, dict(doc), covs, cal)
 
 
 def pose_errors_csv(pe: dict[str, NDArray[Any]]) -> str:

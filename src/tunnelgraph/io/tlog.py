@@ -61,6 +61,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from tunnelgraph.errors import TelemetryError
 from tunnelgraph.io.atomic import write_bytes_atomic
 
+from ..records import Gap
+
 logger = logging.getLogger(__name__)
 
 __all__ = [
@@ -219,14 +221,6 @@ class TelemetryLog:
                         f"TelemetryLog.{name}: values exceed the float32 range of the MAVLink field"
                     )
                 object.__setattr__(self, name, values)
-
-
-class Gap(NamedTuple):
-    """A hole in one stream: no message between `start_t` and `end_t` (boot-clock seconds)."""
-
-    stream: str
-    start_t: float
-    end_t: float
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,16 +24,15 @@ Eq. 9 is written in the paper for row vectors (`Y R`); this module uses column v
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from . import geometry as geo
-from .direction import cpd_translation, subsample_indices
-from .errors import TunnelgraphError
-from .frontend import DirectionWindow, FrontendResult
-from .survey import CycleInfo
+from .. import geometry as geo
+from ..errors import TunnelgraphError
+from ..records import CycleInfo, DirectionWindow, FrontendResult, Joint, Solution
+from ..rings import cpd_translation, subsample_indices
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -51,34 +50,6 @@ class SequentialSettings:
     joint_translation: str = "cpd"  # "cpd" | "none"
     cpd_m_points: int = 1000  # data points of the joint 3D-3D registration (paper's M)
     cpd_n_points: int = 100  # GMM centroids (paper's N)
-
-
-@dataclass(frozen=True)
-class Joint:
-    """What happened at the joint between cycle `cycle - 1` and `cycle`."""
-
-    cycle: int  # the later cycle c
-    frames: tuple[int, int]  # (a, b): last usable section of c-1, first usable of c
-    d_end: Array  # (3,) mean direction at the end of c-1, in Q_{c-1} (NaN if none)
-    d_begin: Array  # (3,) mean direction at the beginning of c, in Q_c (NaN if none)
-    rotation_deg: float  # angle of the eq. 9 correction applied (0 when not adjusted)
-    axis: Array  # (3,) its axis in Q_{c-1} (zeros when not adjusted)
-    translation_fix_m: Array  # (3,) the joint 3D-3D registration's correction, in Q_{c-1}
-    adjusted: bool
-    note: str = ""
-
-
-@dataclass(frozen=True)
-class Solution:
-    """Poses of a back-end: every usable section in Q_1, and the cycle frames."""
-
-    method: str
-    frames: IntArray  # (K,) frame indices that have a pose, ascending
-    poses: Array  # (K, 4, 4) Q_1 <- P of those frames
-    cycle_poses: Array  # (C, 4, 4) Q_1 <- Q_c
-    joints: tuple[Joint, ...] = ()
-    info: dict[str, object] = field(default_factory=dict)
-    covariances: Array | None = None  # (K, 6, 6) marginals [rot rad, trans m], right perturb.
 
 
 def rodrigues_align(a: Array, b: Array) -> tuple[Array, Array, float]:

@@ -1,0 +1,143 @@
+"""Error functions and GTSAM factors of the graph that are not native: the calibrated
+registration, the scaled odometry and the joint smoothness, each a pure error function with
+analytic Jacobians (checked against numerical derivatives in the tests) wrapped in a
+`gtsam.CustomFactor`; and the noise models every family shares.
+
+Tangent conventions: GTSAM Pose3, [rotation, translation], right perturbation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...config import RobustConfig
+from ...errors import TunnelgraphError
+
+Array = np.ndarray
+
+
+def robust(base, cfg: RobustConfig):  # type: ignore[no-untyped-def]
+    """`base` wrapped in the configured robust loss (every measurement factor uses this)."""
+    import gtsam
+
+    if cfg.loss == "none":
+        return base
+    m = gtsam.noiseModel.mEstimator
+    loss = {"huber": m.Huber, "cauchy": m.Cauchy}.get(cfg.loss)
+    if loss is None:
+        raise TunnelgraphError(f"unknown robust loss {cfg.loss!r}")
+    return gtsam.noiseModel.Robust.Create(loss.Create(cfg.k), base)
+
+
+def noise(cov: Array, cfg: RobustConfig, scale: float = 1.0):  # type: ignore[no-untyped-def]
+    """A robust Gaussian noise model of covariance `cov` times scale^2."""
+    import gtsam
+
+    base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float) * scale**2)
+    return robust(base, cfg)
+
+
+def calibrated_registration_error(
+    qTp: Array, R: Array, X: Array, B: Array, s: float, want_jacobians: bool = True
+) -> tuple[Array, list[Array]]:
+    """Error and Jacobians of the registration with the cross-section's calibration (B, s).
+
+    B: the systematic pose error of the triangulated section in P (e.g. a tilted laser plane);
+    s: its scale error (a fisheye focal-length error scales the ring's radius; rays graze the
+    lining at ~84 deg, so 0.1 % of focal length is ~1.5 % of radius). A ring s times too large
+    projects like the true ring s times farther away, so the registration measures the relative
+    pose R^-1 X B with its translation scaled by s: e = Log(qTp^-1 S_s(R^-1 X B)),
+    S_s(Rd, td) = (Rd, s td). Tangent [rotation, translation], right perturbations of R, X, B;
+    d S_s / d D = diag(I, s I), d S_s / d s = [0; Rd^T td]."""
+    import gtsam
+
+    Fm = {"order": "F"}
+    H1, H2 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+    H3, H4 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+    H5, H6 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+    Hl = np.zeros((6, 6), **Fm)
+    Rp, Xp, Bp, Mp = gtsam.Pose3(R), gtsam.Pose3(X), gtsam.Pose3(B), gtsam.Pose3(qTp)
+    XB = Xp.compose(Bp, H1, H2)  # d XB / d X, d XB / d B
+    D = Rp.between(XB, H3, H4)  # d D / d R, d D / d XB
+    Dm = D.matrix()
+    F = gtsam.Pose3(gtsam.Rot3(Dm[:3, :3]), s * Dm[:3, 3])
+    E = Mp.between(F, H5, H6)  # d E / d F = H6
+    e = gtsam.Pose3.Logmap(E, Hl)
+    if not want_jacobians:
+        return e, []
+    A = Hl @ H6
+    AD = A.copy()
+    AD[:, 3:] *= s  # A diag(I, s I)
+    Js = A[:, 3:] @ (Dm[:3, :3].T @ Dm[:3, 3])
+    return e, [AD @ H3, AD @ H4 @ H1, AD @ H4 @ H2, Js.reshape(6, 1)]
+
+
+def calibrated_factor(noise, kR: int, kX: int, kB: int, kS: int, qTp: Array):  # type: ignore[no-untyped-def]
+    import gtsam
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        R = values.atPose3(kR).matrix()
+        X = values.atPose3(kX).matrix()
+        B = values.atPose3(kB).matrix()
+        s = float(values.atVector(kS)[0])
+        e, J = calibrated_registration_error(qTp, R, X, B, s, jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2], jacobians[3] = J
+        return e
+
+    return gtsam.CustomFactor(noise, [kR, kX, kB, kS], error)
+
+
+def scaled_odometry_factor(noise, ka: int, kb: int, kk: int, T: Array):  # type: ignore[no-untyped-def]
+    """Telemetry odometry T (a <- b) whose translation is k times the true one (optical-flow
+    scale error): e = Log(T^-1 S_k(A^-1 B)), the registration's error with B = I."""
+    import gtsam
+
+    eye = np.eye(4)
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        A = values.atPose3(ka).matrix()
+        B = values.atPose3(kb).matrix()
+        k = float(values.atVector(kk)[0])
+        e, J = calibrated_registration_error(T, A, B, eye, k, jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2] = J[0], J[1], J[3]
+        return e
+
+    return gtsam.CustomFactor(noise, [ka, kb, kk], error)
+
+
+def smoothness_error(
+    A: Array, B: Array, C: Array, want_jacobians: bool = True
+) -> tuple[Array, list[Array]]:
+    """Equal relative motion over two equal steps A -> B -> C (constant velocity and turn
+    rate, i.e. a straight line or a constant-curvature arc): e = Log((A^-1 B)^-1 (B^-1 C)),
+    tangent [rotation, translation], right perturbations. Jacobians by the chain rule through
+    GTSAM's Pose3 Jacobians."""
+    import gtsam
+
+    Fm = {"order": "F"}
+    Ha1, Hb1, Hb2, Hc2 = (np.zeros((6, 6), **Fm) for _ in range(4))
+    H1, H2, Hl = (np.zeros((6, 6), **Fm) for _ in range(3))
+    Ap, Bp, Cp = gtsam.Pose3(A), gtsam.Pose3(B), gtsam.Pose3(C)
+    T1 = Ap.between(Bp, Ha1, Hb1)
+    T2 = Bp.between(Cp, Hb2, Hc2)
+    E = T1.between(T2, H1, H2)
+    e = gtsam.Pose3.Logmap(E, Hl)
+    if not want_jacobians:
+        return e, []
+    L1, L2 = Hl @ H1, Hl @ H2
+    return e, [L1 @ Ha1, L1 @ Hb1 + L2 @ Hb2, L2 @ Hc2]
+
+
+def smoothness_factor(noise, ka: int, kb: int, kc: int):  # type: ignore[no-untyped-def]
+    import gtsam
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        P = [values.atPose3(k).matrix() for k in (ka, kb, kc)]
+        e, J = smoothness_error(*P, want_jacobians=jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2] = J
+        return e
+
+    return gtsam.CustomFactor(noise, [ka, kb, kc], error)

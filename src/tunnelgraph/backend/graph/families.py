@@ -1,0 +1,537 @@
+"""The graph's factor families: one `add_<family>(graph, values, ctx, cfg) -> counts` builder
+each, and the registry `FAMILIES` (build order) from which the ablation switches derive.
+
+A builder reads the shared, immutable `Context` (the measurements, the solved frames, the
+initial values, the keys) and its own config model (`config.GraphConfig.<family>`), adds its
+factors (and any variables it owns) and returns the number of factors it added per kind.
+
+Variables (`gtsam.symbol_shorthand` / `gtsam.symbol`):
+- `X(i)`: Pose3 world <- measurement camera P of frame i, for every frame with a usable
+  registration, hand-off frames included (the measurement UAV holds still while the
+  registration UAV moves, so those sections tie the cycles together);
+- `R(i)`: Pose3 world <- registration camera Q of the same frame i. The hover drift lives in
+  the chain of `R(i)` of a cycle; the cycle frame Q_c is `R` at the cycle's first usable frame.
+  World = Q_1 (a prior fixes `R` of the first usable frame of cycle 1: the gauge);
+- `l(4m + c)`: Point3, corner c of marker m (positions unknown, as in the paper);
+- calibration: `b0` Pose3 section bias, `s0` Vector1 section scale, `k0` / `k1` Vector1
+  odometry translation scale of the measurement / registration UAV.
+
+Families (build order; each switched by `solve.graph.<family>.enabled`):
+- registration: `BetweenFactorPose3(R(i), X(i), qTp_i)` with the front-end's covariance scaled
+  by `sigma_scale` (the front-end's Hessian covariance is 2-3x optimistic: measured
+  frame-to-frame jitter 0.19/0.30/0.10 deg against reported 0.09/0.11/0.035 deg), robust (Huber);
+  with the calibration on, the custom factor e = Log(qTp^-1 S_s(R^-1 X B));
+- telemetry_odometry: `BetweenFactorPose3` between consecutive solved frames of each UAV from
+  the autopilot's attitude and optical-flow position, composed over skipped frames, robust;
+  with the calibration on, e = Log(T^-1 S_k(A^-1 B)) (optical-flow scale k);
+- hover: `BetweenFactorPose3(R(i), R(j), identity)` between consecutive usable frames of a
+  cycle, a random walk of the hovering registration camera (sigma per sqrt(s));
+- handoff: `BetweenFactorPose3(X(i), X(j), identity)` between consecutive usable frames from
+  the last section of a cycle to the first of the next (the measurement UAV holds still while
+  the registration UAV moves), the hover wander's sigmas split over the steps;
+- gravity: `AttitudeFactorPose3` on X(i) and R(i), one per `every_s`;
+- joint_linearity (custom, 3 poses): within L of each joint, sections every `step_m` keep equal
+  relative motion, e = Log((A^-1 B)^-1 (B^-1 C)) (a line or a constant-curvature arc), plus in
+  `straight` mode rotation-only `BetweenFactorPose3(identity)` between them (equal rotations);
+- travel: `BetweenFactorPose3(X(a), X(b))` between sections `every` frames apart, measured by
+  the translation-only CPD of ring b (turned by the initial relative rotation) onto ring a in
+  P_a; its information is rank 2: only where ring b's centroid lands across the tunnel,
+  including the lever arm of a rotation error (not in the calibration stage);
+- landmarks: `GenericProjectionFactorCal3_S2(R(i), l)` per marker corner (undistorted, unit
+  focal), the corners initialised by planar PnP on each marker's largest view; `RangeFactor3`
+  between the corners of a marker (sides, diagonals) give the printed size, the metric scale.
+Calibration (`section_bias`, `section_scale`, `odometry_scale`): variables with priors, added
+before the families (`add_calibration`) and after them (`add_odometry_scale_priors`, which
+holds the odometry scales unless marker sizes give the survey a metric scale).
+Gauge: `PriorFactorPose3(R(first), identity)`.
+Not yet: height-above-floor priors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ... import geometry as geo
+from ...config import GraphConfig
+from ...records import CycleInfo, FrontendResult, Gravity, LandmarkRays, Odometry
+from .factors import calibrated_factor, noise, robust, scaled_odometry_factor, smoothness_factor
+
+Array = NDArray[np.float64]
+Counts = dict[str, int]
+
+
+@dataclass(frozen=True)
+class GraphInput:
+    """What the graph reads: the registrations and every prior of one survey."""
+
+    res: FrontendResult
+    cycles: tuple[CycleInfo, ...]
+    handoff: NDArray[np.bool_]  # (F,) frame is in a hand-off (registration UAV moving)
+    odometry: dict[str, Odometry]  # "measurement" / "registration"
+    gravity: dict[str, Gravity] = field(default_factory=dict)
+    landmarks: LandmarkRays | None = None
+
+
+@dataclass(frozen=True)
+class Keys:
+    """GTSAM keys of the graph's global variables."""
+
+    bias: int
+    scale: int
+    odometry_scale: dict[str, int]  # "measurement" / "registration"
+
+    @staticmethod
+    def make() -> Keys:
+        import gtsam
+
+        return Keys(
+            gtsam.symbol("b", 0),
+            gtsam.symbol("s", 0),
+            {"measurement": gtsam.symbol("k", 0), "registration": gtsam.symbol("k", 1)},
+        )
+
+
+@dataclass(frozen=True)
+class Context:
+    """The shared, read-only state every family builder sees."""
+
+    data: GraphInput
+    frames: NDArray[np.int64]  # solved frames, ascending
+    X0: dict[int, Array]  # initial world <- P per solved frame
+    R0: dict[int, Array]  # initial world <- Q per solved frame
+    joint_ab: list[tuple[int, int]]  # (last of cycle c-1, first of cycle c) per joint
+    fps: float
+    calibrating: bool  # the calibration variables are in this graph
+    keys: Keys
+
+    def in_cycle(self, c: CycleInfo) -> NDArray[np.int64]:
+        """The solved frames of cycle c."""
+        return in_cycle(self.frames, c)
+
+
+def in_cycle(frames: NDArray[np.int64], c: CycleInfo) -> NDArray[np.int64]:
+    """The frames (ascending) of `frames` inside cycle c."""
+    return frames[(frames >= c.first_frame) & (frames <= c.last_frame)]
+
+
+def gravity_in_camera(roll: Array, pitch: Array, valid: NDArray[np.bool_], bTc: Array) -> Gravity:
+    """Gravity in the camera frame from the autopilot's roll/pitch (body FRD in NED)."""
+    r, p = np.nan_to_num(roll), np.nan_to_num(pitch)
+    down_b = np.stack([-np.sin(p), np.sin(r) * np.cos(p), np.cos(r) * np.cos(p)], axis=1)
+    return Gravity(down_b @ bTc[:3, :3], valid & np.isfinite(roll) & np.isfinite(pitch))
+
+
+def compose_relative(od: Odometry, i: int, j: int) -> tuple[Array, Array] | None:
+    """(T, cov) of frame i <- frame j (i < j) composed from consecutive priors; None on a gap.
+
+    Right-perturbation propagation: T_ij = T_i,i+1 ... T_j-1,j and
+    cov_(ik) = Ad(T_(k-1,k))^-1 cov_(i,k-1) Ad(T_(k-1,k))^-T + cov_(k-1,k)."""
+    import gtsam
+
+    if not od.valid[i:j].all():
+        return None
+    T = od.T[i].copy()
+    C = od.cov[i].copy()
+    for k in range(i + 1, j):
+        step = od.T[k]
+        A = gtsam.Pose3(geo.invert_pose(step)).AdjointMap()
+        C = A @ C @ A.T + od.cov[k]
+        T = T @ step
+    return T, C
+
+
+def largest_views(ids: ArrayLike, corners: ArrayLike, rows: ArrayLike) -> dict[int, int]:
+    """For each marker id, the row (of `rows`) of its largest view: the longest shortest side
+    of the corner quadrilateral (K, 4, 2); the first such row on ties."""
+    c = np.asarray(corners, float)
+    side = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).min(axis=1)
+    out: dict[int, int] = {}
+    for j in np.argsort(-side, kind="stable"):
+        out.setdefault(int(np.asarray(ids)[j]), int(np.asarray(rows)[j]))
+    return out
+
+
+def marker_corners_3d(size: float) -> Array:
+    """Corners (4, 3) of a square marker in its own frame, ArUco order, z = 0."""
+    h = size / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def corners_in_camera(corners_n: Array, size: float) -> Array | None:
+    """Marker corners (4, 3) in the camera frame by planar PnP on normalised corners."""
+    import cv2
+
+    ok, rvec, tvec = cv2.solvePnP(
+        marker_corners_3d(size),
+        np.asarray(corners_n, np.float64).reshape(4, 1, 2),
+        np.eye(3),
+        None,
+        flags=cv2.SOLVEPNP_IPPE_SQUARE,
+    )
+    if not ok:
+        return None
+    R, _ = cv2.Rodrigues(rvec)
+    pts = marker_corners_3d(size) @ R.T + tvec.reshape(1, 3)
+    return pts if np.all(pts[:, 2] > 0) else None
+
+
+def joint_samples(
+    frames: NDArray[np.int64], pos: dict[int, Array], a: int, b: int, length: float, step: float
+) -> list[int]:
+    """Sections every `step` m along track within `length` m before joint frame a (ending at a)
+    and after joint frame b, from the initial positions `pos`: each side's advance is measured
+    along that side's principal direction, the section nearest each multiple of `step` is kept.
+    """
+
+    def side(fr: NDArray[np.int64], ref: int) -> list[int]:
+        if fr.size < 2:
+            return []
+        P = np.stack([pos[int(i)] for i in fr])
+        c = P - P.mean(axis=0)
+        d = np.linalg.svd(c, full_matrices=False)[2][0]
+        s = np.abs((P - pos[ref]) @ d)
+        out = []
+        for k in range(1, int(np.floor(length / step + 1e-9)) + 1):
+            j = int(np.argmin(np.abs(s - k * step)))
+            if abs(s[j] - k * step) < 0.25 * step and int(fr[j]) not in out:
+                out.append(int(fr[j]))
+        return out
+
+    def near(fr: NDArray[np.int64], ref: int) -> NDArray[np.int64]:
+        P = np.array([pos[int(i)] for i in fr]).reshape(-1, 3)
+        return fr[np.linalg.norm(P - pos[ref], axis=1) <= 2 * length]
+
+    near_a, near_b = near(frames[frames < a], a), near(frames[frames > b], b)
+    return side(np.r_[near_a, a], a)[::-1] + [a] + side(np.r_[b, near_b], b)
+
+
+def ring_alignment(ring_i: Array, ring_j: Array, R_ij: Array) -> tuple[Array, Array, bool]:
+    """Translation-only CPD (eq. 8) of ring j onto ring i in P_i, ring j turned by the relative
+    rotation R_ij (P_i <- P_j), the axial component (P_i's z, unobservable: every ring point
+    lies in its laser plane) held at the centroid difference. Returns (T, pbar, converged):
+    T = (R_ij, -t) P_i <- P_j, the measured relative pose, and pbar the centroid of ring j in
+    P_j (the lever arm of a rotation error, see `travel_information`)."""
+    from ...rings import cpd_translation
+
+    X = ring_j @ R_ij.T
+    t0 = X.mean(axis=0) - ring_i.mean(axis=0)
+    c = cpd_translation(X, ring_i, t0=t0, w=0.1, axis=[0.0, 0.0, 1.0])
+    return geo.make_pose(R_ij, -c.t), ring_j.mean(axis=0), bool(c.converged)
+
+
+def travel_information(pbar: Array, sigma: float) -> Array:
+    """Information (6x6, tangent [rotation, translation] of the Between residual Log(T^-1 D))
+    of one ring alignment: it fixes only where ring j's centroid lands across the tunnel,
+    D pbar = T pbar in P_j's x and y; to first order R_m^T r = e_t - [pbar]x e_rot, so the
+    two rows of A = [-[pbar]x, I] for x, y, each with sigma. Rank 2 (rotation and the axial
+    translation are left to the other factors), regularised by 1e-9 so it is invertible."""
+    A = np.hstack([-geo.skew(pbar), np.eye(3)])[:2]
+    return A.T @ A / sigma**2 + 1e-9 * np.eye(6)
+
+
+def _sample(points: NDArray[np.float32], n: int) -> Array:
+    from ...rings import subsample
+
+    return subsample(points.astype(float), n)
+
+
+def _add_still(g, key, frames, sig_rot: Array, sig_m: Array) -> int:  # type: ignore[no-untyped-def]
+    """Identity `BetweenFactorPose3` between consecutive `frames`, step k with sigmas
+    (sig_rot[k] rad, sig_m[k] m): a camera that (nearly) holds still. Returns the count."""
+    import gtsam
+
+    for a, b, sr, sm in zip(frames[:-1], frames[1:], sig_rot, sig_m, strict=True):
+        n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, sm)])
+        g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(), n))
+    return max(0, len(frames) - 1)
+
+
+# --- calibration variables -------------------------------------------------------------------
+
+
+def add_calibration(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """Section bias B and scale s with their priors, and the odometry scales' variables (their
+    priors follow the landmark factors, `add_odometry_scale_priors`); each part held (tight
+    prior) when its family is off."""
+    import gtsam
+
+    k = ctx.keys
+    v.insert(k.bias, gtsam.Pose3())
+    # rotation about P's z (the ring's own axis, the direction of travel) is not observable
+    # from odometry against registrations: held at zero (measured: it wandered to 3.5 deg
+    # without gravity factors and rolled the whole survey)
+    on = cfg.section_bias.enabled
+    rs = np.radians(cfg.section_bias.sigma_deg) if on else 1e-9
+    ms = cfg.section_bias.sigma_m if on else 1e-9
+    sig = np.r_[rs, rs, np.radians(0.01), np.full(3, ms)]
+    g.add(gtsam.PriorFactorPose3(k.bias, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+    v.insert(k.scale, np.array([1.0]))
+    ss = cfg.section_scale.sigma if cfg.section_scale.enabled else 1e-9
+    g.add(
+        gtsam.PriorFactorVector(k.scale, np.array([1.0]), gtsam.noiseModel.Isotropic.Sigma(1, ss))
+    )
+    for kk in k.odometry_scale.values():
+        v.insert(kk, np.array([1.0]))
+    return {"calibration_priors": 2}
+
+
+def add_odometry_scale_priors(
+    g: Any, v: Any, ctx: Context, cfg: GraphConfig, counts: Counts
+) -> Counts:
+    """Priors of the odometry scales. The printed marker size is the only metric scale besides
+    the odometry: without marker-size factors in this graph the scales are held (measured: left
+    free, the survey shrank by 5 m)."""
+    import gtsam
+
+    metric = counts.get("landmark_sizes", 0) > 0 and counts.get("landmark_corners", 0) > 0
+    on = cfg.odometry_scale.enabled and metric
+    ks = cfg.odometry_scale.sigma if on else 1e-9
+    for kk in ctx.keys.odometry_scale.values():
+        n1 = gtsam.noiseModel.Isotropic.Sigma(1, ks)
+        g.add(gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
+    return {"odometry_scale_priors": len(ctx.keys.odometry_scale)}
+
+
+# --- factor families (build order) ------------------------------------------------------------
+
+
+def add_registration(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """One registration factor R(i) -> X(i) per solved frame with a finite covariance."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    res, n_added = ctx.data.res, 0
+    for i in ctx.frames:
+        cov = res.qTp_cov[i]
+        if not np.all(np.isfinite(cov)):
+            continue
+        n = noise(cov, cfg.robust, cfg.registration.sigma_scale)
+        if ctx.calibrating:
+            k = ctx.keys
+            g.add(calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i]))
+        else:
+            g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
+        n_added += 1
+    return {"registration": n_added}
+
+
+def add_telemetry_odometry(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """Each UAV's autopilot odometry between consecutive solved frames (composed over the
+    frames between them; none across a gap)."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    counts = {"odometry_measurement": 0, "odometry_registration": 0}
+    frames = ctx.frames
+    for uav, key in (("measurement", Xk), ("registration", Rk)):
+        od = ctx.data.odometry.get(uav)
+        if od is None:
+            continue
+        for a, b in zip(frames[:-1], frames[1:], strict=True):
+            rel = compose_relative(od, int(a), int(b))
+            if rel is None:
+                continue
+            n = noise(rel[1], cfg.robust, cfg.telemetry_odometry.sigma_scale)
+            if ctx.calibrating:
+                kk = ctx.keys.odometry_scale[uav]
+                g.add(scaled_odometry_factor(n, key(int(a)), key(int(b)), kk, rel[0]))
+            else:
+                g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n))
+            counts[f"odometry_{uav}"] += 1
+    return counts
+
+
+def add_hover(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """Random walk of the hovering registration camera: sigma grows with sqrt(time)."""
+    from gtsam.symbol_shorthand import R as Rk
+
+    n_added = 0
+    for c in ctx.data.cycles:
+        fc = ctx.in_cycle(c)
+        w = np.sqrt(np.diff(fc) / ctx.fps)
+        rot = np.radians(cfg.hover.sigma_deg_per_sqrt_s) * w
+        m = cfg.hover.sigma_m_per_sqrt_s * w
+        n_added += _add_still(g, Rk, fc, rot, m)
+    return {"hover": n_added}
+
+
+def add_handoff(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """The measurement camera holds still across each hand-off: the hover wander's sigmas,
+    split over the steps from a to b."""
+    from gtsam.symbol_shorthand import X as Xk
+
+    n_added, frames = 0, ctx.frames
+    for a, b in ctx.joint_ab:
+        fh = frames[(frames >= a) & (frames <= b)]
+        w = np.sqrt(np.diff(fh) / max(b - a, 1))
+        rot, m = np.radians(cfg.handoff.sigma_deg) * w, cfg.handoff.sigma_m * w
+        n_added += _add_still(g, Xk, fh, rot, m)
+    return {"handoff": n_added}
+
+
+def add_gravity(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """The same gravity direction in every cycle: one attitude factor per `every_s` on each
+    UAV's poses, the reference taken from cycle 1's initial poses."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    n_added = 0
+    step = max(1, int(round(cfg.gravity.every_s * ctx.fps)))
+    cycles = ctx.data.cycles
+    for uav, key, init in (("measurement", Xk, ctx.X0), ("registration", Rk, ctx.R0)):
+        grav = ctx.data.gravity.get(uav)
+        if grav is None:
+            continue
+        c1 = [int(i) for i in ctx.in_cycle(cycles[0]) if grav.valid[i]]
+        if not c1:
+            continue
+        down_w = np.mean([init[i][:3, :3] @ grav.down_c[i] for i in c1], axis=0)
+        ref = gtsam.Unit3(down_w / np.linalg.norm(down_w))
+        for c in cycles:
+            fc = ctx.in_cycle(c)
+            fc = fc[grav.valid[fc]][::step]
+            if fc.size == 0:
+                continue
+            n = gtsam.noiseModel.Isotropic.Sigma(
+                2, np.radians(cfg.gravity.sigma_deg) * np.sqrt(fc.size)
+            )
+            for i in fc:
+                meas = gtsam.Unit3(grav.down_c[i])
+                g.add(gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
+                n_added += 1
+    return {"gravity": n_added}
+
+
+def add_joint_linearity(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """The paper's joint assumptions as smoothness factors over sections `step_m` apart within
+    `length_m` of each joint (and, `straight`, equal rotations between them)."""
+    import gtsam
+    from gtsam.symbol_shorthand import X as Xk
+
+    jl = cfg.joint_linearity
+    counts = {"joint_smoothness": 0}
+    sr, sm = np.radians(jl.sigma_deg), jl.sigma_m
+    sig = np.r_[np.full(3, sr), sm, sm, jl.axial_sigma_m]
+    n = robust(gtsam.noiseModel.Diagonal.Sigmas(sig), cfg.robust)
+    nr = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, 1e3)])
+    pos = {int(i): ctx.X0[int(i)][:3, 3] for i in ctx.frames}
+    for a, b in ctx.joint_ab:
+        if a not in pos or b not in pos:
+            continue
+        seq = joint_samples(ctx.frames, pos, a, b, jl.length_m, jl.step_m)
+        for p, q, r in zip(seq[:-2], seq[1:-1], seq[2:], strict=True):
+            g.add(smoothness_factor(n, Xk(p), Xk(q), Xk(r)))
+            counts["joint_smoothness"] += 1
+        if jl.mode == "straight":  # and they keep their rotation
+            counts["joint_rotation"] = counts.get("joint_rotation", 0)
+            for p, q in zip(seq[:-1], seq[1:], strict=True):
+                g.add(gtsam.BetweenFactorPose3(Xk(p), Xk(q), gtsam.Pose3(), nr))
+                counts["joint_rotation"] += 1
+    return counts
+
+
+def add_travel(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """Ring-to-ring alignments `every` solved frames apart (rank-2 information); not in the
+    calibration stage."""
+    import gtsam
+    from gtsam.symbol_shorthand import X as Xk
+
+    if ctx.calibrating:
+        return {}
+    tr, res, n_added = cfg.travel, ctx.data.res, 0
+    seq = ctx.frames[:: max(1, tr.every)]
+    for a, b in zip(seq[:-1], seq[1:], strict=True):
+        ra, rb = res.section(int(a)), res.section(int(b))
+        if len(ra) < 20 or len(rb) < 20:
+            continue
+        R_ab = (geo.invert_pose(ctx.X0[int(a)]) @ ctx.X0[int(b)])[:3, :3]
+        T, pbar, ok = ring_alignment(_sample(ra, tr.points), _sample(rb, tr.points), R_ab)
+        if not ok or not np.all(np.isfinite(T)):
+            continue
+        n = robust(
+            gtsam.noiseModel.Gaussian.Information(travel_information(pbar, tr.sigma_m)),
+            cfg.robust,
+        )
+        g.add(gtsam.BetweenFactorPose3(Xk(int(a)), Xk(int(b)), gtsam.Pose3(T), n))
+        n_added += 1
+    return {"travel": n_added}
+
+
+def add_landmarks(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+    """Marker corners: their variables (placed from each marker's largest view), the printed
+    size between them, and a projection factor per corner view of every `every`-th frame."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+
+    lm = ctx.data.landmarks
+    if lm is None or not len(lm.id):
+        return {}
+    counts = {"landmark_corners": 0}
+    K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+    n = robust(gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma), cfg.robust)
+    use = set(int(i) for i in ctx.frames[:: max(1, cfg.landmarks.every)])
+    rows = np.nonzero(np.isin(lm.frame, list(use)))[0]
+    rows = rows[np.all(np.isfinite(lm.corners[rows]), axis=(1, 2))]
+    # each marker's corners start from its largest view (the shortest side longest): a
+    # small, distant view gives a poor first placement (measured: at half resolution the
+    # first views from the previous hover left a 2 deg joint error from cycle 3 on)
+    largest = largest_views(lm.id[rows], lm.corners[rows], rows)
+    placed: set[int] = set()
+    for mid, k in sorted(largest.items()):
+        cam = corners_in_camera(lm.corners[k], lm.size_m)
+        if cam is None:
+            continue
+        keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
+        for c in range(4):
+            v.insert(keys[c], geo.transform_points(ctx.R0[int(lm.frame[k])], cam[c : c + 1])[0])
+        placed.add(mid)
+        # the printed size: sides and diagonals, the survey's metric scale
+        ns = gtsam.noiseModel.Isotropic.Sigma(1, cfg.landmarks.size_sigma_m)
+        for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)):
+            d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
+            g.add(gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
+        counts["landmark_sizes"] = counts.get("landmark_sizes", 0) + 6
+    for k in rows:
+        f, mid = int(lm.frame[k]), int(lm.id[k])
+        if mid not in placed:
+            continue
+        keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
+        for c in range(4):
+            g.add(
+                gtsam.GenericProjectionFactorCal3_S2(
+                    lm.corners[k, c].astype(float), n, Rk(f), keys[c], K
+                )
+            )
+            counts["landmark_corners"] += 1
+    return counts
+
+
+Builder = Callable[[Any, Any, Context, GraphConfig], Counts]
+
+# name (= the `solve.graph` key) -> builder, in build order
+FAMILIES: dict[str, Builder] = {
+    "registration": add_registration,
+    "telemetry_odometry": add_telemetry_odometry,
+    "hover": add_hover,
+    "handoff": add_handoff,
+    "gravity": add_gravity,
+    "joint_linearity": add_joint_linearity,
+    "travel": add_travel,
+    "landmarks": add_landmarks,
+}
+# families of calibration variables (`add_calibration`, `add_odometry_scale_priors`)
+CALIBRATION_FAMILIES = ("section_bias", "section_scale", "odometry_scale")
+
+
+def ablation_switches() -> tuple[str, ...]:
+    """Every family `compare --ablation` toggles: all but the registrations (without them
+    there is nothing to solve), then the calibration families."""
+    return tuple(f for f in FAMILIES if f != "registration") + CALIBRATION_FAMILIES

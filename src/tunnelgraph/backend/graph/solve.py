@@ -1,0 +1,295 @@
+"""Build, optimise and read out the joint graph (`--method graph`).
+
+`solve_graph` runs two stages when a calibration family is on: the calibration (section bias
+and scale, odometry scales) is estimated on a graph of every `calibration.stride`-th frame of
+the first `calibration.cycles` cycles, whose registration and odometry factors are custom
+(Python callbacks, ~100x slower than native); then the registrations and the odometry are
+corrected and the full-rate graph is solved with native factors only. Each stage is
+`build` -> `optimize` -> `marginals` -> `to_solution`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ... import geometry as geo
+from ...config import GraphConfig
+from ...errors import TunnelgraphError
+from ...records import Calibration, CycleInfo, FrontendResult, Odometry, Solution
+from ..sequential import chain, compose, unadjusted_joints
+from .families import (
+    FAMILIES,
+    Context,
+    Counts,
+    GraphInput,
+    Keys,
+    add_calibration,
+    add_odometry_scale_priors,
+    in_cycle,
+)
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+
+def solved_frames(
+    res: FrontendResult, cycles: tuple[CycleInfo, ...], stride: int
+) -> NDArray[np.int64]:
+    """Usable frames from the first section of cycle 1 to the last of the last cycle; with
+    `stride` > 1 every n-th of them plus each cycle's first and last (the joints)."""
+    ok = res.ok.copy()
+    ok[: cycles[0].first_frame] = False
+    ok[cycles[-1].last_frame + 1 :] = False
+    frames = np.nonzero(ok)[0].astype(np.int64)
+    if stride > 1 and frames.size:
+        keep = np.zeros(frames.size, bool)
+        keep[::stride] = True
+        ends = [f for c in cycles if in_cycle(frames, c).size for f in in_cycle(frames, c)[[0, -1]]]
+        keep[np.isin(frames, ends)] = True
+        frames = frames[keep]
+    return frames
+
+
+def initial_values(
+    res: FrontendResult, cycles: tuple[CycleInfo, ...], frames: NDArray[np.int64], cyc: Array
+) -> tuple[dict[int, Array], dict[int, Array]]:
+    """(X, R) initial poses from the chained cycle frames `cyc` (Q_1 <- Q_c, eq. 1, 3) for
+    cycle frames; during a hand-off the measurement camera at the previous cycle's last
+    section and R from its registration."""
+    X: dict[int, Array] = {}
+    R: dict[int, Array] = {}
+    owner = np.full(res.ok.shape[0], -1)
+    for k, c in enumerate(cycles):
+        owner[c.first_frame : c.last_frame + 1] = k
+    last_x = None
+    for i in frames:
+        k = owner[i]
+        if k >= 0:
+            R[int(i)] = cyc[k]
+            X[int(i)] = cyc[k] @ res.qTp[i]
+            last_x = X[int(i)]
+        else:  # hand-off: the measurement camera holds still
+            assert last_x is not None
+            X[int(i)] = last_x
+            R[int(i)] = last_x @ geo.invert_pose(res.qTp[i])
+    return X, R
+
+
+@dataclass(frozen=True)
+class Built:
+    """A built graph: factors, initial values, the context and the factor counts."""
+
+    graph: Any  # gtsam.NonlinearFactorGraph
+    values: Any  # gtsam.Values
+    ctx: Context
+    first: int  # the gauge frame (first solved frame of cycle 1)
+    counts: Counts
+    seconds: float
+
+
+def build(data: GraphInput, cfg: GraphConfig, fps: float) -> Built:
+    """The graph of every enabled family (`families.FAMILIES`, in order) with its initial
+    values: poses chained from the registrations (eq. 1, 3), the gauge on R(first)."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    t0 = time.perf_counter()
+    res, cycles = data.res, data.cycles
+    frames = solved_frames(res, cycles, cfg.frame_stride)
+    if frames.size == 0:
+        raise TunnelgraphError("no usable registration: nothing to solve")
+    rel, joint_ab = chain(res.qTp, res.ok, cycles)
+    X0, R0 = initial_values(res, cycles, frames, compose(rel))
+    ctx = Context(data, frames, X0, R0, joint_ab, fps, cfg.calibrating, Keys.make())
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    for i in frames:
+        v.insert(Xk(int(i)), gtsam.Pose3(X0[int(i)]))
+        v.insert(Rk(int(i)), gtsam.Pose3(R0[int(i)]))
+    first = int(in_cycle(frames, cycles[0])[0])
+    gauge = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+    g.add(gtsam.PriorFactorPose3(Rk(first), gtsam.Pose3(R0[first]), gauge))
+    counts: Counts = {}
+    if ctx.calibrating:
+        counts |= add_calibration(g, v, ctx, cfg)
+    for name, add in FAMILIES.items():
+        if getattr(cfg, name).enabled:
+            counts |= add(g, v, ctx, cfg)
+    if ctx.calibrating:
+        counts |= add_odometry_scale_priors(g, v, ctx, cfg, counts)
+    return Built(g, v, ctx, first, counts, time.perf_counter() - t0)
+
+
+@dataclass(frozen=True)
+class Optimized:
+    result: Any  # gtsam.Values
+    iterations: int
+    error_initial: float
+    error_final: float
+    seconds: float
+
+
+def optimize(b: Built, cfg: GraphConfig) -> Optimized:
+    """Levenberg-Marquardt on the built graph (the calibration variables eliminated last)."""
+    import gtsam
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.max_iterations)
+    params.setRelativeErrorTol(cfg.relative_tolerance)
+    if b.ctx.calibrating:  # the calibration touches every registration: eliminate it last (it
+        # did not change the measured cost, 20.9 s against 18.5 s for 15 cycles; kept as the
+        # natural order for a global variable)
+        k = b.ctx.keys
+        last = [k.bias, k.scale, *k.odometry_scale.values()]
+        params.setOrdering(gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(b.graph, last))
+    opt = gtsam.LevenbergMarquardtOptimizer(b.graph, b.values, params)
+    t1 = time.perf_counter()
+    result = opt.optimize()
+    seconds = time.perf_counter() - t1
+    return Optimized(
+        result,
+        int(opt.iterations()),
+        float(b.graph.error(b.values)),
+        float(b.graph.error(result)),
+        seconds,
+    )
+
+
+def sections(b: Built) -> NDArray[np.int64]:
+    """The solved frames of the cycles (hand-off frames left out), ascending."""
+    return np.concatenate([b.ctx.in_cycle(c) for c in b.ctx.data.cycles])
+
+
+def marginals(b: Built, o: Optimized, frames: NDArray[np.int64]) -> Array:
+    """Marginal covariances (K, 6, 6) of X(frames): world <- P, right perturbation; also
+    Q_1 <- P, since world = Q_1."""
+    import gtsam
+    from gtsam.symbol_shorthand import X as Xk
+
+    marg = gtsam.Marginals(b.graph, o.result)
+    return np.stack([marg.marginalCovariance(Xk(int(i))) for i in frames])
+
+
+def calibration_of(b: Built, o: Optimized) -> Calibration:
+    """The estimated calibration (identity when the graph has no calibration variables)."""
+    k = b.ctx.keys
+    if not b.ctx.calibrating:
+        return Calibration(np.eye(4), 1.0, {u: 1.0 for u in k.odometry_scale})
+    return Calibration(
+        np.ascontiguousarray(o.result.atPose3(k.bias).matrix()),
+        float(o.result.atVector(k.scale)[0]),
+        {u: float(o.result.atVector(kk)[0]) for u, kk in k.odometry_scale.items()},
+    )
+
+
+def to_solution(b: Built, o: Optimized, covs: Array | None, seconds_marginals: float) -> Solution:
+    """The cycles' sections in Q_1 = the inverse of the gauge pose times the world poses."""
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    r = o.result
+    q1_w = geo.invert_pose(r.atPose3(Rk(b.first)).matrix())
+    sec = sections(b)
+    cycles = b.ctx.data.cycles
+    poses = np.stack([q1_w @ r.atPose3(Xk(int(i))).matrix() for i in sec])
+    cyc = [q1_w @ r.atPose3(Rk(int(b.ctx.in_cycle(c)[0]))).matrix() for c in cycles]
+    joints = unadjusted_joints(cycles, b.ctx.joint_ab, "graph")
+    info: dict[str, object] = {
+        "factors": {k: int(n) for k, n in b.counts.items()},
+        "variables": int(b.values.size()),
+        "iterations": o.iterations,
+        "error_initial": o.error_initial,
+        "error_final": o.error_final,
+        "seconds_build": round(b.seconds, 3),
+        "seconds_optimize": round(o.seconds, 3),
+        "seconds_marginals": round(seconds_marginals, 3),
+    }
+    log.info(
+        "graph: %d variables, %s; error %.4g -> %.4g in %d iterations (%.1f s build, %.1f s "
+        "optimise, %.1f s marginals)",
+        b.values.size(),
+        b.counts,
+        o.error_initial,
+        o.error_final,
+        o.iterations,
+        b.seconds,
+        o.seconds,
+        seconds_marginals,
+    )
+    return Solution("graph", sec, poses, np.stack(cyc), joints, info, covs, calibration_of(b, o))
+
+
+def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
+    """One graph: build, optimise, marginals (with `cfg.marginals`), solution."""
+    b = build(data, cfg, fps)
+    o = optimize(b, cfg)
+    covs, t_marg = None, 0.0
+    if cfg.marginals:
+        t2 = time.perf_counter()
+        covs = marginals(b, o, sections(b))
+        t_marg = time.perf_counter() - t2
+    return to_solution(b, o, covs, t_marg)
+
+
+def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
+    """Registrations corrected for the calibration: R^-1 X = S_s^-1(qTp) B^-1."""
+    out = np.array(qTp, float, copy=True)
+    out[..., :3, 3] /= s
+    return out @ geo.invert_pose(B)
+
+
+def scale_odometry(od: Odometry, k: float) -> Odometry:
+    """Odometry corrected for a translation scale k: t / k, covariance with it."""
+    T = od.T.copy()
+    T[:, :3, 3] /= k
+    J = np.diag(np.r_[np.ones(3), np.full(3, 1.0 / k)])
+    return Odometry(T, J @ od.cov @ J, od.valid)
+
+
+def calibrated_sections(res: FrontendResult, cal: Calibration | None) -> FrontendResult:
+    """The cross-section points corrected with a solution's estimated calibration (B, s):
+    the registration saw the ring as p = s B^-1 p_true, so p_true = B (p / s). Unchanged when
+    the solution carries no calibration (other methods, or the families off)."""
+    if cal is None or cal.sections_unchanged:
+        return res
+    s, B = cal.section_scale, cal.section_bias
+    p = geo.transform_points(B, res.p_y.astype(float) / s).astype(np.float32)
+    return replace(res, p_y=p)
+
+
+def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 30.0) -> Solution:
+    """Build and solve the graph; poses of the cycles' sections in Q_1 (= the gauge frame),
+    in two stages when calibrating (module doc)."""
+    cfg = cfg or GraphConfig()
+    if not cfg.calibrating:
+        return solve_stage(data, cfg, fps)
+    t0 = time.perf_counter()
+    stage1 = cfg.model_copy(update={"frame_stride": cfg.calibration.stride, "marginals": False})
+    # the calibration is constant over a survey: estimate it on its first cycles, so this
+    # stage's cost does not grow with the survey (measured: Python callbacks inside GTSAM's
+    # optimiser cost superlinearly, 2.0 s for 5 cycles, 18.5 s for 15)
+    est = solve_stage(replace(data, cycles=data.cycles[: cfg.calibration.cycles]), stage1, fps)
+    t_cal = time.perf_counter() - t0
+    cal = est.calibration
+    assert cal is not None
+    res = data.res
+    fixed = calibrated_sections(
+        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
+    )
+    odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
+    stage2 = cfg
+    for f in ("section_bias", "section_scale", "odometry_scale"):
+        stage2 = stage2.toggled(f, False)
+    sol = solve_stage(replace(data, res=fixed, odometry=odo), stage2, fps)
+    info = dict(sol.info)
+    info["calibration_seconds"] = round(t_cal, 3)
+    info["graph_seconds"] = round(time.perf_counter() - t0, 3)
+    info["calibration_iterations"] = est.info["iterations"]
+    return replace(sol, info=info, calibration=cal)
