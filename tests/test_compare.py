@@ -2,11 +2,14 @@
 
 import json
 
+import pytest
+
 from tunnelgraph.backend.graph import ablation_switches
 from tunnelgraph.cli import main
-from tunnelgraph.compare import PAPER_II
+from tunnelgraph.tables import PAPER_II
 
 
+@pytest.mark.slow  # sample_measured (~20 s), then three solves and every ablation
 def test_compare_runs_every_method_and_the_ablation(sample_measured, tmp_path, capsys):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("{}\n")

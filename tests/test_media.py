@@ -17,13 +17,17 @@ from tunnelgraph.io.measurements import load_measurement_arrays
 from tunnelgraph.io.media import index_media, read_frames
 from tunnelgraph.landmarks import detect_markers
 from tunnelgraph.laserline import laser_centres
-from tunnelgraph.media import extract_media, line_settings
+from tunnelgraph.media_extract import extract_media, line_settings
 from tunnelgraph.render import densify
 from tunnelgraph.survey import load_survey
 
 from conftest import ROOT
 
 CONFIG = ROOT / "configs" / "sim" / "tiny_rendered.yaml"
+
+# Every test here reads the survey that `tunnelgraph simulate` renders to video (~45 s),
+# and some run the front-end on its frames: all slow.
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

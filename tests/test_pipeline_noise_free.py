@@ -14,9 +14,12 @@ import pytest
 from tunnelgraph.config import config_to_yaml, parse_config
 from tunnelgraph.frontend import run_frontend, settings_from_config
 from tunnelgraph.io.measurements import write_measurements
-from tunnelgraph.pipeline import solve_survey
+from tunnelgraph.pipeline import load_inputs, solve_survey
 from tunnelgraph.simulate import simulate
 from tunnelgraph.survey import load_survey, write_survey
+
+# Every test here uses one noise-free simulate + front-end + three solves: all slow.
+pytestmark = pytest.mark.slow
 
 QUIET = {"position_sigma_m": 0.0, "roll_pitch_sigma_deg": 0.0, "yaw_sigma_deg": 0.0}
 NOISE_FREE = {
@@ -73,15 +76,18 @@ def metrics(tmp_path_factory):
     write_survey(root, sim.survey, sim.truth, extra_files=dict(sim.tlogs))
     m = run_frontend(load_survey(root), settings_from_config(cfg.frontend))
     write_measurements(root, m, config_to_yaml(cfg))
+    inputs = load_inputs(root)
     out = {
-        meth: solve_survey(cfg, root, meth, root.parent / meth)
+        meth: solve_survey(cfg, inputs, meth, root.parent / meth).metrics
         for meth in ("none", "sequential", "graph")
     }
     fixed = cfg.solve.graph
     for family in ("section_scale", "odometry_scale", "section_bias"):
         fixed = fixed.toggled(family, False)
     cfg_fixed = cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": fixed})})
-    out["graph_no_calibration"] = solve_survey(cfg_fixed, root, "graph", root.parent / "g0")
+    out["graph_no_calibration"] = solve_survey(
+        cfg_fixed, inputs, "graph", root.parent / "g0"
+    ).metrics
     return out
 
 

@@ -11,7 +11,7 @@ from tunnelgraph.cameras import PinholeCamera
 from tunnelgraph.config import SimulationConfig
 from tunnelgraph.landmarks import detect_markers
 from tunnelgraph.laserline import LineSettings, laser_centres, laser_score, line_mask
-from tunnelgraph.media import exposure_on
+from tunnelgraph.media_render import exposure_on
 from tunnelgraph.render import (
     LaserView,
     Look,

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 
 from tunnelgraph.config import load_config
 from tunnelgraph.laserline import LineSettings, laser_centres
-from tunnelgraph.media import build_scene, exposure_on, laser_view, look_from_config
+from tunnelgraph.media_render import build_scene, exposure_on, laser_view, look_from_config
 from tunnelgraph.render import arm_mask, densify, render_view
 from tunnelgraph.simulate import (
     body_T_cameras,

@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from tunnelgraph.backend.solve import solve
-from tunnelgraph.compare import ablation_variants, cell, checkpoint_stats
+from tunnelgraph.compare import ablation_variants
 from tunnelgraph.config import Config
 from tunnelgraph.pipeline import (
     evaluate_solution,
@@ -34,6 +34,7 @@ from tunnelgraph.pipeline import (
 )
 from tunnelgraph.records import CycleInfo, FrontendResult, LandmarkRays, Odometry, SolveInput
 from tunnelgraph.survey import load_survey, load_truth
+from tunnelgraph.tables import cell, checkpoint_stats
 
 
 def peak_rss_mb() -> float:

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tunnelgraph.compare import PAPER_II
 from tunnelgraph.config import Config, load_config
-from tunnelgraph.pipeline import frontend_survey, simulate_survey, solve_survey
+from tunnelgraph.pipeline import frontend_survey, load_inputs, simulate_survey, solve_survey
 from tunnelgraph.survey import load_survey
+from tunnelgraph.tables import PAPER_II
 
 PAPER_I = {"raw": (0.17, 0.10), "stab": (0.14, 0.08)}
 RUNS = (  # name, method, stabilization, pose_adjustment
@@ -58,9 +58,10 @@ def run_seed(cfg: Config, name: str, seed: int, work: Path, reuse: bool) -> dict
         frontend_survey(scfg, load_survey(root))
         logging.info("seed %d: front-end in %.0f s", seed, time.perf_counter() - t0)
     out = {}
+    inputs = load_inputs(root)
     for label, method, stab, adj in RUNS:
         res = work / f"seed{seed}" / label.replace(" ", "_")
-        out[label] = solve_survey(with_switches(scfg, stab, adj), root, method, res)
+        out[label] = solve_survey(with_switches(scfg, stab, adj), inputs, method, res).metrics
     return out
 
 

@@ -117,7 +117,7 @@ def _survey_root(args: argparse.Namespace, cfg_survey: Path | None) -> Path:
 
 
 def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
-    from .compare import cell, checkpoint_stats
+    from .tables import cell, checkpoint_stats
 
     parts = [f"{a} {cell(*v)}" for a, v in checkpoint_stats(m).items() if v[0] is not None]
     return f"{m['method']}: checkpoint error (mm) " + ", ".join(parts)
@@ -125,16 +125,16 @@ def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
 
 def _cmd_solve(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .pipeline import solve_survey
+    from .pipeline import load_inputs, solve_survey
 
     cfg = load_config(args.config)
     root = _survey_root(args, cfg.survey)
     out = Path(args.out)
     if (out / "poses.npz").exists() and not args.force:
         raise TunnelgraphError(f"{out}: already holds a solution (use --force to replace it)")
-    metrics = solve_survey(cfg, root, args.method, out)
-    if metrics:
-        log.info("%s", _summary_line(metrics))
+    r = solve_survey(cfg, load_inputs(root), args.method, out)
+    if r.metrics:
+        log.info("%s", _summary_line(r.metrics))
     return 0
 
 

@@ -1,9 +1,10 @@
 """`tunnelgraph compare`: every method on one survey, side by side, with the paper's Table II
 and (optionally) the ablation of the graph's factor families.
 
-Each method (and each ablation variant) is solved and evaluated through `solve_survey`, so its
-result folder is the same as `tunnelgraph solve` writes; the table is printed and written to
-OUT/comparison.md and OUT/comparison.json (atomically).
+The survey's inputs are loaded once; each method (and each ablation variant) is solved and
+evaluated through `solve_survey`, so its result folder is the same as `tunnelgraph solve`
+writes; the table is printed and written to OUT/comparison.md and OUT/comparison.json
+(atomically).
 """
 
 from __future__ import annotations
@@ -16,16 +17,10 @@ from typing import Any
 from .config import Config, GraphConfig
 from .errors import SurveyFormatError
 from .io.atomic import write_text_atomic
-from .pipeline import has_truth, solve_survey
+from .pipeline import has_truth, load_inputs, solve_survey
+from .tables import AXES, PAPER_II, cell, checkpoint_stats, fmt
 
 log = logging.getLogger(__name__)
-
-AXES = ("lateral", "vertical", "axial")
-# Table II of the paper, mm (mean, std): x (width -> lateral), y, z (-> vertical, axial: assumed)
-PAPER_II: dict[str, tuple[tuple[int, int], ...]] = {
-    "none": ((675, 360), (59, 38), (139, 55)),
-    "sequential": ((212, 138), (55, 33), (127, 91)),
-}
 
 
 def with_graph(cfg: Config, graph: GraphConfig) -> Config:
@@ -44,23 +39,6 @@ def ablation_variants(cfg: Config) -> list[tuple[str, Config]]:
         label = f"graph, {f} {'off' if on else 'on'}"
         out.append((label, with_graph(cfg, cfg.solve.graph.toggled(f, not on))))
     return out
-
-
-def fmt(x: float | None, digits: int = 0) -> str:
-    return "—" if x is None else f"{x:.{digits}f}"
-
-
-def checkpoint_stats(m: dict[str, Any]) -> dict[str, tuple[float | None, float | None]]:
-    """Per axis (mean, std) of a metrics.json's checkpoint error (mm); the std is None with
-    fewer than two checkpoint sections (a sample std of one value is undefined)."""
-    ck = m["checkpoint_error_mm"]
-    one = (ck.get("n_sections") or 0) < 2
-    return {a: (ck[a]["mean"], None if one else ck[a]["std"]) for a in AXES}
-
-
-def cell(mean: float | None, std: float | None) -> str:
-    """ "mean ± std" in mm, "—" for what is missing."""
-    return "—" if mean is None else f"{mean:.0f} ± {fmt(std)}"
 
 
 def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
@@ -107,7 +85,7 @@ def compare(
     root, out = Path(root), Path(out)
     if not has_truth(root):
         raise SurveyFormatError(f"{root}: no ground truth; compare reports errors against it")
-    runs = [(m, cfg, out / m) for m in cfg.solve.methods]
+    runs: list[tuple[str, Config, Path]] = [(m, cfg, out / m) for m in cfg.solve.methods]
     if ablation:
         quiet = cfg.model_copy(
             update={
@@ -120,11 +98,14 @@ def compare(
             (label, c, out / "ablation" / label.split(", ")[1].replace(" ", "_"))
             for label, c in ablation_variants(quiet)
         ]
+    inputs = load_inputs(root)  # once for every method and variant
     rows = []
     for label, c, folder in runs:
         method = "graph" if label.startswith("graph") else label
         log.info("compare: %s", label)
-        rows.append(_row(label, solve_survey(c, root, method, folder)))
+        r = solve_survey(c, inputs, method, folder)
+        assert r.metrics is not None
+        rows.append(_row(label, r.metrics))
     md = (
         f"Checkpoint error (mm, mean ± std over the checkpoint sections) on `{root}`; the "
         "paper's Table II beside (its x taken as lateral).\n\n" + table(rows)

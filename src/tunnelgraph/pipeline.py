@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,7 +22,16 @@ from .errors import SurveyFormatError, TunnelgraphError
 from .evaluate import EvaluationSettings, evaluate, merged_cloud
 from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
 from .io.results import load_solution, write_metrics, write_solution
-from .records import FrontendResult, LandmarkRays, Odometry, Solution, SolveInput, Survey, Truth
+from .records import (
+    FrontendResult,
+    LandmarkRays,
+    MethodResult,
+    Odometry,
+    Solution,
+    SolveInput,
+    Survey,
+    Truth,
+)
 from .survey import TRUTH_NPZ, load_survey, load_truth
 
 if TYPE_CHECKING:
@@ -54,7 +64,7 @@ def simulate_survey(
     if not cfg.simulation.render.enabled:
         write_survey(out, sim.survey, sim.truth, extra_files=extra, force=force)
         return sim
-    from .media import render_media
+    from .media_render import render_media
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -62,16 +72,7 @@ def simulate_survey(
     try:
         (tmp / "media").mkdir()
         t = sim.truth
-        extra |= render_media(
-            cfg.simulation,
-            sim.survey,
-            t.wTp,
-            t.landmark_ids,
-            t.landmark_wTm,
-            t.landmark_corners,
-            tmp,
-            render_progress,
-        )
+        extra |= render_media(cfg.simulation, sim, tmp, render_progress)
         media = tmp / "media"
         survey = dataclasses.replace(
             sim.survey,
@@ -111,7 +112,7 @@ def frontend_survey(
         )
     record = None
     if survey.media and src != "pixels":
-        from .media import extract_media
+        from .media_extract import extract_media
 
         ex = extract_media(survey, cfg.frontend.media, cfg.frontend.workers, media_progress)
         survey = dataclasses.replace(survey, frames=ex.frames)
@@ -245,13 +246,31 @@ def evaluate_solution(
     )
 
 
-def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) -> dict[str, Any]:
+@dataclass(frozen=True)
+class SurveyInputs:
+    """A survey's inputs to every back-end and to the evaluation, loaded once (`load_inputs`)
+    and passed to each method's solve."""
+
+    survey: Survey
+    data: SolveInput
+    truth: Truth | None  # simulated surveys only
+
+
+def load_inputs(root: str | Path) -> SurveyInputs:
+    """The survey, its front-end measurements and (when present) its ground truth."""
+    survey = load_survey(root)
+    truth = load_truth(root) if has_truth(root) else None
+    return SurveyInputs(survey, load_solve_input(survey), truth)
+
+
+def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path) -> MethodResult:
     """Solve one method and write its result folder (+ metrics with ground truth).
 
-    Returns the metrics (empty without ground truth)."""
+    Returns the method's result record (metrics None without ground truth)."""
+    from .report import method_result
+
     t0 = time.perf_counter()
-    survey = load_survey(root)
-    data = load_solve_input(survey)
+    survey, data = inputs.survey, inputs.data
     seq = sequential_settings(cfg)
     sol, variant, seconds = solve(method, data, seq, cfg.solve.graph, survey.fps)
     sections = solution_sections(data, sol, variant)  # once, for the cloud and the metrics
@@ -261,7 +280,7 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
         cloud = merged_cloud(sections, sol.frames, sol.poses, cfg.solve.output.cloud_every)
     info = {
         "variant": variant,
-        "survey": str(Path(root)),
+        "survey": str(Path(survey.root)),
         "frames_with_pose": int(sol.frames.size),
         "solve_seconds": round(seconds, 4),
         **sol.info,
@@ -277,10 +296,12 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
         sec,
         las=cfg.solve.output.las,
     )
-    metrics: dict[str, Any] = {}
-    if has_truth(root):
-        truth = load_truth(root)
-        metrics, pe = evaluate_solution(survey, truth, data, sol, variant, cfg, seconds, sections)
+    metrics: dict[str, Any] | None = None
+    pe: dict[str, np.ndarray] | None = None
+    if inputs.truth is not None:
+        metrics, pe = evaluate_solution(
+            survey, inputs.truth, data, sol, variant, cfg, seconds, sections
+        )
         write_metrics(out, metrics, pe)
     else:  # the new poses are written: an earlier run's metrics are stale
         for stale in ("metrics.json", "pose_errors.csv"):
@@ -293,15 +314,16 @@ def solve_survey(cfg: Config, root: str | Path, method: str, out: str | Path) ->
         time.perf_counter() - t0,
         out,
     )
-    return metrics
+    return method_result(method, sol, metrics, pe, cloud[0] if cloud is not None else None)
 
 
 def evaluate_folder(cfg: Config, root: str | Path, result: str | Path) -> dict[str, Any]:
     """Evaluate an existing result folder against the survey's ground truth."""
     if not has_truth(root):
         raise SurveyFormatError(f"{Path(root) / TRUTH_NPZ}: no ground truth to evaluate against")
-    survey = load_survey(root)
-    data = load_solve_input(survey)
+    inputs = load_inputs(root)
+    survey, data = inputs.survey, inputs.data
+    assert inputs.truth is not None
     sol = load_solution(result)
     variant = str(sol.info.get("variant", "raw"))
     if variant not in ("raw", "stab"):
@@ -311,7 +333,7 @@ def evaluate_folder(cfg: Config, root: str | Path, result: str | Path) -> dict[s
     secs = sol.info.get("solve_seconds")
     metrics, pe = evaluate_solution(
         survey,
-        load_truth(root),
+        inputs.truth,
         data,
         sol,
         variant,

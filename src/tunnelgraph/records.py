@@ -518,3 +518,22 @@ class Calibration:
             raise TunnelgraphError("section_bias_pose: expected a finite 4x4 matrix")
         k = d.get("odometry_scale") or {}
         return cls(B, float(d.get("section_scale", 1.0)), {str(u): float(v) for u, v in k.items()})
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    """One method's outcome as the summary and the report use it (from a fresh solve, or read
+    back from a result folder whose stage was reused).
+
+    metrics: the metrics.json document (schema: docs/results.md), None without ground truth.
+    cloud: (n, 3) subsampled merged cloud in Q_1 (m). pose_errors: per-section errors
+    (chainage_m, lateral_mm, vertical_mm, axial_mm), None without ground truth. sigma_q1_mm:
+    (K, 3) 1-sigma position along Q_1's x, y, z (mm), None without marginals.
+    """
+
+    name: str
+    metrics: dict[str, Any] | None
+    cloud: Array
+    pose_errors: dict[str, Array] | None
+    sigma_q1_mm: Array | None
+    calibration: Calibration | None = None

@@ -9,7 +9,8 @@ Figures (each a pure function of arrays returning PNG bytes):
   alignment's at chainage 0 for a straight start: lateral x, vertical -y, axial z);
 - `fig_directions`: the travel-direction angles to their window mean (Table I), raw and
   stabilised.
-`write_report` reads a run folder and writes OUT/report/{report.html, summary.md, *.png}.
+`write_report` takes the methods' result records (`method_result` after a solve, `read_method`
+for a reused result folder) and writes OUT/report/{report.html, summary.md, *.png}.
 """
 
 from __future__ import annotations
@@ -19,16 +20,16 @@ import html
 import io
 import json
 import platform
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .compare import AXES, PAPER_II, cell, checkpoint_stats, fmt
 from .io.atomic import write_bytes_atomic, write_text_atomic
-from .io.results import METRICS, POSE_ERRORS, POSES_NPZ, read_ply
+from .io.results import METRICS, POSE_ERRORS, load_solution, read_ply
+from .records import MethodResult, Solution
+from .tables import AXES, PAPER_II, cell, checkpoint_stats, fmt
 
 Array = NDArray[np.float64]
 COLORS = {"none": "tab:gray", "sequential": "tab:orange", "graph": "tab:blue"}
@@ -38,17 +39,6 @@ FIGURES = (
     ("pose_errors.png", "Pose error along the chainage"),
     ("directions.png", "Travel-direction angles to the window mean (Table I)"),
 )
-
-
-@dataclass(frozen=True)
-class MethodResult:
-    """What the report reads from one result folder."""
-
-    name: str
-    metrics: dict[str, Any] | None
-    cloud: Array  # (n, 3) subsampled merged cloud
-    pose_errors: dict[str, Array] | None  # chainage_m, lateral_mm, vertical_mm, axial_mm
-    sigma_q1_mm: Array | None  # (K, 3) 1-sigma position along Q_1's x, y, z (mm)
 
 
 def _png(fig) -> bytes:  # type: ignore[no-untyped-def]
@@ -156,27 +146,55 @@ def fig_directions(angles: dict[str, Array]) -> bytes:
     return _png(fig)
 
 
+def _subsample(points: Array, max_points: int) -> Array:
+    step = max(1, len(points) // max_points)
+    return np.asarray(points[::step], float)
+
+
+def _sigma_q1_mm(poses: Array, covs: Array | None) -> Array | None:
+    """1-sigma position (K, 3) along Q_1's axes (mm) from the right-perturbation marginals."""
+    if covs is None:
+        return None
+    R = poses[:, :3, :3]
+    C = R @ covs[:, 3:, 3:] @ np.transpose(R, (0, 2, 1))
+    return 1000.0 * np.sqrt(np.diagonal(C, axis1=1, axis2=2))
+
+
+PE_KEYS = ("chainage_m", "lateral_mm", "vertical_mm", "axial_mm")
+
+
+def method_result(
+    name: str,
+    sol: Solution,
+    metrics: dict[str, Any] | None,
+    pose_errors: dict[str, Array] | None,
+    cloud: Array | None,
+    max_points: int = 60_000,
+) -> MethodResult:
+    """The record of a method just solved (no file is read)."""
+    pts = np.zeros((0, 3)) if cloud is None else _subsample(cloud, max_points)
+    pe = None if pose_errors is None else {k: np.atleast_1d(pose_errors[k]) for k in PE_KEYS}
+    sig = _sigma_q1_mm(sol.poses, sol.covariances)
+    return MethodResult(name, metrics, pts, pe, sig, sol.calibration)
+
+
 def read_method(folder: Path, name: str, max_points: int = 60_000) -> MethodResult:
-    """A result folder's metrics, subsampled cloud, pose errors and Q_1 sigmas."""
+    """The record of a result folder (a reused stage): metrics, subsampled cloud, pose errors,
+    Q_1 sigmas and calibration."""
     m = json.loads((folder / METRICS).read_text()) if (folder / METRICS).exists() else None
     cloud = np.zeros((0, 3))
     ply = folder / "cloud.ply"
     if ply.exists():
         rec = read_ply(ply)
-        step = max(1, len(rec) // max_points)
-        cloud = np.stack([rec["x"][::step], rec["y"][::step], rec["z"][::step]], axis=1)
+        cloud = _subsample(np.stack([rec["x"], rec["y"], rec["z"]], axis=1), max_points)
     pe = None
     if (folder / POSE_ERRORS).exists():
         a = np.genfromtxt(folder / POSE_ERRORS, delimiter=",", names=True)
-        pe = {k: np.atleast_1d(a[k]) for k in ("chainage_m", "lateral_mm", "vertical_mm")}
-        pe["axial_mm"] = np.atleast_1d(a["axial_mm"])
-    sig = None
-    with np.load(folder / POSES_NPZ) as z:
-        if "covariances" in z.files:
-            R = z["poses"][:, :3, :3]
-            C = R @ z["covariances"][:, 3:, 3:] @ np.transpose(R, (0, 2, 1))
-            sig = 1000.0 * np.sqrt(np.diagonal(C, axis1=1, axis2=2))
-    return MethodResult(name, m, cloud, pe, sig)
+        pe = {k: np.atleast_1d(a[k]) for k in PE_KEYS}
+    sol = load_solution(folder)
+    return MethodResult(
+        name, m, cloud, pe, _sigma_q1_mm(sol.poses, sol.covariances), sol.calibration
+    )
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -234,13 +252,12 @@ def versions() -> dict[str, str]:
 
 def write_report(
     out: Path,
-    methods: list[str],
+    results: list[MethodResult],
     config_yaml: str,
     angles: dict[str, Array],
     stages: list[list[str]] | None = None,
 ) -> Path:
-    """OUT/report/{report.html, summary.md, *.png} from the result folders OUT/METHOD."""
-    results = [read_method(out / m, m) for m in methods]
+    """OUT/report/{report.html, summary.md, *.png} from the methods' result records."""
     rep = out / "report"
     pngs = {
         "clouds.png": fig_clouds(results),
@@ -253,17 +270,14 @@ def write_report(
     rows = summary_rows(results)
     calib = []
     for r in results:
-        sol = out / r.name / "solution.yaml"
-        if r.name == "graph" and sol.exists():
-            import yaml
-
-            info = yaml.safe_load(sol.read_text())
-            bias = info.get("section_bias", {})
+        if r.name == "graph" and r.calibration is not None:
+            c = r.calibration.to_dict()
+            bias = c["section_bias"]
             calib = [
-                ["section scale", f"{info.get('section_scale', 1.0):.5f}"],
-                ["section bias rotation (deg)", _vec(bias.get("rotation_deg"), 3)],
-                ["section bias translation (m)", _vec(bias.get("translation_m"), 4)],
-                ["odometry scales", str(info.get("odometry_scale", {}))],
+                ["section scale", f"{c['section_scale']:.5f}"],
+                ["section bias rotation (deg)", _vec(bias["rotation_deg"], 3)],
+                ["section bias translation (m)", _vec(bias["translation_m"], 4)],
+                ["odometry scales", str(c["odometry_scale"])],
             ]
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>tunnelgraph report</title>",

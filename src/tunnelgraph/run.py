@@ -1,6 +1,7 @@
 """`tunnelgraph run CONFIG --out DIR`: from a config to the report in one go.
 
-Stages, each a call into `pipeline.py`:
+Stages, each a call into `pipeline.py` (`run` reads as their list; `StageCache` keeps the
+bookkeeping):
 1. survey: the config's `survey` folder, or simulate the config's `simulation` into DIR/survey;
 2. front-end: SURVEY/frontend/measurements.npz;
 3. solve (+ evaluate with ground truth, + exports) with every method of `solve.methods` into
@@ -36,9 +37,11 @@ import yaml
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError, TunnelgraphError
 from .io.atomic import write_text_atomic
+from .records import MethodResult
 
 log = logging.getLogger(__name__)
 STAGES = "stages.yaml"
+TRUTH = "ground_truth/truth.npz"
 Progress = Callable[[str, int], Callable[[int], None]]  # (label, total) -> advance(n)
 
 
@@ -92,6 +95,47 @@ def _no_progress(label: str, total: int) -> Callable[[int], None]:
     return lambda n: None
 
 
+class StageCache:
+    """The keys of the finished stages of a run folder (OUT/stages.yaml).
+
+    A stage's key is removed before the stage writes anything and written back when it
+    succeeds, so an interrupted stage never looks finished; starting a stage also forgets the
+    stages after it (a new survey invalidates its measurements and solves)."""
+
+    ORDER = ("simulate", "frontend", "solve")
+
+    def __init__(self, path: Path, force: bool) -> None:
+        self.path, self.force = path, force
+        self.stamps: dict[str, str] = {}
+        if path.exists() and not force:
+            try:
+                self.stamps = dict(yaml.safe_load(path.read_text()) or {})
+            except yaml.YAMLError as exc:
+                raise SurveyFormatError(f"{path}: not YAML ({exc}); use --force") from None
+
+    def _save(self) -> None:
+        write_text_atomic(self.path, yaml.safe_dump(self.stamps, sort_keys=True))
+
+    def fresh(self, stage: str, key: str, exists: bool) -> bool:
+        """The stage finished with this key and its output exists (and no --force)."""
+        ok = exists and not self.force and self.stamps.get(stage) == key
+        if ok:
+            log.info("%s: reusing the finished stage (same inputs; --force recomputes)", stage)
+        return ok
+
+    def starting(self, stage: str) -> None:
+        head = stage.split()[0]
+        later = self.ORDER[self.ORDER.index(head) :]
+        for k in list(self.stamps):
+            if k == stage or (head != "solve" and k.split()[0] in later):
+                del self.stamps[k]
+        self._save()
+
+    def done(self, stage: str, key: str) -> None:
+        self.stamps[stage] = key
+        self._save()
+
+
 def run(
     cfg: Config,
     name: str,
@@ -99,48 +143,24 @@ def run(
     force: bool = False,
     progress: Progress = _no_progress,
 ) -> RunResult:
-    from .io.measurements import load_direction_windows
-    from .pipeline import frontend_survey, has_truth, simulate_survey
-    from .pipeline import solve_survey as solve_one
-    from .report import write_report
-    from .simulate import plan_timeline
-    from .survey import load_survey
-
+    """Config to report: survey, front-end, solve every method, report (module doc)."""
     out = Path(out)
-    stamps_path = out / STAGES
-    stamps: dict[str, str] = {}
-    if stamps_path.exists() and not force:
-        try:
-            stamps = dict(yaml.safe_load(stamps_path.read_text()) or {})
-        except yaml.YAMLError as exc:
-            raise SurveyFormatError(f"{stamps_path}: not YAML ({exc}); use --force") from None
+    cache = StageCache(out / STAGES, force)
     result = RunResult(out / "survey")
+    root = _survey_stage(cfg, name, out, cache, result, progress)
+    _frontend_stage(cfg, root, cache, result, progress, force)
+    results = _solve_stage(cfg, root, out, cache, result, progress)
+    _report_stage(cfg, root, out, results, result)
+    return result
 
-    def save() -> None:
-        write_text_atomic(stamps_path, yaml.safe_dump(stamps, sort_keys=True))
 
-    def starting(stage: str) -> None:
-        """Forget the stage's key before it writes anything (an interrupted stage must not
-        look finished later), and the keys of every stage after it."""
-        order = ["simulate", "frontend", "solve"]
-        head = stage.split()[0]
-        later = order[order.index(head) :]
-        for k in list(stamps):
-            if k == stage or (head != "solve" and k.split()[0] in later):
-                del stamps[k]
-        save()
+def _survey_stage(
+    cfg: Config, name: str, out: Path, cache: StageCache, result: RunResult, progress: Progress
+) -> Path:
+    """1. The config's survey folder, or the simulated one in OUT/survey."""
+    from .pipeline import simulate_survey
+    from .simulate import plan_timeline
 
-    def done(stage: str, key: str) -> None:
-        stamps[stage] = key
-        save()
-
-    def fresh(stage: str, key: str, exists: bool) -> bool:
-        ok = exists and not force and stamps.get(stage) == key
-        if ok:
-            log.info("%s: reusing the finished stage (same inputs; --force recomputes)", stage)
-        return ok
-
-    # 1. survey
     t0 = time.perf_counter()
     if cfg.survey is not None:
         root = Path(cfg.survey)
@@ -151,72 +171,103 @@ def run(
     else:
         root = out / "survey"
         k_sim = _key("simulate", _dump(cfg.simulation))
-        if fresh("simulate", k_sim, (root / "survey.yaml").exists()):
+        if cache.fresh("simulate", k_sim, (root / "survey.yaml").exists()):
             result.stages.append(["simulate", "reused", "0.0"])
         else:
-            starting("simulate")
+            cache.starting("simulate")
             n = int(plan_timeline(cfg.simulation).duration * cfg.simulation.measurement_camera.fps)
             simulate_survey(cfg, root, name, True, progress("simulate", n + 1))
-            done("simulate", k_sim)
+            cache.done("simulate", k_sim)
             result.stages.append(["simulate", "ran", f"{time.perf_counter() - t0:.1f}"])
     result.survey = root
+    return root
 
-    # 2. front-end: the measurements describe themselves (SURVEY/frontend/config.resolved.yaml),
-    # so they are reused only when made with this front-end config from these survey files,
-    # whichever run (or `tunnelgraph frontend`) made them
+
+def _frontend_stage(
+    cfg: Config,
+    root: Path,
+    cache: StageCache,
+    result: RunResult,
+    progress: Progress,
+    force: bool,
+) -> None:
+    """2. The front-end. The measurements describe themselves
+    (SURVEY/frontend/config.resolved.yaml), so they are reused only when made with this
+    front-end config from these survey files, whichever run (or `tunnelgraph frontend`) made
+    them."""
+    from .pipeline import frontend_survey
+    from .survey import load_survey
+
     t0 = time.perf_counter()
     meas = root / "frontend" / "measurements.npz"
     if not force and _frontend_matches(root, cfg):
         log.info("frontend: reusing the survey's measurements (same front-end config)")
         result.stages.append(["frontend", "reused", "0.0"])
-    else:
-        if meas.exists():
-            log.info("frontend: replacing %s (other front-end config or inputs)", meas)
-        starting("frontend")
-        survey = load_survey(root)
-        passes = 2 if cfg.frontend.stabilization.enabled else 1
-        frontend_survey(cfg, survey, progress("frontend", survey.frames.n * passes))
-        result.stages.append(["frontend", "ran", f"{time.perf_counter() - t0:.1f}"])
-    k_in = _key(_fingerprint(meas), _fingerprint(root / "ground_truth" / "truth.npz"))
+        return
+    if meas.exists():
+        log.info("frontend: replacing %s (other front-end config or inputs)", meas)
+    cache.starting("frontend")
+    survey = load_survey(root)
+    passes = 2 if cfg.frontend.stabilization.enabled else 1
+    frontend_survey(cfg, survey, progress("frontend", survey.frames.n * passes))
+    result.stages.append(["frontend", "ran", f"{time.perf_counter() - t0:.1f}"])
 
-    # 3. solve, evaluate, export
+
+def _solve_stage(
+    cfg: Config, root: Path, out: Path, cache: StageCache, result: RunResult, progress: Progress
+) -> list[MethodResult]:
+    """3. Solve, evaluate and export every method into OUT/METHOD; the survey's inputs are
+    loaded once, and only when a method must be solved."""
+    from .pipeline import SurveyInputs, load_inputs, solve_survey
+    from .report import read_method
+
+    k_in = _key(_fingerprint(root / "frontend" / "measurements.npz"), _fingerprint(root / TRUTH))
     solve_cfg = cfg.solve.model_copy(update={"methods": ["none"]})  # methods do not matter
     advance = progress("solve", len(cfg.solve.methods))
+    inputs: SurveyInputs | None = None
+    results = []
     for method in cfg.solve.methods:
         t0 = time.perf_counter()
         folder = out / method
         k_m = _key(k_in, method, _dump(solve_cfg), _dump(cfg.evaluation))
         stage = f"solve {method}"
-        if fresh(stage, k_m, (folder / "poses.npz").exists()):
-            m_path = folder / "metrics.json"
-            result.metrics[method] = json.loads(m_path.read_text()) if m_path.exists() else {}
+        if cache.fresh(stage, k_m, (folder / "poses.npz").exists()):
+            r = read_method(folder, method)
             result.stages.append([stage, "reused", "0.0"])
         else:
-            starting(stage)
-            result.metrics[method] = solve_one(cfg, root, method, folder)
-            done(stage, k_m)
+            cache.starting(stage)
+            inputs = inputs or load_inputs(root)
+            r = solve_survey(cfg, inputs, method, folder)
+            cache.done(stage, k_m)
             result.stages.append([stage, "ran", f"{time.perf_counter() - t0:.1f}"])
+        result.metrics[method] = r.metrics or {}
+        results.append(r)
         advance(1)
+    return results
 
-    # 4. report (always rewritten: a few seconds)
+
+def _report_stage(
+    cfg: Config, root: Path, out: Path, results: list[MethodResult], result: RunResult
+) -> None:
+    """4. The report (always rewritten: a few seconds)."""
+    from .io.measurements import load_direction_windows
+    from .report import write_report
+
     t0 = time.perf_counter()
     angles = {
         v: np.degrees(np.concatenate([w.angles for w in ws] + [np.zeros(0)]))
         for v, ws in load_direction_windows(root).items()
     }
-    if not has_truth(root):
+    if not (root / TRUTH).exists():
         log.info("report: no ground truth, so no errors to show; poses and clouds only")
     result.stages.append(["report", "ran", ""])
-    result.report = write_report(
-        out, list(cfg.solve.methods), config_to_yaml(cfg), angles, result.stages
-    )
+    result.report = write_report(out, results, config_to_yaml(cfg), angles, result.stages)
     result.stages[-1][2] = f"{time.perf_counter() - t0:.1f}"
-    return result
 
 
 def summary_table(result: RunResult) -> str:
     """The terminal summary: checkpoint error per axis per method and the solve time."""
-    from .compare import cell, checkpoint_stats
+    from .tables import cell, checkpoint_stats
 
     lines = [
         f"{'method':<12} {'lateral mm':>14} {'vertical mm':>14} {'axial mm':>14} {'solve s':>8}"

@@ -643,13 +643,29 @@ def simulate_telemetry(
 
 
 @dataclass(frozen=True)
+class World:
+    """The simulator's true world: the tunnel, the true sensors and both UAVs' motion (what
+    the renderer draws; never seen by a solver)."""
+
+    tunnel: Tunnel
+    measurement_camera: FisheyeCamera  # true
+    registration_camera: PinholeCamera  # true
+    laser: LaserPlane  # true
+    bTp: Array  # measurement UAV body <- camera
+    bTq: Array  # registration UAV body <- camera
+    motion: Motion
+
+
+@dataclass(frozen=True)
 class SimulatedSurvey:
-    """A simulated survey in memory: what goes to disk, plus the true ring points for tests."""
+    """A simulated survey in memory: what goes to disk, the world it came from, and the true
+    ring points for tests."""
 
     survey: Survey
     truth: Truth
     tlogs: dict[str, bytes]
     p_true_points: list[Array]  # per frame, true ring in the measurement-camera frame
+    world: World
 
 
 def simulate(
@@ -818,4 +834,5 @@ def simulate(
         clock_offset_s={"measurement": offsets.measurement, "registration": offsets.registration},
         tunnel_heading_rad=float(np.deg2rad(cfg.telemetry.tunnel_heading_deg)),
     )
-    return SimulatedSurvey(survey, truth, tlogs, p_true_pts)
+    world = World(tunnel, p_true, q_true, laser_true, bTp, bTq, motion)
+    return SimulatedSurvey(survey, truth, tlogs, p_true_pts, world)

@@ -1,9 +1,10 @@
 """Back-end dispatch: a method name and the front-end's measurements -> a `Solution`.
 
 Methods: `none` (chaining, eq. 1 and 3, on the raw registrations), `sequential` (the
-paper's correction, `backend/sequential.py`; its `stabilization` switch picks the registrations
-on stabilised rays, its `pose_adjustment` switch the eq. 9-10 step) and `graph` (`backend/graph/`, on the raw
-registrations: the graph models the hover drift itself).
+paper's correction, `backend/sequential.py`; its `stabilization` switch picks the
+registrations on stabilised rays, its `pose_adjustment` switch the eq. 9-10 step) and
+`graph` (`backend/graph/`, on the raw registrations: the graph models the hover drift
+itself).
 """
 
 from __future__ import annotations
