@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_CONFIG ?= configs/sim/paper_model_tunnel.yaml
 DEMO_OUT ?= runs/paper_model_tunnel
 
-.PHONY: demo test lint setup clean
+.PHONY: demo test test-fast lint setup clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
+
+# The fast loop: everything but the tests marked slow (full pipeline runs, rendering).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n 2 -q -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests tools

@@ -1,21 +1,62 @@
-"""Shared fixtures: project paths, the shared real-data folder, a cached tiny simulation."""
+"""Shared fixtures: project paths, the vendored real-data folder, cached tiny simulations."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
+TEST_DATA = Path(__file__).resolve().parent / "data"
 
 
 def shared_file(*parts: str) -> Path:
-    """A file of ../shared/data, or skip the test with a clear reason when it is absent."""
-    p = SHARED_DATA.joinpath(*parts)
+    """A vendored third-party file of tests/data (licences: tests/data/README.md).
+
+    The files are committed with the tests, so a missing one is a broken checkout: the test
+    fails with a clear message instead of being skipped."""
+    p = TEST_DATA.joinpath(*parts)
     if not p.is_file():
-        pytest.skip(f"real third-party data not available: {p} (see ../shared/data/README.md)")
+        pytest.fail(
+            f"vendored test data missing: {p} (it is committed under tests/data/; "
+            "see tests/data/README.md)",
+            pytrace=False,
+        )
     return p
+
+
+def merge(a, b):
+    """a updated recursively with b (dicts merged key by key)."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def tiny(**over):
+    """The simulation config of configs/sim/tiny.yaml with `over` merged in."""
+    from tunnelgraph.config import parse_config
+
+    data = yaml.safe_load((ROOT / "configs/sim/tiny.yaml").read_text())
+    return parse_config(merge(data, {"simulation": over})).simulation
+
+
+# tiny() overrides for a noise-free survey (shared by test_simulate, test_lightsection and
+# test_registration)
+NOISE_FREE = dict(
+    measurement_camera={"pixel_noise_px": 0.0, "spurious_fraction": 0.0, "body_occlusion": []},
+    registration_camera={
+        "pixel_noise_px": 0.0,
+        "spurious_fraction": 0.0,
+        "occlusion": {"arcs_per_frame": 0.0},
+    },
+    calibration_error={
+        "measurement": {"focal_rel": 0.0},
+        "laser": {"offset_m": 0.0, "tilt_x_deg": 0.0, "tilt_y_deg": 0.0},
+    },
+    landmarks={"corner_noise_px": 0.0, "detection_rate": 1.0},
+)
 
 
 @pytest.fixture(scope="session")
@@ -48,3 +89,13 @@ def sample_measured(tmp_path_factory):
     cfg.write_text("frontend: {workers: 2}\n")
     assert main(["frontend", str(cfg), "--survey", str(root), "-q"]) == 0
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_noise_free():
+    """(config, simulation) of tiny.yaml with NOISE_FREE: no pixel noise, spurious pixels or
+    calibration error (used read-only by test_simulate and test_lightsection)."""
+    from tunnelgraph.simulate import simulate
+
+    cfg = tiny(**NOISE_FREE)
+    return cfg, simulate(cfg)

@@ -17,6 +17,7 @@ def measured(sample_measured):
     return sample_measured
 
 
+@pytest.mark.slow  # the sample survey's front-end (sample_measured, ~20 s)
 def test_outputs_exist_and_load(measured):
     assert (measured / "frontend" / "summary.yaml").is_file()
     assert (measured / "frontend" / "config.resolved.yaml").is_file()
@@ -30,6 +31,7 @@ def test_outputs_exist_and_load(measured):
     assert {"tel_measurement_rel_T", "tel_registration_height"} <= set(z)
 
 
+@pytest.mark.slow  # the sample survey's front-end (sample_measured, ~20 s)
 def test_registrations_are_mostly_good_and_near_the_truth(measured):
     raw, _ = load_results(measured)
     s, t = load_survey(measured), load_truth(measured)
@@ -45,6 +47,7 @@ def test_registrations_are_mostly_good_and_near_the_truth(measured):
     assert np.median(np.linalg.norm(d[:, :3, 3], axis=1)) < 0.15
 
 
+@pytest.mark.slow  # sample_measured (~20 s) and a second front-end run
 def test_library_equals_cli_and_workers_do_not_matter(measured):
     survey = load_survey(measured)
     cfg = Config().frontend.model_copy(update={"workers": 1})
@@ -56,6 +59,7 @@ def test_library_equals_cli_and_workers_do_not_matter(measured):
     assert np.allclose(m.stab.qTp, stab.qTp, atol=0, rtol=0, equal_nan=True)
 
 
+@pytest.mark.slow  # the sample survey's front-end (sample_measured, ~20 s)
 def test_refuses_to_overwrite(measured, tmp_path):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("{}\n")

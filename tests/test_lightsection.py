@@ -2,19 +2,20 @@
 
 import numpy as np
 import pytest
-from test_simulate import NOISE_FREE, tiny
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.lightsection import LightSectionSettings, cross_section, triangulate
 from tunnelgraph.simulate import build_cameras, build_lasers, build_tunnel, simulate
 
+from conftest import NOISE_FREE, tiny
+
 RAW = LightSectionSettings(smooth_window=0)
 
 
 @pytest.fixture(scope="module")
-def clean():
-    cfg = tiny(**NOISE_FREE)
-    return cfg, simulate(cfg)
+def clean(tiny_noise_free):
+    # (cfg, simulate(cfg)) of tiny(**NOISE_FREE): one session fixture, shared with test_simulate
+    return tiny_noise_free
 
 
 def test_noise_free_points_lie_on_the_lining(clean):
@@ -33,6 +34,7 @@ def test_noise_free_points_lie_on_the_lining(clean):
     assert worst < 2e-4  # float32 pixels
 
 
+@pytest.mark.slow  # a simulation of its own
 def test_spurious_pixels_are_removed():
     cfg = tiny(
         **{
@@ -62,6 +64,7 @@ def test_spurious_pixels_are_removed():
     assert kept_bad <= 0.02 * raw_bad
 
 
+@pytest.mark.slow  # a simulation of its own
 def test_focal_error_gives_the_expected_scale_error():
     # Circular tunnel centred on the camera axis: the lining normal is radial, so the radial
     # error is the whole error. First order for an (almost) equidistant fisheye: a relative

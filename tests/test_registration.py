@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from test_simulate import NOISE_FREE, tiny
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.registration import (
@@ -16,6 +15,8 @@ from tunnelgraph.registration import (
     register,
 )
 from tunnelgraph.simulate import simulate
+
+from conftest import NOISE_FREE, tiny
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,10 @@ from conftest import ROOT
 
 TINY = (ROOT / "configs/sim/tiny.yaml").read_text() + "frontend: {workers: 2}\n"
 
+# Every test here uses a full `tunnelgraph run` of tiny.yaml (simulate, front-end, solve,
+# report: ~30 s), several run it again: all slow.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory):

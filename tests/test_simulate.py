@@ -2,51 +2,23 @@
 
 import numpy as np
 import pytest
-import yaml
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.config import parse_config
 from tunnelgraph.io.tlog import read_tlog
 from tunnelgraph.simulate import build_cameras, build_lasers, build_tunnel, simulate, world_R_ned
 from tunnelgraph.survey import write_survey
 from tunnelgraph.tunnel import cast_rays
 
-from conftest import ROOT
-
-
-def merge(a, b):
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = merge(out.get(k, {}), v) if isinstance(v, dict) else v
-    return out
-
-
-def tiny(**over):
-    data = yaml.safe_load((ROOT / "configs/sim/tiny.yaml").read_text())
-    return parse_config(merge(data, {"simulation": over})).simulation
-
-
-NOISE_FREE = dict(
-    measurement_camera={"pixel_noise_px": 0.0, "spurious_fraction": 0.0, "body_occlusion": []},
-    registration_camera={
-        "pixel_noise_px": 0.0,
-        "spurious_fraction": 0.0,
-        "occlusion": {"arcs_per_frame": 0.0},
-    },
-    calibration_error={
-        "measurement": {"focal_rel": 0.0},
-        "laser": {"offset_m": 0.0, "tilt_x_deg": 0.0, "tilt_y_deg": 0.0},
-    },
-    landmarks={"corner_noise_px": 0.0, "detection_rate": 1.0},
-)
+from conftest import tiny
 
 
 @pytest.fixture(scope="module")
-def clean():
-    cfg = tiny(**NOISE_FREE)
-    return cfg, simulate(cfg)
+def clean(tiny_noise_free):
+    # (cfg, simulate(cfg)) of tiny(**NOISE_FREE): one session fixture, shared with test_lightsection
+    return tiny_noise_free
 
 
+@pytest.mark.slow  # four simulations of tiny.yaml
 def test_same_config_same_bytes(tmp_path, tiny_config):
     a = write_survey(
         tmp_path / "a", *(lambda s: (s.survey, s.truth))(simulate(tiny_config.simulation))
@@ -217,6 +189,7 @@ def test_telemetry_logs_match_the_true_motion(tmp_path, tiny_sim, tiny_config):
     )
 
 
+@pytest.mark.slow  # a simulation of its own
 def test_curved_tunnel_simulates_and_stays_inside():
     cfg = tiny(tunnel={"alignment": {"radius": 40.0, "grade": 0.02}, "length": 3.0})
     sim = simulate(cfg)

@@ -11,6 +11,10 @@ from tunnelgraph.evaluate import METRICS_SCHEMA
 from tunnelgraph.io.results import load_solution, read_ply, read_tum
 from tunnelgraph.survey import load_survey, load_truth
 
+# Every test here uses `solved`: the sample survey's front-end (sample_measured, ~20 s) and
+# three `tunnelgraph solve` runs: all slow.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def solved(sample_measured, tmp_path_factory):

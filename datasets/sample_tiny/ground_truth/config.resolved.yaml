@@ -35,16 +35,25 @@ frontend:
 solve:
   methods: [none, sequential, graph]
   sequential: {stabilization: true, pose_adjustment: true, joint_translation: cpd}
-  graph: {registration: true, registration_sigma_scale: 3.0, telemetry_odometry: true, odometry_sigma_scale: 1.0,
-    hover: true, hover_sigma_m_per_sqrt_s: 0.01, hover_sigma_deg_per_sqrt_s: 0.05, handoff: true, handoff_sigma_m: 0.03,
-    handoff_sigma_deg: 0.5, gravity: false, gravity_sigma_deg: 0.1, gravity_every_s: 1.0, section_bias: true,
-    section_bias_sigma_deg: 3.0, section_bias_sigma_m: 0.001, section_bias_stride: 30, calibration_cycles: 5,
-    section_scale: true, section_scale_sigma: 0.05, odometry_scale: true, odometry_scale_sigma: 0.05,
-    joint_linearity: false, joint_linearity_mode: straight, joint_linearity_length_m: 1.0, joint_linearity_step_m: 0.25,
-    joint_linearity_sigma_deg: 0.1, joint_linearity_sigma_m: 0.005, joint_linearity_axial_sigma_m: 0.02,
-    travel: false, travel_every: 30, travel_sigma_m: 0.003, travel_points: 300, landmarks: true, landmark_every: 10,
-    landmark_size_sigma_m: 0.0005, frame_stride: 1, robust: huber, robust_k: 1.345, max_iterations: 100,
-    relative_tolerance: 0.0001, marginals: true}
+  graph:
+    registration: {enabled: true, sigma_scale: 3.0}
+    telemetry_odometry: {enabled: true, sigma_scale: 1.0}
+    hover: {enabled: true, sigma_m_per_sqrt_s: 0.01, sigma_deg_per_sqrt_s: 0.05}
+    handoff: {enabled: true, sigma_m: 0.03, sigma_deg: 0.5}
+    gravity: {enabled: false, sigma_deg: 0.1, every_s: 1.0}
+    section_bias: {enabled: true, sigma_deg: 3.0, sigma_m: 0.001}
+    section_scale: {enabled: true, sigma: 0.05}
+    odometry_scale: {enabled: true, sigma: 0.05}
+    joint_linearity: {enabled: false, mode: straight, length_m: 1.0, step_m: 0.25, sigma_deg: 0.1, sigma_m: 0.005,
+      axial_sigma_m: 0.02}
+    travel: {enabled: false, every: 30, sigma_m: 0.003, points: 300}
+    landmarks: {enabled: true, every: 10, size_sigma_m: 0.0005}
+    calibration: {stride: 30, cycles: 5}
+    robust: {loss: huber, k: 1.345}
+    frame_stride: 1
+    max_iterations: 100
+    relative_tolerance: 0.0001
+    marginals: true
   output: {cloud: true, cloud_every: 1, las: true}
 evaluation: {relative_length_m: 6.0, max_checkpoint_distance_m: 0.05, cloud_points: 200000}
 simulation:
