@@ -68,7 +68,7 @@ def tiny_config():
 
 @pytest.fixture(scope="session")
 def tiny_sim(tiny_config):
-    from tunnelgraph.simulate import simulate
+    from tunnelgraph.sim.simulate import simulate
 
     return simulate(tiny_config.simulation, name="tiny")
 
@@ -95,7 +95,7 @@ def sample_measured(tmp_path_factory):
 def tiny_noise_free():
     """(config, simulation) of tiny.yaml with NOISE_FREE: no pixel noise, spurious pixels or
     calibration error (used read-only by test_simulate and test_lightsection)."""
-    from tunnelgraph.simulate import simulate
+    from tunnelgraph.sim.simulate import simulate
 
     cfg = tiny(**NOISE_FREE)
     return cfg, simulate(cfg)

@@ -3,7 +3,7 @@
 from pathlib import Path
 
 from tunnelgraph.cli import main
-from tunnelgraph.survey import load_survey, load_truth
+from tunnelgraph.io.survey import load_survey, load_truth
 
 from conftest import ROOT
 

@@ -14,7 +14,7 @@ fixed, so the true displacement of every pair is exactly (0, 0, ell): any latera
 estimator error. Each ring is sampled uniformly in ray angle from its own camera (as a fisheye
 does), so consecutive rings sample the lining at different places. Data set X: the later ring
 (M points), centroids Y: the earlier ring (N points), both subsampled with
-`tunnelgraph.direction.subsample`.
+`tunnelgraph.rings.subsample`.
 
 Columns: tilt = angle of t to the true axis; spread = angle of each unit d to the mean of all d
 (the paper's Table I statistic, mean +- std); axial = |t_z - ell|; agreement = max abs(t - t_ours)

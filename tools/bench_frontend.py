@@ -17,10 +17,10 @@ import numpy as np
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.config import parse_config
-from tunnelgraph.frontend import FrontendSettings, TrackingSettings, run_frontend
-from tunnelgraph.lightsection import LightSectionSettings, cross_section
-from tunnelgraph.registration import RegistrationSettings, register
-from tunnelgraph.simulate import simulate
+from tunnelgraph.frontend.lightsection import LightSectionSettings, cross_section
+from tunnelgraph.frontend.registration import RegistrationSettings, register
+from tunnelgraph.frontend.run import FrontendSettings, TrackingSettings, run_frontend
+from tunnelgraph.sim.simulate import simulate
 
 
 def sim_config(

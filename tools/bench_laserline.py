@@ -4,7 +4,7 @@ centre line and speed, per camera, method and compression.
     .venv/bin/python tools/bench_laserline.py [--config configs/sim/paper_model_tunnel.yaml]
         [--frames 6] [--repeat 3]
 
-Frames of both cameras are rendered (`render.py`, at the config's resolution: the real sizes
+Frames of both cameras are rendered (`sim/render.py`, at the config's resolution: the real sizes
 for the paper config; the render time per frame is printed too) at `--frames` instants spread
 over the survey, then JPEG-compressed at the render config's quality and decoded again, as the
 video chapters are. The extracted centres are compared with the true centre line (distance to
@@ -25,10 +25,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tunnelgraph.config import load_config
-from tunnelgraph.laserline import LineSettings, laser_centres
-from tunnelgraph.media_render import build_scene, exposure_on, laser_view, look_from_config
-from tunnelgraph.render import arm_mask, densify, render_view
-from tunnelgraph.simulate import (
+from tunnelgraph.frontend.laserline import LineSettings, laser_centres
+from tunnelgraph.sim.media import build_scene, exposure_on, laser_view, look_from_config
+from tunnelgraph.sim.render import arm_mask, densify, render_view
+from tunnelgraph.sim.simulate import (
     body_T_cameras,
     build_cameras,
     build_lasers,

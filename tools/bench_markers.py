@@ -21,9 +21,9 @@ import numpy as np
 from tunnelgraph import geometry as geo
 from tunnelgraph.cameras import PinholeCamera
 from tunnelgraph.config import SimulationConfig
-from tunnelgraph.landmarks import detect_markers
-from tunnelgraph.render import Look, Marker, aruco_sheet, make_scene, render_view
-from tunnelgraph.simulate import build_tunnel
+from tunnelgraph.frontend.landmarks import detect_markers
+from tunnelgraph.sim.render import Look, Marker, aruco_sheet, make_scene, render_view
+from tunnelgraph.sim.simulate import build_tunnel
 
 CAM = PinholeCamera(480, 270, 300.0, 300.0, 239.5, 134.5, (-0.05, 0.01, 0.0, 0.0, 0.0))
 WTC = geo.make_pose(np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]), (5.0, 0.0, 3.0))

@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 
 from tunnelgraph.config import load_config
-from tunnelgraph.simulate import simulate
-from tunnelgraph.survey import write_survey
+from tunnelgraph.io.survey import write_survey
+from tunnelgraph.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 

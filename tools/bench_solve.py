@@ -25,16 +25,12 @@ import time
 import numpy as np
 
 from tunnelgraph.backend.solve import solve
-from tunnelgraph.compare import ablation_variants
 from tunnelgraph.config import Config
-from tunnelgraph.pipeline import (
-    evaluate_solution,
-    load_solve_input,
-    sequential_settings,
-)
+from tunnelgraph.evaluation.compare import ablation_variants
+from tunnelgraph.evaluation.tables import cell, checkpoint_stats
+from tunnelgraph.io.survey import load_survey, load_truth
 from tunnelgraph.records import CycleInfo, FrontendResult, LandmarkRays, Odometry, SolveInput
-from tunnelgraph.survey import load_survey, load_truth
-from tunnelgraph.tables import cell, checkpoint_stats
+from tunnelgraph.stages import evaluate_solution, load_solve_input, sequential_settings
 
 
 def peak_rss_mb() -> float:

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from tunnelgraph.config import Config, load_config
-from tunnelgraph.pipeline import frontend_survey, load_inputs, simulate_survey, solve_survey
-from tunnelgraph.survey import load_survey
-from tunnelgraph.tables import PAPER_II
+from tunnelgraph.evaluation.tables import PAPER_II
+from tunnelgraph.io.survey import load_survey
+from tunnelgraph.stages import frontend_survey, load_inputs, simulate_survey, solve_survey
 
 PAPER_I = {"raw": (0.17, 0.10), "stab": (0.14, 0.08)}
 RUNS = (  # name, method, stabilization, pose_adjustment

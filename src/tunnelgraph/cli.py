@@ -22,8 +22,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from .config import load_config
-    from .pipeline import simulate_survey
-    from .simulate import plan_timeline
+    from .sim.simulate import plan_timeline
+    from .stages import simulate_survey
 
     cfg = load_config(args.config)
     out = Path(args.out)
@@ -66,8 +66,8 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from .config import load_config
-    from .pipeline import frontend_survey
-    from .survey import load_survey
+    from .io.survey import load_survey
+    from .stages import frontend_survey
 
     cfg = load_config(args.config)
     root = Path(args.survey) if args.survey else cfg.survey
@@ -117,7 +117,7 @@ def _survey_root(args: argparse.Namespace, cfg_survey: Path | None) -> Path:
 
 
 def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
-    from .tables import cell, checkpoint_stats
+    from .evaluation.tables import cell, checkpoint_stats
 
     parts = [f"{a} {cell(*v)}" for a, v in checkpoint_stats(m).items() if v[0] is not None]
     return f"{m['method']}: checkpoint error (mm) " + ", ".join(parts)
@@ -125,7 +125,7 @@ def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
 
 def _cmd_solve(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .pipeline import load_inputs, solve_survey
+    from .stages import load_inputs, solve_survey
 
     cfg = load_config(args.config)
     root = _survey_root(args, cfg.survey)
@@ -140,7 +140,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .config import Config, load_config
-    from .pipeline import evaluate_folder
+    from .stages import evaluate_folder
 
     cfg = load_config(args.config) if args.config else Config()
     root = _survey_root(args, cfg.survey)
@@ -179,8 +179,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from .compare import compare
     from .config import load_config
+    from .evaluation.compare import compare
 
     cfg = load_config(args.config)
     root = _survey_root(args, cfg.survey)

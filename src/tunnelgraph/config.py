@@ -297,7 +297,7 @@ class TelemetryConfig(Model):
 
 
 class RenderConfig(Model):
-    """Camera frames rendered from the true scene (`render.py`); off by default."""
+    """Camera frames rendered from the true scene (`sim/render.py`); off by default."""
 
     enabled: bool = Field(False, description="also render both cameras' frames (media/)")
     format: Literal["video", "images"] = Field(
@@ -445,7 +445,7 @@ class FrontendTelemetryConfig(Model):
 
 
 class MediaConfig(Model):
-    """Extraction from camera frames (surveys with `files.media`; `laserline.py`, `sync.py`)."""
+    """Extraction from camera frames (surveys with `files.media`; `frontend/laserline.py`, `frontend/sync.py`)."""
 
     source: Literal["auto", "pixels", "media"] = Field(
         "auto", description="auto: the frames when the survey has media, else its pixel lists"

@@ -1,6 +1,6 @@
 """`tunnelgraph run CONFIG --out DIR`: from a config to the report in one go.
 
-Stages, each a call into `pipeline.py` (`run` reads as their list; `StageCache` keeps the
+Stages, each a call into `stages.py` (`run` reads as their list; `StageCache` keeps the
 bookkeeping):
 1. survey: the config's `survey` folder, or simulate the config's `simulation` into DIR/survey;
 2. front-end: SURVEY/frontend/measurements.npz;
@@ -158,8 +158,8 @@ def _survey_stage(
     cfg: Config, name: str, out: Path, cache: StageCache, result: RunResult, progress: Progress
 ) -> Path:
     """1. The config's survey folder, or the simulated one in OUT/survey."""
-    from .pipeline import simulate_survey
-    from .simulate import plan_timeline
+    from .sim.simulate import plan_timeline
+    from .stages import simulate_survey
 
     t0 = time.perf_counter()
     if cfg.survey is not None:
@@ -195,8 +195,8 @@ def _frontend_stage(
     (SURVEY/frontend/config.resolved.yaml), so they are reused only when made with this
     front-end config from these survey files, whichever run (or `tunnelgraph frontend`) made
     them."""
-    from .pipeline import frontend_survey
-    from .survey import load_survey
+    from .io.survey import load_survey
+    from .stages import frontend_survey
 
     t0 = time.perf_counter()
     meas = root / "frontend" / "measurements.npz"
@@ -218,8 +218,8 @@ def _solve_stage(
 ) -> list[MethodResult]:
     """3. Solve, evaluate and export every method into OUT/METHOD; the survey's inputs are
     loaded once, and only when a method must be solved."""
-    from .pipeline import SurveyInputs, load_inputs, solve_survey
-    from .report import read_method
+    from .report.html import read_method
+    from .stages import SurveyInputs, load_inputs, solve_survey
 
     k_in = _key(_fingerprint(root / "frontend" / "measurements.npz"), _fingerprint(root / TRUTH))
     solve_cfg = cfg.solve.model_copy(update={"methods": ["none"]})  # methods do not matter
@@ -251,7 +251,7 @@ def _report_stage(
 ) -> None:
     """4. The report (always rewritten: a few seconds)."""
     from .io.measurements import load_direction_windows
-    from .report import write_report
+    from .report.html import write_report
 
     t0 = time.perf_counter()
     angles = {
@@ -267,7 +267,7 @@ def _report_stage(
 
 def summary_table(result: RunResult) -> str:
     """The terminal summary: checkpoint error per axis per method and the solve time."""
-    from .tables import cell, checkpoint_stats
+    from .evaluation.tables import cell, checkpoint_stats
 
     lines = [
         f"{'method':<12} {'lateral mm':>14} {'vertical mm':>14} {'axial mm':>14} {'solve s':>8}"

@@ -1,0 +1,382 @@
+"""2D-3D registration of a cross-section to the registration camera's laser rays (paper eq. 4).
+
+Given the registration camera's laser rays `q_xy` (N, 2) on its normalised image plane z = 1 and
+the cross-section `p_y` (M, 3) in the measurement-camera frame, find qTp (registration camera <-
+measurement camera) without point correspondences.
+
+Method: robust projective ICP, *data to model, point to line*. The cross-section is a closed
+curve (points sorted by ring angle); each observed ray is matched to the nearest segment of the
+projected curve and its signed distance along the segment normal is the residual. Matching from
+the data side matters: the camera sees only part of the ring (field of view, occlusion), so every
+observation has a partner on the model, but not the other way round. Spurious rays and rays in
+gaps of the model (the fisheye's occluded sectors) are down-weighted by a Cauchy loss.
+Gauss-Newton on SE(3) with a right perturbation T Exp(xi), xi = (omega, v) - GTSAM's Pose3
+tangent convention, so the covariance can go straight into a BetweenFactorPose3.
+Covariance: s^2 (J^T W J)^-1 at the optimum, with s^2 the weighted residual variance.
+
+`method="model_to_data"` (experimental) swaps the roles: every projected model point is
+compared with the local line (PCA of its nearest rays) of the observed curve; it tracks with less
+drift but is biased where the model extends past the observed arcs, so it is not the default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from .. import geometry as geo
+
+Array = NDArray[np.float64]
+
+OK = "ok"
+TOO_FEW = "too_few_points"
+NOT_CONVERGED = "not_converged"
+POOR_FIT = "poor_fit"
+AMBIGUOUS = "ambiguous"
+BEHIND = "behind_camera"
+
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    """Parameters of the 2D-3D registration (pixels are registration-camera pixels)."""
+
+    focal_px: float = 1620.0  # converts pixel thresholds to the normalised plane
+    robust_scale_px: float = 3.0  # Cauchy scale
+    max_iterations: int = 40
+    method: str = "data_to_model"  # or "model_to_data" (experimental, see the note)
+    data_neighbours: int = 8  # rays used to fit each observed ray's local line (model_to_data)
+    anneal: tuple[float, ...] = (10.0, 3.0, 1.0)  # robust-scale multipliers, wide to final
+    max_rays: int = 400  # observed rays used (evenly subsampled); the paper used N = 100
+    tol: float = 1e-4  # stop when the update's norm (rad, m) falls below this
+    min_points: int = 40  # fewer observed rays: flagged, no pose
+    min_inlier_ratio: float = 0.4  # residual below 3 scales
+    max_rms_px: float = 6.0
+    max_gap_factor: float = 4.0  # model segments longer than this x median spacing are gaps
+    max_rot_sigma_deg: float = 1.0  # larger marginal sigmas: flagged ambiguous
+    max_trans_sigma_m: float = 0.5
+    min_coverage: float = 0.25  # fraction of the ring (36 bins of 10 deg) matched by inliers
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """qTp, its 6x6 covariance in the tangent space at qTp (rotation first, GTSAM order), and
+    quality figures. `ok` is False when `status` names a failure; the pose is then unusable."""
+
+    qTp: Array
+    cov: Array
+    status: str
+    n_obs: int
+    n_inliers: int
+    rms_px: float
+    iterations: int
+    cost: float
+    coverage: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == OK
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.n_inliers / self.n_obs if self.n_obs else 0.0
+
+
+def _model_segments(
+    p_y: Array, phi: Array, gap_factor: float
+) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Closed polyline of the ring (sorted by phi): vertices a, next vertices b, valid flags."""
+    a = p_y
+    b = np.roll(p_y, -1, axis=0)
+    dphi = np.mod(np.roll(phi, -1) - phi, 2 * np.pi)
+    med = np.median(dphi) if dphi.size else 0.0
+    return a, b, dphi <= gap_factor * max(med, 1e-9)
+
+
+@dataclass(frozen=True)
+class DataCurve:
+    """The observed laser curve on z = 1 with a local line (normal) at every ray."""
+
+    xy: Array  # (N, 2)
+    normal: Array  # (N, 2) unit
+    tree: cKDTree
+    lo: Array  # (2,) bounding box of the rays (the model is only compared inside it)
+    hi: Array
+
+
+def data_curve(q_xy: Array, k: int) -> DataCurve:
+    """Fit a line through each ray's k nearest neighbours (PCA) to get the curve's normals."""
+    tree = cKDTree(q_xy)
+    k = min(k, q_xy.shape[0])
+    _, nb = tree.query(q_xy, k=k)
+    pts = q_xy[nb]  # (N, k, 2)
+    c = pts - pts.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", c, c)
+    _, vec = np.linalg.eigh(cov)
+    normal = vec[:, :, 0]  # smallest eigenvalue: across the curve
+    return DataCurve(q_xy, normal, tree, q_xy.min(axis=0), q_xy.max(axis=0))
+
+
+def _residuals_m2d(T: Array, data: DataCurve, p_y: Array) -> tuple[Array, Array, Array] | None:
+    """Model-to-data: each model point's distance to the local line of its nearest ray."""
+    R, t = T[:3, :3], T[:3, 3]
+    X = p_y @ R.T + t
+    if np.any(X[:, 2] <= 1e-3):
+        return None
+    pm = _project(X)
+    inside = np.all((pm >= data.lo) & (pm <= data.hi), axis=1)
+    pm, foot = pm[inside], p_y[inside]
+    _, k = data.tree.query(pm)
+    nrm = data.normal[k]
+    r = np.einsum("ij,ij->i", nrm, data.xy[k] - pm)
+    return r, nrm, foot
+
+
+def _project(X: Array) -> Array:
+    return X[:, :2] / X[:, 2:3]
+
+
+def _residuals(
+    T: Array, q_xy: Array, a: Array, b: Array, seg_ok: NDArray[np.bool_]
+) -> tuple[Array, Array, Array] | None:
+    """Signed point-to-segment distances on z = 1, their normals and the 3D foot points (P)."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = a @ R.T + t
+    if np.any(A[:, 2] <= 1e-3):
+        return None
+    pa = A[:, :2] / A[:, 2:3]
+    m, n = a.shape[0], q_xy.shape[0]
+    _, k = cKDTree(pa, balanced_tree=False, compact_nodes=False).query(q_xy)
+    # The two segments at the nearest vertex: (k-1, k) and (k, k+1), done in one pass.
+    seg = np.stack([k, (k - 1) % m], axis=1)  # (N, 2) segment start indices
+    nxt = (seg + 1) % m
+    ex, ey = pa[nxt, 0] - pa[seg, 0], pa[nxt, 1] - pa[seg, 1]  # (N, 2) each
+    rx, ry = q_xy[:, 0:1] - pa[seg, 0], q_xy[:, 1:2] - pa[seg, 1]
+    L2 = np.maximum(ex * ex + ey * ey, 1e-18)
+    lam = np.clip((rx * ex + ry * ey) / L2, 0.0, 1.0)
+    dx, dy = rx - lam * ex, ry - lam * ey
+    d2 = np.where(seg_ok[seg], dx * dx + dy * dy, np.inf)
+    j = (d2[:, 1] < d2[:, 0]).astype(np.intp)
+    rows = np.arange(n)
+    best, lam_b = seg[rows, j], lam[rows, j]
+    inv = 1.0 / np.sqrt(L2[rows, j])
+    nrm = np.stack([-ey[rows, j] * inv, ex[rows, j] * inv], axis=1)
+    foot = a[best] + lam_b[:, None] * (b[best] - a[best])
+    # Rays whose nearest segments are both gaps: fall back to the nearest vertex.
+    gap = ~np.isfinite(d2[rows, j])
+    if np.any(gap):
+        foot[gap] = a[k[gap]]
+        dv = q_xy[gap] - pa[k[gap]]
+        nrm[gap] = dv / np.maximum(np.linalg.norm(dv, axis=1), 1e-18)[:, None]
+    X = foot @ R.T + t
+    r = nrm[:, 0] * (q_xy[:, 0] - X[:, 0] / X[:, 2]) + nrm[:, 1] * (q_xy[:, 1] - X[:, 1] / X[:, 2])
+    return r, nrm, foot
+
+
+def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
+    """d r / d xi (N, 6) for r = n . (x_obs - pi(T Exp(xi) p)), xi = (omega, v)."""
+    R, t = T[:3, :3], T[:3, 3]
+    X = foot @ R.T + t
+    z = X[:, 2]
+    # d pi / d X (N, 2, 3)
+    dpi = np.zeros((X.shape[0], 2, 3))
+    dpi[:, 0, 0] = 1 / z
+    dpi[:, 1, 1] = 1 / z
+    dpi[:, 0, 2] = -X[:, 0] / z**2
+    dpi[:, 1, 2] = -X[:, 1] / z**2
+    # d X / d xi = [-R [p]x, R]
+    dX = np.concatenate([-R[None] @ geo.skew(foot), np.broadcast_to(R, (X.shape[0], 3, 3))], axis=2)
+    return -np.einsum("ni,nij,njk->nk", nrm, dpi, dX)
+
+
+def register(
+    q_xy: Array,
+    p_y: Array,
+    phi: Array,
+    init_qTp: Array,
+    settings: RegistrationSettings = RegistrationSettings(),
+    anneal: tuple[float, ...] | None = None,
+) -> RegistrationResult:
+    """Robust point-to-line projective ICP from `init_qTp`; see the module docstring.
+
+    q_xy: (N, 2) registration-camera rays on z = 1; p_y: (M, 3) cross-section points in P,
+    sorted by their ring angle `phi` (M,) rad. `anneal`: robust-scale multipliers, wide to
+    final (default `settings.anneal`; tracking from the previous frame needs only (1.0,)).
+    """
+    q_xy = np.asarray(q_xy, dtype=float)
+    n = q_xy.shape[0]
+    T = np.array(init_qTp, dtype=float)
+    nan6 = np.full((6, 6), np.nan)
+    if n < settings.min_points or p_y.shape[0] < 8:
+        return RegistrationResult(T, nan6, TOO_FEW, n, 0, np.nan, 0, np.nan)
+    if q_xy.shape[0] > settings.max_rays:  # even subsample (rays come in scan order)
+        q_xy = q_xy[np.linspace(0, q_xy.shape[0] - 1, settings.max_rays).astype(int)]
+    if settings.method == "model_to_data":
+        curve = data_curve(q_xy, settings.data_neighbours)
+
+        def resid(T: Array) -> tuple[Array, Array, Array] | None:
+            return _residuals_m2d(T, curve, p_y)
+    else:
+        a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
+
+        def resid(T: Array) -> tuple[Array, Array, Array] | None:
+            return _residuals(T, q_xy, a, b, seg_ok)
+
+    c = settings.robust_scale_px / settings.focal_px
+    total_it = 0
+    status = NOT_CONVERGED
+    # Graduated robust scale: wide first (large basin), then the final scale.
+    for mult in settings.anneal if anneal is None else anneal:
+        c = mult * settings.robust_scale_px / settings.focal_px
+        T, status, it, res = _lm(T, resid, c, settings)
+        total_it += it
+        if status == BEHIND:
+            return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, total_it, np.nan)
+    it = total_it
+    if res is None or res[0].size < 6:
+        return RegistrationResult(
+            T, nan6, BEHIND if res is None else TOO_FEW, n, 0, np.nan, it, np.nan
+        )
+    r, nrm, foot = res
+    cost = float(np.sum(np.log1p((r / c) ** 2)))
+    # Which part of the ring the inliers cover: short arcs leave the pose ambiguous.
+    foot_phi = np.arctan2(foot[:, 1], foot[:, 0])
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    J = _jacobian(T, foot, nrm)
+    H = J.T @ (w[:, None] * J)
+    n = r.shape[0]
+    inl = np.abs(r) < 3 * c
+    n_inl = int(inl.sum())
+    rms_px = float(np.sqrt(np.mean(r[inl] ** 2)) * settings.focal_px) if n_inl else np.inf
+    s2 = float(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0))
+    try:
+        cov = s2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        cov = nan6
+    bins = np.unique(np.floor((foot_phi[inl] + np.pi) / (2 * np.pi) * 36).astype(int))
+    coverage = bins.size / 36.0
+    if status == OK:
+        sig = np.sqrt(np.clip(np.diag(cov), 0, None)) if np.all(np.isfinite(cov)) else None
+        if n_inl / n < settings.min_inlier_ratio or rms_px > settings.max_rms_px:
+            status = POOR_FIT
+        elif (
+            sig is None
+            or coverage < settings.min_coverage
+            or np.degrees(sig[:3].max()) > settings.max_rot_sigma_deg
+            or sig[3:].max() > settings.max_trans_sigma_m
+        ):
+            status = AMBIGUOUS
+    return RegistrationResult(T, cov, status, n, n_inl, rms_px, it, cost, coverage)
+
+
+def _lm(
+    T: Array,
+    resid: Callable[[Array], tuple[Array, Array, Array] | None],
+    c: float,
+    settings: RegistrationSettings,
+) -> tuple[Array, str, int, tuple[Array, Array, Array] | None]:
+    """Levenberg-Marquardt on the Cauchy cost at scale c; accepts only cost-lowering steps.
+
+    Returns the pose, status, iterations and the residuals (r, normals, feet) at the pose."""
+
+    def evaluate(T: Array) -> tuple[float, Array, Array, Array] | None:
+        res = resid(T)
+        if res is None:
+            return None
+        r, nrm, foot = res
+        return float(np.sum(np.log1p((r / c) ** 2))), r, nrm, foot
+
+    cur = evaluate(T)
+    if cur is None:
+        return T, BEHIND, 0, None
+    lam, status, it = 1e-4, NOT_CONVERGED, 0
+    for it in range(1, settings.max_iterations + 1):
+        cost, r, nrm, foot = cur
+        w = 1.0 / (1.0 + (r / c) ** 2)  # Cauchy IRLS weights
+        J = _jacobian(T, foot, nrm)
+        H = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r)
+        accepted = False
+        while lam <= 1e6:
+            try:
+                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
+            except np.linalg.LinAlgError:
+                break
+            T_new = T @ geo.make_pose(
+                geo.exp_so3(step[:3]), _so3_left_jacobian(step[:3]) @ step[3:]
+            )
+            new = evaluate(T_new)
+            if new is not None and new[0] <= cost:
+                T, cur, accepted = T_new, new, True
+                lam = max(lam / 3.0, 1e-9)
+                break
+            lam *= 10.0
+        if not accepted:
+            return T, OK, it, cur[1:]  # no step lowers the cost: a (local) minimum
+        if np.linalg.norm(step) < settings.tol or cost - cur[0] < 1e-7 * max(cost, 1.0):
+            return T, OK, it, cur[1:]
+    return T, status, it, cur[1:]
+
+
+def _so3_left_jacobian(omega: Array) -> Array:
+    """Left Jacobian of SO(3), so that Exp((omega, v)) = (Exp(omega), J(omega) v) on SE(3)."""
+    th = float(np.linalg.norm(omega))
+    K = geo.skew(omega)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * K
+    return np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+
+
+def _robust_cost(
+    q_xy: Array, segments: tuple[Array, Array, NDArray[np.bool_]], qTp: Array, c: float
+) -> float:
+    """Mean Cauchy cost at scale c of the data-to-model residuals at a pose (initial search:
+    whatever the refinement method, every ray must find the model)."""
+    res = _residuals(qTp, q_xy, *segments)
+    if res is None:
+        return np.inf
+    return float(np.mean(np.log1p((res[0] / c) ** 2)))
+
+
+def initial_guess(
+    q_xy: Array,
+    p_y: Array,
+    phi: Array,
+    settings: RegistrationSettings = RegistrationSettings(),
+    qRp: Array | None = None,
+    starts: int = 4,
+) -> RegistrationResult:
+    """Global registration when no previous pose exists.
+
+    Grid search over the measurement camera's position in front of the registration camera
+    (depth 2-16 m, offsets +-1.5 m) with the nominal relative rotation `qRp` (from the UAVs'
+    camera mounts; default identity: both cameras look along the tunnel); the `starts` best
+    distinct candidates are refined with `register` and the lowest final cost wins.
+    """
+    R0 = np.eye(3) if qRp is None else np.asarray(qRp)
+    sub = q_xy[:: max(1, q_xy.shape[0] // 150)]
+    segments = _model_segments(p_y, phi, settings.max_gap_factor)
+    c = 5.0 * settings.robust_scale_px / settings.focal_px
+    cands = []
+    for z in np.arange(2.0, 16.01, 0.5):
+        for x in np.arange(-1.5, 1.51, 0.5):
+            for y in np.arange(-1.5, 1.51, 0.5):
+                T = geo.make_pose(R0, [x, y, z])
+                cands.append((_robust_cost(sub, segments, T, c), T))
+    cands.sort(key=lambda c: c[0])
+    best: RegistrationResult | None = None
+    tried: list[Array] = []
+    for _, T in cands:
+        if any(np.linalg.norm(T[:3, 3] - u) < 1.0 for u in tried):
+            continue
+        tried.append(T[:3, 3])
+        res = register(q_xy, p_y, phi, T, settings)
+        if res.status != BEHIND and (best is None or res.cost < best.cost):
+            best = res
+        if len(tried) >= starts:
+            break
+    assert best is not None
+    return best

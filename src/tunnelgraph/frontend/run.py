@@ -1,0 +1,442 @@
+"""Front-end: from a survey's pixels to the measurements both back-ends consume.
+
+Per frame (parallel over fixed chunks of frames, so results do not depend on the worker count):
+1. light-section triangulation of the measurement camera's laser pixels (`lightsection.py`);
+2. 2D-3D registration of the cross-section to the registration camera's rays (`registration.py`),
+   tracked from the previous frame's pose, globally initialised at a chunk's start and after a
+   failure; optionally a second registration on the landmark-stabilised rays (paper eq. 5-7);
+Per survey: landmark observations and rays (`landmarks.py`), travel directions at the cycle
+joints (`direction.py`, eq. 8), telemetry priors (`telemetry.py`).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import geometry as geo
+from ..cameras import FisheyeCamera
+from ..config import FrontendConfig
+from ..errors import TunnelgraphError
+from ..records import (
+    STATUS_CODES,
+    DirectionWindow,
+    FrontendResult,
+    LandmarkObservations,
+    LaserPlane,
+    Measurements,
+    Survey,
+    TelemetryPriors,
+)
+from ..rings import knn_inliers, mean_direction
+from .direction import DirectionSettings, cycle_directions, window_sections
+from .landmarks import choose_landmark_pair, marker_rays, observations_from_survey, stabilize_cycle
+from .lightsection import LightSectionSettings, cross_section
+from .registration import RegistrationResult, RegistrationSettings, initial_guess, register
+from .telemetry import TelemetryNoise, estimate_clock_offset, telemetry_priors
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """How registrations are chained from frame to frame."""
+
+    chunk_frames: int = 512  # frames per work unit (each starts with a global initialisation)
+    max_jump_m: float = 0.3  # larger change of qTp from the last good frame: flagged "jump"
+    max_jump_deg: float = 5.0
+    reinit_after: int = 15  # frames without a good pose before a global initialisation
+    workers: int = 2
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Everything the front-end computes for one frame."""
+
+    p_y: Array  # (n, 3) cross-section in P (m), sorted by ring angle
+    phi: Array  # (n,) ring angle (rad)
+    reg: RegistrationResult
+    status: str
+
+
+@dataclass(frozen=True)
+class ChunkInput:
+    """A run of frames for one worker."""
+
+    start: int
+    p_px: list[NDArray]
+    q_rays: list[NDArray]  # registration-camera rays on z = 1 (raw or stabilised)
+    laser_on: NDArray[np.bool_]
+    p_cam: FisheyeCamera
+    laser: LaserPlane
+    qRp_nominal: Array
+    lightsection: LightSectionSettings
+    registration: RegistrationSettings
+    tracking: TrackingSettings
+
+
+def _jump(a: Array, b: Array) -> tuple[float, float]:
+    d = geo.invert_pose(a) @ b
+    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(geo.rotation_angle(d[:3, :3])))
+
+
+def track_chunk(job: ChunkInput) -> list[FrameResult]:
+    """Triangulate and register every frame of a chunk, tracking the pose frame to frame.
+
+    Each frame starts from the last good pose; a global initialisation runs at the chunk's
+    start and after `reinit_after` frames without a good pose. A pose that moved more than
+    `max_jump_*` from the last good one is flagged "jump" (not used to continue tracking).
+    """
+    out: list[FrameResult] = []
+    last: Array | None = None
+    since = 0
+    reg_s, tr = job.registration, job.tracking
+    for k in range(len(job.p_px)):
+        cs = cross_section(job.p_px[k], job.p_cam, job.laser, job.lightsection)
+        q = job.q_rays[k]
+        if not job.laser_on[k]:
+            empty = RegistrationResult(
+                np.eye(4), np.full((6, 6), np.nan), "no_laser", len(q), 0, np.nan, 0, np.nan
+            )
+            out.append(FrameResult(cs.p_y, cs.phi, empty, "no_laser"))
+            continue
+        if len(q) < reg_s.min_points or cs.n < 8:
+            res = register(q, cs.p_y, cs.phi, np.eye(4), reg_s)  # flags too_few_points
+        elif last is None or since > tr.reinit_after:
+            res = initial_guess(q, cs.p_y, cs.phi, reg_s, job.qRp_nominal)
+        else:
+            res = register(q, cs.p_y, cs.phi, last, reg_s, anneal=(1.0,))
+        status = res.status
+        if res.ok and last is not None and since <= tr.reinit_after and _is_jump(last, res.qTp, tr):
+            status = "jump"
+        out.append(FrameResult(cs.p_y, cs.phi, res, status))
+        if status == "ok":
+            last, since = res.qTp, 0
+        else:
+            since += 1
+    return out
+
+
+def _is_jump(a: Array, b: Array, tr: TrackingSettings) -> bool:
+    dist, ang = _jump(a, b)
+    return dist > tr.max_jump_m or ang > tr.max_jump_deg
+
+
+def nominal_qRp(survey: Survey) -> Array:
+    """Relative camera rotation when both UAVs fly level with the same heading."""
+    return survey.bTq[:3, :3].T @ survey.bTp[:3, :3]
+
+
+def run_tracking(
+    survey: Survey,
+    q_rays: list[NDArray],
+    lightsection: LightSectionSettings,
+    registration: RegistrationSettings,
+    tracking: TrackingSettings,
+    progress: Callable[[int], None] | None = None,
+) -> FrontendResult:
+    """Stages 1-2 over the whole survey, in parallel chunks, on the given per-frame rays."""
+    from dataclasses import replace
+
+    f = survey.frames
+    reg = replace(registration, focal_px=float(survey.registration_camera.fx))
+    jobs = []
+    for a in range(0, f.n, tracking.chunk_frames):
+        b = min(f.n, a + tracking.chunk_frames)
+        jobs.append(
+            ChunkInput(
+                a,
+                [f.p_pixels(i) for i in range(a, b)],
+                q_rays[a:b],
+                f.laser_on[a:b],
+                survey.measurement_camera,
+                survey.laser,
+                nominal_qRp(survey),
+                lightsection,
+                reg,
+                tracking,
+            )
+        )
+    results: list[FrameResult] = []
+    if tracking.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=tracking.workers) as ex:
+            for job, res in zip(jobs, ex.map(track_chunk, jobs), strict=True):
+                results += res
+                if progress:
+                    progress(len(job.p_px))
+    else:
+        for job in jobs:
+            results += track_chunk(job)
+            if progress:
+                progress(len(job.p_px))
+    n = len(results)
+    offs = np.concatenate([[0], np.cumsum([r.p_y.shape[0] for r in results])]).astype(np.int64)
+    p_y = np.zeros((0, 3), np.float32)
+    phi = np.zeros(0, np.float32)
+    if offs[-1]:
+        p_y = np.vstack([r.p_y for r in results]).astype(np.float32)
+        phi = np.concatenate([r.phi for r in results]).astype(np.float32)
+    return FrontendResult(
+        p_y=p_y,
+        p_phi=phi,
+        p_offsets=offs,
+        qTp=np.array([r.reg.qTp for r in results]).reshape(n, 4, 4),
+        qTp_cov=np.array([r.reg.cov for r in results]).reshape(n, 6, 6),
+        status=np.array([STATUS_CODES.index(r.status) for r in results], dtype=np.int8),
+        n_obs=np.array([r.reg.n_obs for r in results], dtype=np.int32),
+        n_inliers=np.array([r.reg.n_inliers for r in results], dtype=np.int32),
+        rms_px=np.array([r.reg.rms_px for r in results], dtype=np.float32),
+        iterations=np.array([r.reg.iterations for r in results], dtype=np.int32),
+        coverage=np.array([r.reg.coverage for r in results], dtype=np.float32),
+    )
+
+
+def registration_rays(survey: Survey) -> list[NDArray]:
+    """Raw registration-camera rays on z = 1 (undistorted with the assumed calibration)."""
+    f, cam = survey.frames, survey.registration_camera
+    return [
+        cam.normalized(f.q_pixels(i)) if f.q_offsets[i + 1] > f.q_offsets[i] else np.zeros((0, 2))
+        for i in range(f.n)
+    ]
+
+
+# --- the whole front-end -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrontendSettings:
+    """Every front-end parameter (the `frontend` section of the config, unpacked)."""
+
+    lightsection: LightSectionSettings = LightSectionSettings()
+    registration: RegistrationSettings = RegistrationSettings()
+    tracking: TrackingSettings = TrackingSettings()
+    direction: DirectionSettings = DirectionSettings()
+    stabilize: bool = True
+    stabilize_about: str = "origin"  # paper: scale about the image-plane origin
+    max_ref_delay: int = 0  # frames the landmark reference may lag section 1 (paper: 0)
+    max_pairs_per_window: int = 100
+    telemetry: bool = True
+    telemetry_noise: TelemetryNoise = TelemetryNoise()
+    clock_offsets: tuple[tuple[str, float], ...] = ()  # overrides of the manifest's offsets
+    clock_search_s: tuple[float, float] = (-300.0, 300.0)
+
+
+def _windows(
+    survey: Survey, res: FrontendResult, settings: FrontendSettings
+) -> tuple[DirectionWindow, ...]:
+    out = []
+    ds = settings.direction
+    for c in survey.cycles:
+        idx = np.arange(c.first_frame, c.last_frame + 1)
+        qTp = res.qTp[idx]
+        valid = res.ok[idx]
+        p_y = [res.section(i) for i in idx]
+        for side in ("begin", "end"):
+            sec = window_sections(qTp[:, :3, 3], valid, ds.window_m, side)  # type: ignore[arg-type]
+            if sec.size > settings.max_pairs_per_window:
+                sec = sec[:: int(np.ceil(sec.size / settings.max_pairs_per_window))]
+            empty = DirectionWindow(
+                c.index,
+                side,
+                np.zeros((0, 2), np.int64),
+                np.zeros((0, 3)),
+                np.zeros((0, 3)),
+                np.zeros(0, bool),
+                np.full(3, np.nan),
+            )
+            if sec.size < 2:
+                out.append(empty)
+                continue
+            try:
+                cd = cycle_directions(p_y, qTp, valid, ds, sections=sec)
+            except TunnelgraphError as exc:
+                log.warning("cycle %d %s: no travel directions (%s)", c.index, side, exc)
+                out.append(empty)
+                continue
+            if cd.n < ds.min_pairs:
+                out.append(empty)
+                continue
+            inl = knn_inliers(cd.d, ds.k, ds.max_angle_rad)
+            out.append(
+                DirectionWindow(
+                    c.index, side, idx[cd.pairs], cd.d, cd.t, inl, mean_direction(cd.d, inl)
+                )
+            )
+    return tuple(out)
+
+
+def _stabilization(
+    survey: Survey, rays: list[NDArray], obs: LandmarkObservations, settings: FrontendSettings
+) -> tuple[list[NDArray], NDArray[np.bool_], Array, Array]:
+    f = survey.frames
+    out = list(rays)
+    ok = np.zeros(f.n, dtype=bool)
+    s_r = np.full(f.n, np.nan)
+    t_r = np.full((f.n, 2), np.nan)
+    for c in survey.cycles:
+        pair = choose_landmark_pair(obs, c.first_frame, c.last_frame, settings.max_ref_delay)
+        if pair is None:
+            log.warning(
+                "cycle %d: fewer than two landmarks in section 1; rays not stabilised", c.index
+            )
+        idx = range(c.first_frame, c.last_frame + 1)
+        st = stabilize_cycle(
+            [rays[i] for i in idx],
+            obs,
+            pair,
+            survey.registration_camera,
+            c.first_frame,
+            settings.stabilize_about,
+        )  # type: ignore[arg-type]
+        for k, i in enumerate(idx):
+            out[i] = st.rays[k]
+        ok[c.first_frame : c.last_frame + 1] = st.stabilized
+        s_r[c.first_frame : c.last_frame + 1] = st.s_r
+        t_r[c.first_frame : c.last_frame + 1] = st.t_r
+    return out, ok, s_r, t_r
+
+
+def _camera_speed(survey: Survey, res: FrontendResult, window_s: float = 1.0) -> Array:
+    """|d qt / dt| (m/s) from the registrations, NaN where a frame failed.
+
+    Per-frame registration noise (~1 cm) differentiated at 30 Hz would swamp a 0.1 m/s flight,
+    so the positions are averaged over `window_s` first (failed frames interpolated over)."""
+    from scipy.ndimage import uniform_filter1d
+
+    f = survey.frames
+    ok = res.ok
+    if ok.sum() < 2:
+        return np.full(f.n, np.nan)
+    t = np.stack([np.interp(f.time, f.time[ok], res.qTp[ok, k, 3]) for k in range(3)], axis=1)
+    w = max(3, int(round(window_s * survey.fps)) | 1)
+    t = uniform_filter1d(t, size=w, axis=0, mode="nearest")
+    v = np.linalg.norm(np.gradient(t, f.time, axis=0), axis=1)
+    return np.where(ok, v, np.nan)
+
+
+def _telemetry(
+    survey: Survey, res: FrontendResult, settings: FrontendSettings
+) -> tuple[dict[str, TelemetryPriors], dict[str, str]]:
+    from ..io.tlog import read_tlog
+
+    f = survey.frames
+    priors: dict[str, TelemetryPriors] = {}
+    source: dict[str, str] = {}
+    speed = _camera_speed(survey, res)
+    overrides = dict(settings.clock_offsets)
+    for uav, path in survey.telemetry.items():
+        lg = read_tlog(path).log
+        bTc = survey.bTp if uav == "measurement" else survey.bTq
+        offset = overrides.get(uav, survey.telemetry_clock_offset_s.get(uav))
+        if offset is not None:
+            source[uav] = "configured"
+        else:
+            # Only the moving UAV's speed shows in |d qt/dt|: the measurement UAV while the
+            # registration UAV hovers, and the other way round during hand-offs.
+            moving = ~f.handoff if uav == "measurement" else f.handoff
+            sig = np.where(moving, speed, np.nan)
+            v_log = np.linalg.norm(lg.velocity_ned[:, :2], axis=1)
+            est = estimate_clock_offset(
+                lg.position_t, v_log, f.time, sig, settings.clock_search_s, step=1.0 / survey.fps
+            )
+            offset = est.offset
+            source[uav] = "estimated (ambiguous)" if est.ambiguous else "estimated"
+            log.info(
+                "%s telemetry clock offset %.3f s (%s, score %.3f)",
+                uav,
+                offset,
+                source[uav],
+                est.score,
+            )
+        priors[uav] = telemetry_priors(lg, f.time, offset, bTc, settings.telemetry_noise)
+    return priors, source
+
+
+def run_frontend(
+    survey: Survey, settings: FrontendSettings, progress: Callable[[int], None] | None = None
+) -> Measurements:
+    """All front-end stages on a survey (pure apart from reading the telemetry logs)."""
+    import time
+
+    secs: dict[str, float] = {}
+    t0 = time.perf_counter()
+    f = survey.frames
+    rays = registration_rays(survey)
+    raw = run_tracking(
+        survey, rays, settings.lightsection, settings.registration, settings.tracking, progress
+    )
+    secs["registration_raw"] = time.perf_counter() - t0
+    obs = observations_from_survey(f.lm_frame, f.lm_id, f.lm_corners, f.time)
+    lm_rays = (
+        marker_rays(obs.corners, survey.registration_camera) if len(obs.id) else np.zeros((0, 2))
+    )
+    stab = None
+    stab_ok = np.zeros(f.n, dtype=bool)
+    s_r, t_r = np.full(f.n, np.nan), np.full((f.n, 2), np.nan)
+    if settings.stabilize:
+        t1 = time.perf_counter()
+        srays, stab_ok, s_r, t_r = _stabilization(survey, rays, obs, settings)
+        stab = run_tracking(
+            survey, srays, settings.lightsection, settings.registration, settings.tracking, progress
+        )
+        secs["registration_stabilized"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    directions = {"raw": _windows(survey, raw, settings)}
+    if stab is not None:
+        directions["stab"] = _windows(survey, stab, settings)
+    secs["directions"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    tele, source = ({}, {})
+    if settings.telemetry and survey.telemetry:
+        tele, source = _telemetry(survey, raw, settings)
+    secs["telemetry"] = time.perf_counter() - t3
+    secs["total"] = time.perf_counter() - t0
+    return Measurements(raw, stab, stab_ok, s_r, t_r, obs, lm_rays, directions, tele, source, secs)
+
+
+def settings_from_config(cfg: FrontendConfig) -> FrontendSettings:
+    """Unpack the `frontend` config section into plain settings (the core never sees config)."""
+    from dataclasses import fields
+
+    def pick(cls, src):  # type: ignore[no-untyped-def]
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in src.model_dump().items() if k in names})
+
+    d = cfg.direction
+    t = cfg.telemetry
+    clocks = tuple(
+        (k, v)
+        for k, v in (
+            ("measurement", t.clock_offset_s.measurement),
+            ("registration", t.clock_offset_s.registration),
+        )
+        if v is not None
+    )
+    return FrontendSettings(
+        lightsection=pick(LightSectionSettings, cfg.lightsection),
+        registration=pick(RegistrationSettings, cfg.registration),
+        tracking=TrackingSettings(**cfg.tracking.model_dump(), workers=cfg.workers),
+        direction=pick(DirectionSettings, d),
+        stabilize=cfg.stabilization.enabled,
+        stabilize_about=cfg.stabilization.about,
+        max_ref_delay=cfg.stabilization.max_ref_delay,
+        max_pairs_per_window=d.max_pairs_per_window,
+        telemetry=t.enabled,
+        telemetry_noise=TelemetryNoise(
+            roll_pitch_noise_deg=t.roll_pitch_noise_deg,
+            roll_pitch_bias_deg=t.roll_pitch_bias_deg,
+            yaw_drift_deg_per_min=t.yaw_drift_deg_per_min,
+            flow_velocity_noise_mps=t.flow_velocity_noise_mps,
+            flow_scale_error=t.flow_scale_error,
+            position_z_noise_m=t.range_noise_m,
+            range_noise_m=t.range_noise_m,
+        ),
+        clock_offsets=clocks,
+        clock_search_s=t.clock_offset_s.search_s,
+    )

@@ -1,0 +1,344 @@
+"""Stage runners with their IO: read a survey's files, call the pure stages, write results.
+
+The CLI verbs (and later `run`) are thin wrappers around these.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .backend.graph import calibrated_sections, gravity_in_camera
+from .backend.sequential import SequentialSettings
+from .backend.solve import solve
+from .config import Config, config_to_yaml
+from .errors import SurveyFormatError, TunnelgraphError
+from .evaluation.metrics import EvaluationSettings, evaluate, merged_cloud
+from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
+from .io.results import load_solution, write_metrics, write_solution
+from .io.survey import TRUTH_NPZ, load_survey, load_truth
+from .records import (
+    FrontendResult,
+    LandmarkRays,
+    MethodResult,
+    Odometry,
+    Solution,
+    SolveInput,
+    Survey,
+    Truth,
+)
+
+if TYPE_CHECKING:
+    from .records import Measurements
+    from .sim.simulate import SimulatedSurvey
+
+log = logging.getLogger(__name__)
+
+
+def simulate_survey(
+    cfg: Config,
+    out: str | Path,
+    name: str,
+    force: bool = False,
+    progress: Callable[[int], None] | None = None,
+    render_progress: Callable[[int], None] | None = None,
+) -> SimulatedSurvey:
+    """Simulate `cfg.simulation` into the survey folder `out` (with the resolved config); with
+    `simulation.render.enabled` also render both cameras' frames into out/media/."""
+    import dataclasses
+    import shutil
+    import tempfile
+
+    from .io.survey import write_survey
+    from .sim.simulate import simulate
+
+    sim = simulate(cfg.simulation, name=name, progress=progress)
+    extra = dict(sim.tlogs)
+    extra["ground_truth/config.resolved.yaml"] = config_to_yaml(cfg).encode()
+    if not cfg.simulation.render.enabled:
+        write_survey(out, sim.survey, sim.truth, extra_files=extra, force=force)
+        return sim
+    from .sim.media import render_media
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.render.", dir=out.parent))
+    try:
+        (tmp / "media").mkdir()
+        t = sim.truth
+        extra |= render_media(cfg.simulation, sim, tmp, render_progress)
+        media = tmp / "media"
+        survey = dataclasses.replace(
+            sim.survey,
+            media={c: Path("media") / c for c in ("measurement", "registration")},
+            calibration_files={
+                c: Path("media") / f"{c}.yaml" for c in ("measurement", "registration")
+            },
+        )
+        write_survey(out, survey, t, extra_files=extra, force=force, extra_dirs={"media": media})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dataclasses.replace(sim, survey=survey)
+
+
+def frontend_survey(
+    cfg: Config,
+    survey: Survey,
+    progress: Callable[[int], None] | None = None,
+    media_progress: Callable[[int], None] | None = None,
+) -> Measurements:
+    """Run the front-end on a loaded survey and write SURVEY/frontend/ (measurements.npz,
+    summary.yaml, the resolved config). A survey with media (and `frontend.media.source` auto or
+    media) is first extracted from its frames (`media.extract_media`); SURVEY/frontend/media.yaml
+    then records the cameras' sync and the extraction counts."""
+    import dataclasses
+
+    import yaml
+
+    from .frontend.run import run_frontend, settings_from_config
+    from .io.atomic import write_bytes_atomic
+    from .io.measurements import write_measurements
+
+    src = cfg.frontend.media.source
+    if src == "media" and not survey.media:
+        raise TunnelgraphError(
+            f"{survey.root}: frontend.media.source is 'media' but the survey has no media"
+        )
+    record = None
+    if survey.media and src != "pixels":
+        from .frontend.media import extract_media
+
+        ex = extract_media(survey, cfg.frontend.media, cfg.frontend.workers, media_progress)
+        survey = dataclasses.replace(survey, frames=ex.frames)
+        record = media_record(ex)
+    m = run_frontend(survey, settings_from_config(cfg.frontend), progress=progress)
+    resolved = cfg.model_copy(update={"survey": Path(survey.root)})
+    write_measurements(survey.root, m, config_to_yaml(resolved))
+    media_yaml = Path(survey.root) / "frontend" / "media.yaml"
+    if record is not None:
+        write_bytes_atomic(media_yaml, yaml.safe_dump(record, sort_keys=False).encode())
+    else:
+        media_yaml.unlink(missing_ok=True)
+    return m
+
+
+def media_record(ex: Any) -> dict[str, Any]:
+    """What the media extraction found, for SURVEY/frontend/media.yaml."""
+    s = ex.sync
+    c = ex.counts
+    return {
+        "registration_offset_s": float(ex.offset_s),
+        "registration_offset_frames": int(ex.offset_frames),
+        "sync": None
+        if s is None
+        else {
+            "offset_s": s.offset_s,
+            "std_error_s": s.std_error_s,
+            "interval_s": s.interval_s,
+            "edges_used": s.edges_used,
+            "edges_measurement": s.edges_a,
+            "edges_registration": s.edges_b,
+            "ambiguous": s.ambiguous,
+        },
+        "frames": {k: int(v.size) for k, v in c.items()},
+        "median_centres_per_frame": {
+            k: float(np.median(v)) if v.size else 0.0 for k, v in c.items()
+        },
+        "laser_on_frames": {
+            "measurement": int(ex.frames.laser_on.sum()),
+            "registration": int(ex.laser_on_registration.sum()),
+        },
+        "landmark_detections": int(ex.frames.lm_id.size),
+    }
+
+
+def sequential_settings(cfg: Config) -> SequentialSettings:
+    s = cfg.solve.sequential
+    return SequentialSettings(s.stabilization, s.pose_adjustment, s.joint_translation)
+
+
+def evaluation_settings(cfg: Config) -> EvaluationSettings:
+    e = cfg.evaluation
+    return EvaluationSettings(e.relative_length_m, e.max_checkpoint_distance_m, e.cloud_points)
+
+
+def load_solve_input(survey: Survey) -> SolveInput:
+    """The front-end's registrations and travel-direction windows of a survey."""
+    z = load_measurement_arrays(survey.root)
+    raw, stab = results_from_arrays(z, survey.root)
+    n = survey.frames.n
+    if raw.qTp.shape[0] != n:
+        raise SurveyFormatError(
+            f"{survey.root / 'frontend' / 'measurements.npz'}: raw_qTp: {raw.qTp.shape[0]} "
+            f"frames but the survey has {n} (re-run `tunnelgraph frontend --force`)"
+        )
+    windows = {v: direction_windows(z, v) for v in ("raw", "stab") if f"dir_{v}_window" in z}
+    odometry = {
+        u: Odometry(z[f"tel_{u}_rel_T"], z[f"tel_{u}_rel_cov"], z[f"tel_{u}_rel_valid"])
+        for u in ("measurement", "registration")
+        if f"tel_{u}_rel_T" in z
+    }
+    gravity = {
+        u: gravity_in_camera(z[f"tel_{u}_roll"], z[f"tel_{u}_pitch"], z[f"tel_{u}_rp_valid"], bTc)
+        for u, bTc in (("measurement", survey.bTp), ("registration", survey.bTq))
+        if f"tel_{u}_roll" in z
+    }
+    cam = survey.registration_camera
+    lm_c = z["lm_corners"].astype(float)
+    norm = cam.normalized(lm_c.reshape(-1, 2)).reshape(-1, 4, 2) if len(lm_c) else lm_c
+    landmarks = LandmarkRays(
+        z["lm_frame"].astype(np.int64),
+        z["lm_id"].astype(np.int64),
+        norm,
+        float(survey.landmark_size),
+        0.5 / float(cam.fx),  # ArUco sub-pixel corners: ~0.3 px measured, 0.5 px assumed
+    )
+    return SolveInput(
+        raw, stab, windows, survey.cycles, survey.frames.handoff, odometry, gravity, landmarks
+    )
+
+
+def frame_labels(survey: Survey) -> tuple[np.ndarray, np.ndarray]:
+    """(cycle, section) number of every frame (0 for hand-off frames)."""
+    cyc = np.zeros(survey.frames.n, np.int64)
+    sec = np.zeros(survey.frames.n, np.int64)
+    for c in survey.cycles:
+        cyc[c.first_frame : c.last_frame + 1] = c.index
+        sec[c.first_frame : c.last_frame + 1] = np.arange(1, c.last_frame - c.first_frame + 2)
+    return cyc, sec
+
+
+def has_truth(root: str | Path) -> bool:
+    return (Path(root) / TRUTH_NPZ).exists()
+
+
+def solution_sections(data: SolveInput, sol: Solution, variant: str) -> FrontendResult:
+    """The registrations a solution used, their ring points corrected by its calibration."""
+    return calibrated_sections(data.registrations(variant), sol.calibration)
+
+
+def evaluate_solution(
+    survey: Survey,
+    truth: Truth,
+    data: SolveInput,
+    sol: Solution,
+    variant: str,
+    cfg: Config,
+    solve_seconds: float | None,
+    sections: FrontendResult | None = None,
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Metrics of a solution; `sections`: `solution_sections`, when already computed."""
+    return evaluate(
+        survey,
+        truth,
+        sections if sections is not None else solution_sections(data, sol, variant),
+        sol,
+        data.windows,
+        variant,
+        evaluation_settings(cfg),
+        solve_seconds,
+    )
+
+
+@dataclass(frozen=True)
+class SurveyInputs:
+    """A survey's inputs to every back-end and to the evaluation, loaded once (`load_inputs`)
+    and passed to each method's solve."""
+
+    survey: Survey
+    data: SolveInput
+    truth: Truth | None  # simulated surveys only
+
+
+def load_inputs(root: str | Path) -> SurveyInputs:
+    """The survey, its front-end measurements and (when present) its ground truth."""
+    survey = load_survey(root)
+    truth = load_truth(root) if has_truth(root) else None
+    return SurveyInputs(survey, load_solve_input(survey), truth)
+
+
+def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path) -> MethodResult:
+    """Solve one method and write its result folder (+ metrics with ground truth).
+
+    Returns the method's result record (metrics None without ground truth)."""
+    from .report.html import method_result
+
+    t0 = time.perf_counter()
+    survey, data = inputs.survey, inputs.data
+    seq = sequential_settings(cfg)
+    sol, variant, seconds = solve(method, data, seq, cfg.solve.graph, survey.fps)
+    sections = solution_sections(data, sol, variant)  # once, for the cloud and the metrics
+    cloud = None
+    cyc, sec = frame_labels(survey)
+    if cfg.solve.output.cloud:
+        cloud = merged_cloud(sections, sol.frames, sol.poses, cfg.solve.output.cloud_every)
+    info = {
+        "variant": variant,
+        "survey": str(Path(survey.root)),
+        "frames_with_pose": int(sol.frames.size),
+        "solve_seconds": round(seconds, 4),
+        **sol.info,
+    }
+    write_solution(
+        out,
+        sol,
+        survey.frames.time,
+        config_to_yaml(cfg),
+        info,
+        cloud,
+        cyc,
+        sec,
+        las=cfg.solve.output.las,
+    )
+    metrics: dict[str, Any] | None = None
+    pe: dict[str, np.ndarray] | None = None
+    if inputs.truth is not None:
+        metrics, pe = evaluate_solution(
+            survey, inputs.truth, data, sol, variant, cfg, seconds, sections
+        )
+        write_metrics(out, metrics, pe)
+    else:  # the new poses are written: an earlier run's metrics are stale
+        for stale in ("metrics.json", "pose_errors.csv"):
+            (Path(out) / stale).unlink(missing_ok=True)
+    log.info(
+        "%s: %d sections solved in %.2f s (%.1f s with IO) -> %s",
+        method,
+        sol.frames.size,
+        seconds,
+        time.perf_counter() - t0,
+        out,
+    )
+    return method_result(method, sol, metrics, pe, cloud[0] if cloud is not None else None)
+
+
+def evaluate_folder(cfg: Config, root: str | Path, result: str | Path) -> dict[str, Any]:
+    """Evaluate an existing result folder against the survey's ground truth."""
+    if not has_truth(root):
+        raise SurveyFormatError(f"{Path(root) / TRUTH_NPZ}: no ground truth to evaluate against")
+    inputs = load_inputs(root)
+    survey, data = inputs.survey, inputs.data
+    assert inputs.truth is not None
+    sol = load_solution(result)
+    variant = str(sol.info.get("variant", "raw"))
+    if variant not in ("raw", "stab"):
+        raise SurveyFormatError(f"{Path(result) / 'solution.yaml'}: variant: raw or stab")
+    if sol.frames.size and sol.frames.max() >= survey.frames.n:
+        raise SurveyFormatError(f"{Path(result) / 'poses.npz'}: frames: beyond the survey's")
+    secs = sol.info.get("solve_seconds")
+    metrics, pe = evaluate_solution(
+        survey,
+        inputs.truth,
+        data,
+        sol,
+        variant,
+        cfg,
+        float(secs) if isinstance(secs, int | float) else None,
+    )
+    write_metrics(result, metrics, pe)
+    return metrics

@@ -1,0 +1,161 @@
+"""`tunnelgraph solve` / `evaluate` on the sample survey: files, formats, schema, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tunnelgraph import geometry as geo
+from tunnelgraph.cli import main
+from tunnelgraph.evaluation.metrics import METRICS_SCHEMA
+from tunnelgraph.io.results import load_solution, read_ply, read_tum
+from tunnelgraph.io.survey import load_survey, load_truth
+
+# Every test here uses `solved`: the sample survey's front-end (sample_measured, ~20 s) and
+# three `tunnelgraph solve` runs: all slow.
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def solved(sample_measured, tmp_path_factory):
+    out = tmp_path_factory.mktemp("solve")
+    cfg = out / "c.yaml"
+    cfg.write_text("{}\n")
+    for m in ("none", "sequential", "graph"):
+        args = ["solve", str(cfg), "--survey", str(sample_measured), "--method", m]
+        assert main([*args, "--out", str(out / m)]) == 0
+    return sample_measured, out
+
+
+@pytest.mark.parametrize("method", ["none", "sequential", "graph"])
+def test_result_folder_has_every_file(solved, method):
+    _, out = solved
+    names = {p.name for p in (out / method).iterdir()}
+    assert {
+        "config.resolved.yaml",
+        "solution.yaml",
+        "poses.npz",
+        "poses.tum",
+        "cloud.ply",
+        "metrics.json",
+        "pose_errors.csv",
+    } <= names
+
+
+def test_metrics_schema_is_stable(solved):
+    _, out = solved
+    m = json.loads((out / "sequential" / "metrics.json").read_text())
+    assert set(m) == set(METRICS_SCHEMA)
+    for key, subkeys in METRICS_SCHEMA.items():
+        assert set(subkeys) <= set(m[key] if isinstance(m[key], dict) else {}), key
+    for axis in ("lateral", "vertical", "axial", "norm"):
+        assert set(m["checkpoint_error_mm"][axis]) == {"mean", "std", "max"}
+    assert m["method"] == "sequential" and m["variant"] == "stab"
+    assert m["schema_version"] == 1 and m["checkpoint_error_mm"]["n_sections"] >= 1
+    assert set(m["direction_angle_deg"]["by_variant"]) == {"raw", "stab"}
+    assert len(m["cycle_rotation_error_deg"]) == 2 and len(m["joints"]) == 1
+
+
+def test_graph_writes_marginals_and_their_consistency(solved):
+    _, out = solved
+    sol = load_solution(out / "graph")
+    assert sol.covariances is not None and sol.covariances.shape == (sol.frames.size, 6, 6)
+    assert np.all(np.linalg.eigvalsh(sol.covariances) > 0)
+    m = json.loads((out / "graph" / "metrics.json").read_text())
+    assert m["nees"]["n"] == sol.frames.size and m["nees"]["mean"] > 0
+    assert m["nees"]["dof"] == 6
+    none = json.loads((out / "none" / "metrics.json").read_text())
+    assert none["nees"]["n"] == 0 and none["nees"]["mean"] is None
+
+
+def test_tum_equals_the_npz_poses_and_the_survey_clock(solved):
+    root, out = solved
+    sol = load_solution(out / "none")
+    t, T = read_tum(out / "none" / "poses.tum")
+    assert np.allclose(t, load_survey(root).frames.time[sol.frames], atol=1e-6)
+    assert np.allclose(T, sol.poses, atol=1e-8)
+
+
+def test_ply_cloud_reads_back_with_open3d(solved):
+    import open3d as o3d
+
+    _, out = solved
+    path = out / "none" / "cloud.ply"
+    ours = read_ply(path)
+    pc = o3d.io.read_point_cloud(str(path))
+    xyz = np.asarray(pc.points)
+    assert xyz.shape[0] == ours.shape[0] > 1000
+    assert np.allclose(xyz, np.stack([ours["x"], ours["y"], ours["z"]], axis=1), atol=1e-6)
+    assert set(np.unique(ours["cycle"])) == {1, 2}
+
+
+def test_none_result_is_near_the_truth_on_the_sample(solved):
+    """Sanity on the committed sample (0.3 px noise, 0.1 % focal error, hover drift)."""
+    root, out = solved
+    m = json.loads((out / "none" / "metrics.json").read_text())
+    assert m["pose_error_mm"]["rms"] < 150
+    assert m["cloud_to_surface_mm"]["p95"] < 150
+    # the evaluation maps through the true Q_1 pose: section 1 of cycle 1 is nearly exact
+    sol = load_solution(out / "none")
+    t = load_truth(root)
+    q1 = load_survey(root).cycles[0].first_frame
+    first = t.wTq[q1] @ sol.poses[0]
+    d = geo.invert_pose(t.wTp[sol.frames[0]]) @ first
+    assert np.linalg.norm(d[:3, 3]) < 0.15
+
+
+def test_evaluate_verb_reproduces_the_solve_metrics(solved, tmp_path):
+    import shutil
+
+    root, out = solved
+    copy = tmp_path / "copy"
+    shutil.copytree(out / "sequential", copy)
+    (copy / "metrics.json").unlink()
+    assert main(["evaluate", "--survey", str(root), "--result", str(copy)]) == 0
+    a = json.loads((out / "sequential" / "metrics.json").read_text())
+    b = json.loads((copy / "metrics.json").read_text())
+    assert a["checkpoint_error_mm"] == b["checkpoint_error_mm"]
+    assert a["pose_error_mm"] == b["pose_error_mm"]
+    assert a["joints"] == b["joints"]
+
+
+def test_bad_inputs_exit_2_with_one_line(solved, tmp_path, capsys):
+    root, out = solved
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("{}\n")
+    # existing result without --force
+    args = ["solve", str(cfg), "--survey", str(root), "--method", "none", "--out"]
+    assert main([*args, str(out / "none")]) == 2
+    assert "--force" in capsys.readouterr().err
+    # a survey without front-end measurements
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(root, bare, ignore=shutil.ignore_patterns("frontend"))
+    assert main([*args[:3], str(bare), *args[4:], str(tmp_path / "r")]) == 2
+    assert "run `tunnelgraph frontend`" in capsys.readouterr().err
+    # a corrupt solution
+    bad = tmp_path / "bad"
+    shutil.copytree(out / "none", bad)
+    (bad / "poses.npz").write_bytes(b"not a zip")
+    assert main(["evaluate", "--survey", str(root), "--result", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "poses.npz" in err and err.count("\n") == 1
+    # a bad config key
+    cfg.write_text("solve: {sequential: {pose_ajustment: false}}\n")
+    assert main([*args, str(tmp_path / "r2")]) == 2
+    assert "solve.sequential.pose_ajustment" in capsys.readouterr().err
+
+
+def test_a_resolve_without_cloud_leaves_no_stale_cloud(solved, tmp_path):
+    import shutil
+
+    root, out = solved
+    copy = tmp_path / "none"
+    shutil.copytree(out / "none", copy)
+    assert (copy / "cloud.ply").exists() and (copy / "cloud.las").exists()
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("solve: {output: {cloud: false}}\n")
+    args = ["solve", str(cfg), "--survey", str(root), "--method", "none", "--out", str(copy)]
+    assert main([*args, "--force"]) == 0
+    assert not (copy / "cloud.ply").exists() and not (copy / "cloud.las").exists()
