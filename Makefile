@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_CONFIG ?= configs/sim/paper_model_tunnel.yaml
 DEMO_OUT ?= runs/paper_model_tunnel
 
-.PHONY: demo test test-fast lint setup clean
+.PHONY: demo test typecheck test-fast lint setup clean
 
 setup: $(STAMP)
 
@@ -21,7 +21,8 @@ $(STAMP): pyproject.toml tools/ensure_system_deps.sh
 demo: $(STAMP)
 	$(BIN)/tunnelgraph run $(DEMO_CONFIG) --out $(DEMO_OUT)
 
-test: $(STAMP)
+# What CI runs: lint, types, then the whole suite.
+test: lint typecheck
 	$(BIN)/python -m pytest -n 2 -q
 
 # The fast loop: everything but the tests marked slow (full pipeline runs, rendering).
@@ -31,6 +32,9 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests tools
 	$(BIN)/ruff format --check src tests tools
+
+typecheck: $(STAMP)
+	$(BIN)/mypy src
 
 clean:
 	rm -rf $(VENV) runs

@@ -445,7 +445,8 @@ class FrontendTelemetryConfig(Model):
 
 
 class MediaConfig(Model):
-    """Extraction from camera frames (surveys with `files.media`; `frontend/laserline.py`, `frontend/sync.py`)."""
+    """Extraction from camera frames (surveys with `files.media`; `frontend/laserline.py`,
+    `frontend/sync.py`)."""
 
     source: Literal["auto", "pixels", "media"] = Field(
         "auto", description="auto: the frames when the survey has media, else its pixel lists"

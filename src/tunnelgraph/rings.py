@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.distance import cdist
 
 from .errors import TunnelgraphError
 
@@ -149,6 +148,8 @@ def cpd_translation(
         s2 = floor  # X == Y + t0 up to rounding: already aligned
     s2 = max(s2, floor)
     log_ratio = np.log(w / (1.0 - w)) + np.log(N / M) if w > 0.0 else -np.inf
+
+    from scipy.spatial.distance import cdist  # here: importing scipy.spatial costs 0.25 s
 
     converged = False
     it = 0

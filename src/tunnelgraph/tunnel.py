@@ -390,9 +390,9 @@ def cast_rays(
         stop = (np.abs(fc) <= tol) | ((b - a) <= tol)
         a = np.where(stop, c, a)
         b = np.where(stop, c, b)
-    out = np.full(n, np.nan)
-    out[idx] = 0.5 * (a + b)
-    return out
+    dist = np.full(n, np.nan)
+    dist[idx] = 0.5 * (a + b)
+    return dist
 
 
 def line_of_sight_clear(

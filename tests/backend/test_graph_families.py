@@ -155,3 +155,29 @@ def test_marker_corners_start_from_each_markers_largest_view():
     skew = quad(0.05)
     skew[2:, 1] = 0.004  # long but thin: its shortest side counts
     assert largest_views(np.array([1, 1]), np.array([skew, quad(0.02)]), np.array([0, 1])) == {1: 1}
+
+
+def test_every_config_family_is_in_the_registry_and_switchable():
+    """A family is one config model (`enabled` + sigmas) and one builder: nothing else to edit."""
+    from tunnelgraph.backend.graph import FAMILIES, ablation_switches
+    from tunnelgraph.backend.graph.families import CALIBRATION_FAMILIES
+    from tunnelgraph.config import Family
+
+    cfg = GraphConfig()
+    in_config = {k for k in GraphConfig.model_fields if isinstance(getattr(cfg, k), Family)}
+    assert in_config == set(FAMILIES) | set(CALIBRATION_FAMILIES)
+    assert set(ablation_switches()) == in_config - {"registration"}
+    for name in in_config:
+        on = getattr(cfg, name).enabled
+        assert getattr(cfg.toggled(name, not on), name).enabled is (not on)
+    with pytest.raises(ValueError):
+        cfg.toggled("robust", False)
+
+
+def test_a_family_switched_off_adds_no_factors():
+    res, cycles = survey_with_rings(0.0)[1:]
+    base = GraphConfig(**NATIVE_ONLY)
+    on = solve_graph(GraphInput(res, cycles, np.zeros(40, bool), {}), base).info["factors"]
+    off = solve_graph(GraphInput(res, cycles, np.zeros(40, bool), {}), base.toggled("hover", False))
+    assert on["hover"] > 0 and "hover" not in off.info["factors"]
+    assert off.info["factors"]["registration"] == on["registration"]

@@ -1,4 +1,5 @@
-"""Tests of tunnelgraph.rings and tunnelgraph.frontend.direction: eq. 8 CPD, subsampling, pairs, k-NN filter, joint directions.
+"""Tests of tunnelgraph.rings and tunnelgraph.frontend.direction: eq. 8 CPD, subsampling,
+pairs, k-NN filter, joint directions.
 
 Synthetic ground truth: a straight horseshoe tunnel (flat floor 8.8 m wide, walls at +-4.4 m up to
 2 m, semicircular arch of radius 4.4 m) along +z of the world frame W. The camera P looks along

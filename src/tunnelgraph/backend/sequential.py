@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -101,9 +102,9 @@ def adjust_joint(
     rel: Array,
     d_end: Array,
     d_begin: Array,
-    section_a: Array | None = None,
+    section_a: NDArray[np.floating[Any]] | None = None,
     qTp_a: Array | None = None,
-    section_b: Array | None = None,
+    section_b: NDArray[np.floating[Any]] | None = None,
     qTp_b: Array | None = None,
     settings: SequentialSettings | None = None,
 ) -> tuple[Array, Array, float, Array]:
@@ -227,5 +228,8 @@ def solve_sequential(
         )
     cyc = compose(rel)
     frames, poses = place(res, cycles, cyc)
-    info = {"stabilization": cfg.stabilization, "pose_adjustment": cfg.pose_adjustment}
+    info: dict[str, object] = {
+        "stabilization": cfg.stabilization,
+        "pose_adjustment": cfg.pose_adjustment,
+    }
     return Solution("sequential", frames, poses, cyc, tuple(joints), info)

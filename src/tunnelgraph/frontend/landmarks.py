@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -203,9 +203,9 @@ def _grey_uint8(image: object) -> NDArray[np.uint8]:
         raise TunnelgraphError(f"detect_markers: empty image of shape {image.shape}")
     img = np.ascontiguousarray(image)
     if img.ndim == 3 and img.shape[2] == 3:
-        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return cast(NDArray[np.uint8], cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
     if img.ndim == 3 and img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+        return cast(NDArray[np.uint8], cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY))
     return np.ascontiguousarray(img.reshape(img.shape[0], img.shape[1]))
 
 

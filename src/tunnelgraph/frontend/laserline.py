@@ -19,6 +19,7 @@ Pixel convention: (u, v) = (column, row), pixel centres at integers (as `cameras
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -159,7 +160,7 @@ def laser_score(bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
     import cv2
 
     b, g, r = cv2.split(bgr)
-    return cv2.subtract(g, cv2.max(r, b))
+    return cast(NDArray[np.uint8], cv2.subtract(g, cv2.max(r, b)))
 
 
 def line_mask(score: NDArray[np.uint8], s: LineSettings) -> NDArray[np.bool_]:
@@ -219,11 +220,11 @@ def _line_and_blobs(
     dt = cv2.distanceTransform(mc, cv2.DIST_L2, 3)
     half = 0.5 * s.max_width_px / f + 0.5 * (f - 1)  # pooling widens a line by <= 1 px
     _, core = cv2.threshold(dt, half, 1, cv2.THRESH_BINARY)
-    blob_c = None
+    blob_c: NDArray[np.uint8] | None = None
     if cv2.countNonZero(core):
         k = 2 * int(np.ceil(half)) + 3
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-        blob_c = cv2.dilate(core.astype(np.uint8), kernel)
+        blob_c = cast(NDArray[np.uint8], cv2.dilate(core.astype(np.uint8), kernel))
         mc = cv2.subtract(mc, blob_c)
     n, lab, st, _ = cv2.connectedComponentsWithStats(mc, connectivity=8)
     lab_p = lab[vc, uc]  # 0 for pixels cut out with a blob
@@ -309,7 +310,7 @@ def laser_centres(
             raise TunnelgraphError(
                 f"laser_centres: background {background.shape} and frame {score.shape} differ"
             )
-        score = cv2.subtract(score, background)
+        score = cast(NDArray[np.uint8], cv2.subtract(score, background))
     return centres_from_score(score, s, centre, r_range)
 
 

@@ -12,6 +12,7 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,13 +72,17 @@ def extract_part(job: ExtractJob) -> ExtractResult:
 
     centres, lf, li, lc = [], [], [], []
     h, w = job.size
-    bg, bg_at = None, -(10**9)  # the last laser-off frame's score (blink background)
+    bg: NDArray[np.uint8] | None = None  # the last laser-off frame's score (blink background)
+    bg_at = -(10**9)
     for k, img in enumerate(mio.read_frames(job.index, job.start, job.stop)):
         img = img[:h, :w]
         score = laser_score(img)
         use = bg if k - bg_at <= job.background_frames else None
         res = centres_from_score(
-            score if use is None else cv2.subtract(score, use), job.line, job.centre, job.r_range
+            score if use is None else cast(NDArray[np.uint8], cv2.subtract(score, use)),
+            job.line,
+            job.centre,
+            job.r_range,
         )
         if job.background_frames > 0 and len(res.uv) < 0.05 * job.line.rays:
             bg, bg_at = score, k  # the laser is off: this is the background

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -253,7 +254,7 @@ def register(
     rms_px = float(np.sqrt(np.mean(r[inl] ** 2)) * settings.focal_px) if n_inl else np.inf
     s2 = float(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0))
     try:
-        cov = s2 * np.linalg.inv(H)
+        cov = cast(Array, s2 * np.linalg.inv(H))
     except np.linalg.LinAlgError:
         cov = nan6
     bins = np.unique(np.floor((foot_phi[inl] + np.pi) / (2 * np.pi) * 36).astype(int))
@@ -302,7 +303,7 @@ def _lm(
         accepted = False
         while lam <= 1e6:
             try:
-                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
+                step = cast(Array, -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g))
             except np.linalg.LinAlgError:
                 break
             T_new = T @ geo.make_pose(

@@ -35,7 +35,13 @@ from ..records import (
 )
 from ..rings import knn_inliers, mean_direction
 from .direction import DirectionSettings, cycle_directions, window_sections
-from .landmarks import choose_landmark_pair, marker_rays, observations_from_survey, stabilize_cycle
+from .landmarks import (
+    StabilizeAbout,
+    choose_landmark_pair,
+    marker_rays,
+    observations_from_survey,
+    stabilize_cycle,
+)
 from .lightsection import LightSectionSettings, cross_section
 from .registration import RegistrationResult, RegistrationSettings, initial_guess, register
 from .telemetry import TelemetryNoise, estimate_clock_offset, telemetry_priors
@@ -218,7 +224,7 @@ class FrontendSettings:
     tracking: TrackingSettings = TrackingSettings()
     direction: DirectionSettings = DirectionSettings()
     stabilize: bool = True
-    stabilize_about: str = "origin"  # paper: scale about the image-plane origin
+    stabilize_about: StabilizeAbout = "origin"  # paper: scale about the image-plane origin
     max_ref_delay: int = 0  # frames the landmark reference may lag section 1 (paper: 0)
     max_pairs_per_window: int = 100
     telemetry: bool = True
@@ -236,7 +242,7 @@ def _windows(
         idx = np.arange(c.first_frame, c.last_frame + 1)
         qTp = res.qTp[idx]
         valid = res.ok[idx]
-        p_y = [res.section(i) for i in idx]
+        p_y = [res.section(int(i)) for i in idx]
         for side in ("begin", "end"):
             sec = window_sections(qTp[:, :3, 3], valid, ds.window_m, side)  # type: ignore[arg-type]
             if sec.size > settings.max_pairs_per_window:
@@ -293,7 +299,7 @@ def _stabilization(
             survey.registration_camera,
             c.first_frame,
             settings.stabilize_about,
-        )  # type: ignore[arg-type]
+        )
         for k, i in enumerate(idx):
             out[i] = st.rays[k]
         ok[c.first_frame : c.last_frame + 1] = st.stabilized
@@ -392,7 +398,8 @@ def run_frontend(
         directions["stab"] = _windows(survey, stab, settings)
     secs["directions"] = time.perf_counter() - t2
     t3 = time.perf_counter()
-    tele, source = ({}, {})
+    tele: dict[str, TelemetryPriors] = {}
+    source: dict[str, str] = {}
     if settings.telemetry and survey.telemetry:
         tele, source = _telemetry(survey, raw, settings)
     secs["telemetry"] = time.perf_counter() - t3

@@ -27,7 +27,7 @@ def _umask() -> int:
     return mask
 
 
-def write_atomic(path: str | Path, writer: Callable[[IO[bytes]], None]) -> Path:
+def write_atomic(path: str | Path, writer: Callable[[IO[bytes]], object]) -> Path:
     """Call `writer(fileobj)` on a temporary file beside `path`, then rename it to `path`.
     The file gets the permissions a plain `open(path, "w")` would give (mkstemp's are 0600)."""
     path = Path(path)

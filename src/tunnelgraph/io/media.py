@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,7 +106,7 @@ def read_frames(index: MediaIndex, start: int, stop: int) -> Iterator[NDArray[np
             img = cv2.imread(str(part.path), cv2.IMREAD_COLOR)
             if img is None:
                 raise SurveyFormatError(f"{part.path}: cannot decode the image (frame {a})")
-            yield img
+            yield cast(NDArray[np.uint8], img)
             continue
         cap = cv2.VideoCapture(str(part.path))
         try:
@@ -119,7 +120,7 @@ def read_frames(index: MediaIndex, start: int, stop: int) -> Iterator[NDArray[np
                         f"{part.path}: cannot decode frame {k - part.first} (camera frame {k})"
                     )
                 if img is not None:
-                    yield img
+                    yield cast(NDArray[np.uint8], img)
                 k += 1
         finally:
             cap.release()
@@ -141,13 +142,13 @@ def write_chapter(
             vw = cv2.VideoWriter(
                 str(tmp),
                 cv2.CAP_OPENCV_MJPEG,
-                cv2.VideoWriter_fourcc(*"MJPG"),
+                cv2.VideoWriter_fourcc(*"MJPG"),  # type: ignore[attr-defined]
                 fps,
                 (w, h),
                 [cv2.VIDEOWRITER_PROP_QUALITY, int(quality)],
             )
         else:
-            vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+            vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))  # type: ignore[attr-defined]
         if not vw.isOpened():
             raise TunnelgraphError(f"{path}: OpenCV cannot write {codec} video here")
         for f in frames:

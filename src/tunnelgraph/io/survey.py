@@ -387,7 +387,7 @@ def load_survey(root: str | Path) -> Survey:
     cycles_raw = r.get("cycles", list)
     if not cycles_raw:
         raise r.fail("cycles", "at least one cycle is needed")
-    cycles = []
+    cycles: list[CycleInfo] = []
     for i, _ in enumerate(cycles_raw):
         key = f"cycles[{i}]"
         sub = _Reader(str(mpath), {key: cycles_raw[i]})
@@ -457,12 +457,12 @@ def load_survey(root: str | Path) -> Survey:
         if isinstance(entry, dict) and entry.get("calibration") is not None:
             from .media import read_calibration
 
-            c = root / str(r.get(f"{key}.calibration", str))
-            if not c.is_file():
-                raise r.fail(f"{key}.calibration", f"file {c} not found")
-            calib[name] = c
+            cal = root / str(r.get(f"{key}.calibration", str))
+            if not cal.is_file():
+                raise r.fail(f"{key}.calibration", f"file {cal} not found")
+            calib[name] = cal
             cam = read_calibration(
-                c, "opencv_fisheye" if name == "measurement" else "opencv_pinhole"
+                cal, "opencv_fisheye" if name == "measurement" else "opencv_pinhole"
             )
             if name == "measurement":
                 meas = cam
@@ -470,6 +470,7 @@ def load_survey(root: str | Path) -> Survey:
                 reg = cam
     if media and set(media) != {"measurement", "registration"}:
         raise r.fail("media", "needs both cameras, measurement and registration")
+    assert isinstance(reg, PinholeCamera)  # model "opencv_pinhole" always gives one
     return Survey(
         root=root,
         name=str(data.get("name", root.name)),

@@ -146,7 +146,7 @@ def fig_directions(angles: dict[str, Array]) -> bytes:
     return _png(fig)
 
 
-def _subsample(points: Array, max_points: int) -> Array:
+def _subsample(points: NDArray[np.floating[Any]], max_points: int) -> Array:
     step = max(1, len(points) // max_points)
     return np.asarray(points[::step], float)
 
@@ -168,7 +168,7 @@ def method_result(
     sol: Solution,
     metrics: dict[str, Any] | None,
     pose_errors: dict[str, Array] | None,
-    cloud: Array | None,
+    cloud: NDArray[np.floating[Any]] | None,
     max_points: int = 60_000,
 ) -> MethodResult:
     """The record of a method just solved (no file is read)."""

@@ -51,7 +51,7 @@ def look_from_config(r: RenderConfig) -> Look:
     )
 
 
-def build_scene(cfg: SimulationConfig, tunnel: Tunnel, ids: Array, wTm: Array) -> Scene:
+def build_scene(cfg: SimulationConfig, tunnel: Tunnel, ids: NDArray[np.int32], wTm: Array) -> Scene:
     """Lamps on alternate walls, exit signs, and the printed markers at their true poses."""
     r = cfg.render
     s0 = cfg.flight.start_chainage_m - 15.0
@@ -305,7 +305,7 @@ def render_media(
 
     p_px, p_off = csr([x for res in results for x in res.p_line])
     q_px, q_off = csr([x for res in results for x in res.q_line])
-    truth = {
+    truth: dict[str, np.ndarray] = {
         "p_line": p_px,
         "p_offsets": p_off,
         "q_line": q_px,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -316,7 +317,7 @@ def _draw_emitters(
     for k in np.flatnonzero(ok):
         # radius in px: project a point one radius off the centre, across the view
         side = np.cross(c[k], [0.0, 1.0, 0.0])
-        side = c[k] + radius * side / max(np.linalg.norm(side), 1e-9)
+        side = c[k] + radius * side / cast(float, max(np.linalg.norm(side), 1e-9))
         uv2, _ = cam.project(side[None])
         r = float(np.linalg.norm(uv2[0] - uv[k]))
         if not np.isfinite(r):
@@ -331,7 +332,7 @@ def _draw_emitters(
             glow = np.zeros((2 * reach + 1, 2 * reach + 1, img.shape[2]), np.float32)
             local = (ctr[0] - u0 * 16, ctr[1] - v0 * 16)
             cv2.circle(glow, local, max(1, int(round(3 * r * 16))), (1, 1, 1), -1, cv2.LINE_AA, 4)
-            glow = cv2.GaussianBlur(glow, (0, 0), max(1.0, 1.5 * r))
+            glow = cast(NDArray[np.float32], cv2.GaussianBlur(glow, (0, 0), max(1.0, 1.5 * r)))
             img[b0:b1, a0:a1] += (glow * (0.3 * bgr).astype(np.float32))[
                 b0 - v0 : b1 - v0, a0 - u0 : a1 - u0
             ]
@@ -503,12 +504,12 @@ def render_view(
     if arms is not None:  # dark: zero where the mask is set
         cv2.subtract(img, img, dst=img, mask=arms.view(np.uint8))
     if look.blur_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), look.blur_px)
+        img = cast(NDArray[np.float32], cv2.GaussianBlur(img, (0, 0), look.blur_px))
     # shot and read noise: sigma^2 = read^2 + gain * signal
     sd = cv2.max(img, 0.0) * look.shot_gain + look.read_noise_dn**2
     cv2.sqrt(sd, sd)
     noise = np.empty_like(img)
     cv2.setRNGSeed(int(seed) % (2**31 - 1))
-    cv2.randn(noise, 0.0, 1.0)
+    cv2.randn(noise, 0.0, 1.0)  # type: ignore[call-overload]
     img += cv2.multiply(noise, sd)
-    return cv2.convertScaleAbs(cv2.max(img, 0.0)), truth
+    return cast(NDArray[np.uint8], cv2.convertScaleAbs(cv2.max(img, 0.0))), truth

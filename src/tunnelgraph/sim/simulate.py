@@ -18,6 +18,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -226,10 +227,14 @@ def plan_timeline(cfg: SimulationConfig) -> Timeline:
             hs.append(t)
             t += fl.handoff_s
             he.append(t)
-    return Timeline(t, *(np.array(x) for x in (starts, ms, me, hs, he)), lengths)
+    return Timeline(
+        t, np.array(starts), np.array(ms), np.array(me), np.array(hs), np.array(he), lengths
+    )
 
 
-def frame_labels(tl: Timeline, times: Array) -> tuple[Array, Array, Array]:
+def frame_labels(
+    tl: Timeline, times: Array
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.bool_]]:
     """(cycle 1-based, section 1-based or 0 in hand-offs, hand-off flag) per frame time."""
     cycle = np.searchsorted(tl.cycle_starts, times, side="right").astype(np.int32)
     handoff = np.zeros(times.shape, dtype=bool)
@@ -474,7 +479,7 @@ def simulate_chunk(job: ChunkJob) -> tuple[list[Array], list[Array], list[Array]
 
 def place_landmarks(
     cfg: SimulationConfig, tunnel: Tunnel, tl: Timeline
-) -> tuple[Array, Array, Array]:
+) -> tuple[NDArray[np.int32], Array, Array]:
     """(ids, wTm (L,4,4), corners (L,4,3)) of the AR landmarks, `per_cycle` ahead of each hover."""
     lm = cfg.landmarks
     fl = cfg.flight
@@ -499,10 +504,10 @@ def observe_landmarks(
     tunnel: Tunnel,
     q_cam: PinholeCamera,
     wTq: Array,
-    ids: Array,
+    ids: NDArray[np.int32],
     wTm: Array,
     corners: Array,
-) -> tuple[Array, Array, Array]:
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.float32]]:
     """ArUco detections (frame, id, corner pixels (K,4,2)) in the registration camera.
 
     A marker is detected when it faces the camera, all four corners project inside the image,
@@ -520,7 +525,7 @@ def observe_landmarks(
         facing = (eye - wTm[j, :3, 3]) @ wTm[j, :3, 2] > 0
         c_q = geo.transform_points(qTw, np.broadcast_to(corners[j], (n, 4, 3)))
         uv, ok = q_cam.project(c_q.reshape(-1, 3))
-        uv, ok = uv.reshape(n, 4, 2), ok.reshape(n, 4).all(axis=1)
+        uv, ok = uv.reshape(n, 4, 2), cast(NDArray[np.bool_], ok.reshape(n, 4).all(axis=1))
         side = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).min(axis=1)
         ok &= facing & (side >= lm.min_side_px)
         for i in np.flatnonzero(ok):
@@ -541,7 +546,7 @@ def place_checkpoints(cfg: SimulationConfig, tunnel: Tunnel) -> tuple[Array, Arr
     s = ck.start_m + ck.spacing_m * np.arange(count)
     ang = np.deg2rad(ck.angles_deg)
     pts = tunnel.surface_point(s[:, None], ang[None, :])
-    return s, pts
+    return cast(Array, s), pts
 
 
 # --- telemetry ---------------------------------------------------------------------------------

@@ -8,6 +8,8 @@ Tangent conventions: GTSAM Pose3, [rotation, translation], right perturbation.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ...config import RobustConfig
@@ -23,7 +25,8 @@ def robust(base, cfg: RobustConfig):  # type: ignore[no-untyped-def]
     if cfg.loss == "none":
         return base
     m = gtsam.noiseModel.mEstimator
-    loss = {"huber": m.Huber, "cauchy": m.Cauchy}.get(cfg.loss)
+    losses: dict[str, type[m.Huber] | type[m.Cauchy]] = {"huber": m.Huber, "cauchy": m.Cauchy}
+    loss = losses.get(cfg.loss)
     if loss is None:
         raise TunnelgraphError(f"unknown robust loss {cfg.loss!r}")
     return gtsam.noiseModel.Robust.Create(loss.Create(cfg.k), base)
@@ -51,7 +54,7 @@ def calibrated_registration_error(
     d S_s / d D = diag(I, s I), d S_s / d s = [0; Rd^T td]."""
     import gtsam
 
-    Fm = {"order": "F"}
+    Fm: dict[str, Any] = {"order": "F"}
     H1, H2 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
     H3, H4 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
     H5, H6 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
@@ -116,7 +119,7 @@ def smoothness_error(
     GTSAM's Pose3 Jacobians."""
     import gtsam
 
-    Fm = {"order": "F"}
+    Fm: dict[str, Any] = {"order": "F"}
     Ha1, Hb1, Hb2, Hc2 = (np.zeros((6, 6), **Fm) for _ in range(4))
     H1, H2, Hl = (np.zeros((6, 6), **Fm) for _ in range(3))
     Ap, Bp, Cp = gtsam.Pose3(A), gtsam.Pose3(B), gtsam.Pose3(C)

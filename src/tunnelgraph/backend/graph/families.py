@@ -499,15 +499,15 @@ def add_landmarks(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
             d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
             g.add(gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
         counts["landmark_sizes"] = counts.get("landmark_sizes", 0) + 6
-    for k in rows:
-        f, mid = int(lm.frame[k]), int(lm.id[k])
+    for row in rows:
+        f, mid = int(lm.frame[row]), int(lm.id[row])
         if mid not in placed:
             continue
         keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
         for c in range(4):
             g.add(
                 gtsam.GenericProjectionFactorCal3_S2(
-                    lm.corners[k, c].astype(float), n, Rk(f), keys[c], K
+                    lm.corners[row, c].astype(float), n, Rk(f), keys[c], K
                 )
             )
             counts["landmark_corners"] += 1
