@@ -648,6 +648,39 @@ class CalibrationStageConfig(Model):
     )
 
 
+class NoiseModelConfig(Model):
+    """The noise model estimated from the survey (`backend/graph/variance.py`): variance
+    component estimation per factor kind, the configured sigmas only its starting values."""
+
+    estimate: bool = Field(
+        False,
+        description="estimate every factor kind's variance factor from the survey's residuals "
+        "(Förstner's iterative VCE) and re-solve until they settle",
+    )
+    iterations: int = Field(6, ge=1, le=50, description="at most this many re-solves")
+    tolerance: Pos = Field(
+        0.05, description="stop when no sigma multiplier changes by more than this fraction"
+    )
+    probes: int = Field(
+        48, ge=4, le=1000, description="Hutchinson probes for the redundancy of each kind"
+    )
+    min_redundancy: Pos = Field(
+        20.0, description="kinds with less redundancy keep their configured sigmas"
+    )
+    self_check: bool = Field(
+        True,
+        description="after every solve: the global model test per factor kind (chi^2 of the "
+        "normalised residuals per redundancy) and data snooping for blunders, in "
+        "solution.yaml and the log (~3 s on the paper survey)",
+    )
+    correlated: bool = Field(
+        False,
+        description="inflate each time-series kind's variance by (1 + rho) / (1 - rho) from "
+        "its residuals' lag-1 autocorrelation rho (errors that drift slowly carry less "
+        "information than the frame rate suggests)",
+    )
+
+
 class RobustConfig(Model):
     loss: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
     k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
@@ -670,6 +703,7 @@ class GraphConfig(Model):
     landmarks: LandmarksFamily = Field(default_factory=LandmarksFamily)
     calibration: CalibrationStageConfig = Field(default_factory=CalibrationStageConfig)
     robust: RobustConfig = Field(default_factory=RobustConfig)
+    noise: NoiseModelConfig = Field(default_factory=NoiseModelConfig)
     frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
     max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")
     relative_tolerance: Pos = Field(

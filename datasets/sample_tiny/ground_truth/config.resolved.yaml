@@ -50,6 +50,8 @@ solve:
     landmarks: {enabled: true, every: 10, size_sigma_m: 0.0005}
     calibration: {stride: 30, cycles: 5}
     robust: {loss: huber, k: 1.345}
+    noise: {estimate: false, iterations: 6, tolerance: 0.05, probes: 48, min_redundancy: 20.0, self_check: true,
+      correlated: false}
     frame_stride: 1
     max_iterations: 100
     relative_tolerance: 0.0001

@@ -257,6 +257,23 @@ def nees(est_wTp: Array, true_wTp: Array, cov: Array) -> tuple[Array, Array]:
     return full, pos
 
 
+def coverage(est_wTp: Array, true_wTp: Array, cov: Array) -> dict[str, list[float]]:
+    """Fraction of sections whose error lies within 1, 2 and 3 sigma of the marginals, per
+    translation axis of the measurement camera (x lateral, y vertical, z axial: the camera
+    looks along the tunnel), for the same error as `nees`; consistent marginals give
+    0.683 / 0.954 / 0.997."""
+    import gtsam
+
+    z = np.empty((len(cov), 3))
+    for k in range(len(cov)):
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(geo.invert_pose(true_wTp[k]) @ est_wTp[k]))
+        z[k] = np.abs(xi[3:]) / np.sqrt(np.diag(cov[k])[3:])
+    return {
+        a: [float(np.mean(z[:, i] <= n)) for n in (1, 2, 3)]
+        for i, a in enumerate(("lateral", "vertical", "axial"))
+    }
+
+
 def _rms(x: Array) -> float | None:
     return float(np.sqrt(np.mean(np.square(x)))) if np.size(x) else None
 
@@ -376,5 +393,9 @@ def evaluate(
             "dof": 6,
             "n": int(full.size),
             "position_mean": float(pos.mean()),
+        }
+        metrics["coverage"] = {
+            **coverage(est, truth.wTp[sol.frames], sol.covariances),
+            "expected": [0.683, 0.954, 0.997],
         }
     return metrics, pe

@@ -2,8 +2,10 @@
 each, and the registry `FAMILIES` (build order) from which the ablation switches derive.
 
 A builder reads the shared, immutable `Context` (the measurements, the solved frames, the
-initial values, the keys) and its own config model (`config.GraphConfig.<family>`), adds its
-factors (and any variables it owns) and returns the number of factors it added per kind.
+initial values, the keys, the sigma multipliers of an estimated noise model) and its own config
+model (`config.GraphConfig.<family>`), and adds its factors, each with its kind, to the
+`Factors` sink (and any variables it owns to the values); counts and per-kind residual
+statistics come from the sink.
 
 Variables (`gtsam.symbol_shorthand` / `gtsam.symbol`):
 - `X(i)`: Pose3 world <- measurement camera P of frame i, for every frame with a usable
@@ -108,10 +110,39 @@ class Context:
     fps: float
     calibrating: bool  # the calibration variables are in this graph
     keys: Keys
+    scales: dict[str, float] = field(default_factory=dict)  # sigma multiplier per factor kind
 
     def in_cycle(self, c: CycleInfo) -> NDArray[np.int64]:
         """The solved frames of cycle c."""
         return in_cycle(self.frames, c)
+
+    def sigma(self, kind: str) -> float:
+        """The multiplier of the configured sigmas of a factor kind (1 unless the noise model
+        was estimated from the survey, `variance.py`)."""
+        return self.scales.get(kind, 1.0)
+
+
+class Factors:
+    """The graph under construction: every factor added with its kind (`registration`,
+    `odometry_measurement`, `hover`, ...), so counts and per-kind residual statistics need no
+    bookkeeping in the builders."""
+
+    def __init__(self) -> None:
+        import gtsam
+
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.kinds: list[str] = []
+
+    def add(self, kind: str, factor: Any) -> None:
+        self.graph.add(factor)
+        self.kinds.append(kind)
+
+    def counts(self) -> Counts:
+        """Factors per kind, in the order the kinds first appear."""
+        out: Counts = {}
+        for k in self.kinds:
+            out[k] = out.get(k, 0) + 1
+        return out
 
 
 def in_cycle(frames: NDArray[np.int64], c: CycleInfo) -> NDArray[np.int64]:
@@ -240,21 +271,22 @@ def _sample(points: NDArray[np.float32], n: int) -> Array:
     return subsample(points.astype(float), n)
 
 
-def _add_still(g, key, frames, sig_rot: Array, sig_m: Array) -> int:  # type: ignore[no-untyped-def]
+def _add_still(  # type: ignore[no-untyped-def]
+    g: Factors, kind: str, key, frames, sig_rot: Array, sig_m: Array
+) -> None:
     """Identity `BetweenFactorPose3` between consecutive `frames`, step k with sigmas
-    (sig_rot[k] rad, sig_m[k] m): a camera that (nearly) holds still. Returns the count."""
+    (sig_rot[k] rad, sig_m[k] m): a camera that (nearly) holds still."""
     import gtsam
 
     for a, b, sr, sm in zip(frames[:-1], frames[1:], sig_rot, sig_m, strict=True):
         n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, sm)])
-        g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(), n))
-    return max(0, len(frames) - 1)
+        g.add(kind, gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(), n))
 
 
 # --- calibration variables -------------------------------------------------------------------
 
 
-def add_calibration(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_calibration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Section bias B and scale s with their priors, and the odometry scales' variables (their
     priors follow the landmark factors, `add_odometry_scale_priors`); each part held (tight
     prior) when its family is off."""
@@ -269,123 +301,118 @@ def add_calibration(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
     rs = np.radians(cfg.section_bias.sigma_deg) if on else 1e-9
     ms = cfg.section_bias.sigma_m if on else 1e-9
     sig = np.r_[rs, rs, np.radians(0.01), np.full(3, ms)]
-    g.add(gtsam.PriorFactorPose3(k.bias, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+    prior_b = gtsam.PriorFactorPose3(k.bias, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+    g.add("calibration_prior", prior_b)
     v.insert(k.scale, np.array([1.0]))
     ss = cfg.section_scale.sigma if cfg.section_scale.enabled else 1e-9
-    g.add(
-        gtsam.PriorFactorVector(k.scale, np.array([1.0]), gtsam.noiseModel.Isotropic.Sigma(1, ss))
-    )
+    n_s = gtsam.noiseModel.Isotropic.Sigma(1, ss)
+    g.add("calibration_prior", gtsam.PriorFactorVector(k.scale, np.array([1.0]), n_s))
     for kk in k.odometry_scale.values():
         v.insert(kk, np.array([1.0]))
-    return {"calibration_priors": 2}
 
 
-def add_odometry_scale_priors(
-    g: Any, v: Any, ctx: Context, cfg: GraphConfig, counts: Counts
-) -> Counts:
+def add_odometry_scale_priors(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Priors of the odometry scales. The printed marker size is the only metric scale besides
     the odometry: without marker-size factors in this graph the scales are held (measured: left
     free, the survey shrank by 5 m)."""
     import gtsam
 
+    counts = g.counts()
     metric = counts.get("landmark_sizes", 0) > 0 and counts.get("landmark_corners", 0) > 0
     on = cfg.odometry_scale.enabled and metric
     ks = cfg.odometry_scale.sigma if on else 1e-9
     for kk in ctx.keys.odometry_scale.values():
         n1 = gtsam.noiseModel.Isotropic.Sigma(1, ks)
-        g.add(gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
-    return {"odometry_scale_priors": len(ctx.keys.odometry_scale)}
+        g.add("odometry_scale_prior", gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
 
 
 # --- factor families (build order) ------------------------------------------------------------
 
 
-def add_registration(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_registration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """One registration factor R(i) -> X(i) per solved frame with a finite covariance."""
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
-    res, n_added = ctx.data.res, 0
+    res = ctx.data.res
+    scale = cfg.registration.sigma_scale * ctx.sigma("registration")
     for i in ctx.frames:
         cov = res.qTp_cov[i]
         if not np.all(np.isfinite(cov)):
             continue
-        n = noise(cov, cfg.robust, cfg.registration.sigma_scale)
+        n = noise(cov, cfg.robust, scale)
         if ctx.calibrating:
             k = ctx.keys
-            g.add(calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i]))
+            f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i])
         else:
-            g.add(gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n))
-        n_added += 1
-    return {"registration": n_added}
+            f = gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n)
+        g.add("registration", f)
 
 
-def add_telemetry_odometry(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_telemetry_odometry(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Each UAV's autopilot odometry between consecutive solved frames (composed over the
     frames between them; none across a gap)."""
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
-    counts = {"odometry_measurement": 0, "odometry_registration": 0}
     frames = ctx.frames
     for uav, key in (("measurement", Xk), ("registration", Rk)):
         od = ctx.data.odometry.get(uav)
         if od is None:
             continue
+        kind = f"odometry_{uav}"
+        scale = cfg.telemetry_odometry.sigma_scale * ctx.sigma(kind)
         for a, b in zip(frames[:-1], frames[1:], strict=True):
             rel = compose_relative(od, int(a), int(b))
             if rel is None:
                 continue
-            n = noise(rel[1], cfg.robust, cfg.telemetry_odometry.sigma_scale)
+            n = noise(rel[1], cfg.robust, scale)
             if ctx.calibrating:
                 kk = ctx.keys.odometry_scale[uav]
-                g.add(scaled_odometry_factor(n, key(int(a)), key(int(b)), kk, rel[0]))
+                f = scaled_odometry_factor(n, key(int(a)), key(int(b)), kk, rel[0])
             else:
-                g.add(gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n))
-            counts[f"odometry_{uav}"] += 1
-    return counts
+                f = gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n)
+            g.add(kind, f)
 
 
-def add_hover(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_hover(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Random walk of the hovering registration camera: sigma grows with sqrt(time)."""
     from gtsam.symbol_shorthand import R as Rk
 
-    n_added = 0
+    s = ctx.sigma("hover")
     for c in ctx.data.cycles:
         fc = ctx.in_cycle(c)
         w = np.sqrt(np.diff(fc) / ctx.fps)
-        rot = np.radians(cfg.hover.sigma_deg_per_sqrt_s) * w
-        m = cfg.hover.sigma_m_per_sqrt_s * w
-        n_added += _add_still(g, Rk, fc, rot, m)
-    return {"hover": n_added}
+        rot = np.radians(cfg.hover.sigma_deg_per_sqrt_s) * s * w
+        m = cfg.hover.sigma_m_per_sqrt_s * s * w
+        _add_still(g, "hover", Rk, fc, rot, m)
 
 
-def add_handoff(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_handoff(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """The measurement camera holds still across each hand-off: the hover wander's sigmas,
     split over the steps from a to b."""
     from gtsam.symbol_shorthand import X as Xk
 
-    n_added, frames = 0, ctx.frames
+    frames, s = ctx.frames, ctx.sigma("handoff")
     for a, b in ctx.joint_ab:
         fh = frames[(frames >= a) & (frames <= b)]
         w = np.sqrt(np.diff(fh) / max(b - a, 1))
-        rot, m = np.radians(cfg.handoff.sigma_deg) * w, cfg.handoff.sigma_m * w
-        n_added += _add_still(g, Xk, fh, rot, m)
-    return {"handoff": n_added}
+        rot, m = np.radians(cfg.handoff.sigma_deg) * s * w, cfg.handoff.sigma_m * s * w
+        _add_still(g, "handoff", Xk, fh, rot, m)
 
 
-def add_gravity(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_gravity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """The same gravity direction in every cycle: one attitude factor per `every_s` on each
     UAV's poses, the reference taken from cycle 1's initial poses."""
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
-    n_added = 0
     step = max(1, int(round(cfg.gravity.every_s * ctx.fps)))
     cycles = ctx.data.cycles
+    sig = np.radians(cfg.gravity.sigma_deg) * ctx.sigma("gravity")
     for uav, key, init in (("measurement", Xk, ctx.X0), ("registration", Rk, ctx.R0)):
         grav = ctx.data.gravity.get(uav)
         if grav is None:
@@ -400,53 +427,47 @@ def add_gravity(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
             fc = fc[grav.valid[fc]][::step]
             if fc.size == 0:
                 continue
-            n = gtsam.noiseModel.Isotropic.Sigma(
-                2, np.radians(cfg.gravity.sigma_deg) * np.sqrt(fc.size)
-            )
+            n = gtsam.noiseModel.Isotropic.Sigma(2, sig * np.sqrt(fc.size))
             for i in fc:
                 meas = gtsam.Unit3(grav.down_c[i])
-                g.add(gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
-                n_added += 1
-    return {"gravity": n_added}
+                g.add("gravity", gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
 
 
-def add_joint_linearity(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_joint_linearity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """The paper's joint assumptions as smoothness factors over sections `step_m` apart within
     `length_m` of each joint (and, `straight`, equal rotations between them)."""
     import gtsam
     from gtsam.symbol_shorthand import X as Xk
 
     jl = cfg.joint_linearity
-    counts = {"joint_smoothness": 0}
-    sr, sm = np.radians(jl.sigma_deg), jl.sigma_m
-    sig = np.r_[np.full(3, sr), sm, sm, jl.axial_sigma_m]
+    s = ctx.sigma("joint_smoothness")
+    sr, sm = np.radians(jl.sigma_deg) * s, jl.sigma_m * s
+    sig = np.r_[np.full(3, sr), sm, sm, jl.axial_sigma_m * s]
     n = robust(gtsam.noiseModel.Diagonal.Sigmas(sig), cfg.robust)
-    nr = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, 1e3)])
+    sr_r = np.radians(jl.sigma_deg) * ctx.sigma("joint_rotation")
+    nr = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr_r), np.full(3, 1e3)])
     pos = {int(i): ctx.X0[int(i)][:3, 3] for i in ctx.frames}
     for a, b in ctx.joint_ab:
         if a not in pos or b not in pos:
             continue
         seq = joint_samples(ctx.frames, pos, a, b, jl.length_m, jl.step_m)
         for p, q, r in zip(seq[:-2], seq[1:-1], seq[2:], strict=True):
-            g.add(smoothness_factor(n, Xk(p), Xk(q), Xk(r)))
-            counts["joint_smoothness"] += 1
+            g.add("joint_smoothness", smoothness_factor(n, Xk(p), Xk(q), Xk(r)))
         if jl.mode == "straight":  # and they keep their rotation
-            counts["joint_rotation"] = counts.get("joint_rotation", 0)
             for p, q in zip(seq[:-1], seq[1:], strict=True):
-                g.add(gtsam.BetweenFactorPose3(Xk(p), Xk(q), gtsam.Pose3(), nr))
-                counts["joint_rotation"] += 1
-    return counts
+                g.add("joint_rotation", gtsam.BetweenFactorPose3(Xk(p), Xk(q), gtsam.Pose3(), nr))
 
 
-def add_travel(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_travel(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Ring-to-ring alignments `every` solved frames apart (rank-2 information); not in the
     calibration stage."""
     import gtsam
     from gtsam.symbol_shorthand import X as Xk
 
     if ctx.calibrating:
-        return {}
-    tr, res, n_added = cfg.travel, ctx.data.res, 0
+        return
+    tr, res = cfg.travel, ctx.data.res
+    sigma = tr.sigma_m * ctx.sigma("travel")
     seq = ctx.frames[:: max(1, tr.every)]
     for a, b in zip(seq[:-1], seq[1:], strict=True):
         ra, rb = res.section(int(a)), res.section(int(b))
@@ -457,15 +478,12 @@ def add_travel(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
         if not ok or not np.all(np.isfinite(T)):
             continue
         n = robust(
-            gtsam.noiseModel.Gaussian.Information(travel_information(pbar, tr.sigma_m)),
-            cfg.robust,
+            gtsam.noiseModel.Gaussian.Information(travel_information(pbar, sigma)), cfg.robust
         )
-        g.add(gtsam.BetweenFactorPose3(Xk(int(a)), Xk(int(b)), gtsam.Pose3(T), n))
-        n_added += 1
-    return {"travel": n_added}
+        g.add("travel", gtsam.BetweenFactorPose3(Xk(int(a)), Xk(int(b)), gtsam.Pose3(T), n))
 
 
-def add_landmarks(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
+def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Marker corners: their variables (placed from each marker's largest view), the printed
     size between them, and a projection factor per corner view of every `every`-th frame."""
     import gtsam
@@ -473,10 +491,11 @@ def add_landmarks(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
 
     lm = ctx.data.landmarks
     if lm is None or not len(lm.id):
-        return {}
-    counts = {"landmark_corners": 0}
+        return
     K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
-    n = robust(gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma), cfg.robust)
+    n = robust(
+        gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma * ctx.sigma("landmark_corners")), cfg.robust
+    )
     use = set(int(i) for i in ctx.frames[:: max(1, cfg.landmarks.every)])
     rows = np.nonzero(np.isin(lm.frame, list(use)))[0]
     rows = rows[np.all(np.isfinite(lm.corners[rows]), axis=(1, 2))]
@@ -485,6 +504,7 @@ def add_landmarks(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
     # first views from the previous hover left a 2 deg joint error from cycle 3 on)
     largest = largest_views(lm.id[rows], lm.corners[rows], rows)
     placed: set[int] = set()
+    ns = gtsam.noiseModel.Isotropic.Sigma(1, cfg.landmarks.size_sigma_m)
     for mid, k in sorted(largest.items()):
         cam = corners_in_camera(lm.corners[k], lm.size_m)
         if cam is None:
@@ -494,27 +514,22 @@ def add_landmarks(g: Any, v: Any, ctx: Context, cfg: GraphConfig) -> Counts:
             v.insert(keys[c], geo.transform_points(ctx.R0[int(lm.frame[k])], cam[c : c + 1])[0])
         placed.add(mid)
         # the printed size: sides and diagonals, the survey's metric scale
-        ns = gtsam.noiseModel.Isotropic.Sigma(1, cfg.landmarks.size_sigma_m)
         for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)):
             d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
-            g.add(gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
-        counts["landmark_sizes"] = counts.get("landmark_sizes", 0) + 6
+            g.add("landmark_sizes", gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
     for row in rows:
         f, mid = int(lm.frame[row]), int(lm.id[row])
         if mid not in placed:
             continue
         keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
         for c in range(4):
+            uv = lm.corners[row, c].astype(float)
             g.add(
-                gtsam.GenericProjectionFactorCal3_S2(
-                    lm.corners[row, c].astype(float), n, Rk(f), keys[c], K
-                )
+                "landmark_corners", gtsam.GenericProjectionFactorCal3_S2(uv, n, Rk(f), keys[c], K)
             )
-            counts["landmark_corners"] += 1
-    return counts
 
 
-Builder = Callable[[Any, Any, Context, GraphConfig], Counts]
+Builder = Callable[[Factors, Any, Context, GraphConfig], None]
 
 # name (= the `solve.graph` key) -> builder, in build order
 FAMILIES: dict[str, Builder] = {

@@ -27,6 +27,7 @@ from .families import (
     FAMILIES,
     Context,
     Counts,
+    Factors,
     GraphInput,
     Keys,
     add_calibration,
@@ -89,13 +90,25 @@ class Built:
     values: Any  # gtsam.Values
     ctx: Context
     first: int  # the gauge frame (first solved frame of cycle 1)
-    counts: Counts
+    kinds: list[str]  # the kind of every factor, in graph order
     seconds: float
 
+    @property
+    def counts(self) -> Counts:
+        """Factors per kind (the gauge and the calibration priors left out)."""
+        out: Counts = {}
+        for k in self.kinds:
+            if k not in ("gauge", "calibration_prior", "odometry_scale_prior"):
+                out[k] = out.get(k, 0) + 1
+        return out
 
-def build(data: GraphInput, cfg: GraphConfig, fps: float) -> Built:
+
+def build(
+    data: GraphInput, cfg: GraphConfig, fps: float, scales: dict[str, float] | None = None
+) -> Built:
     """The graph of every enabled family (`families.FAMILIES`, in order) with its initial
-    values: poses chained from the registrations (eq. 1, 3), the gauge on R(first)."""
+    values: poses chained from the registrations (eq. 1, 3), the gauge on R(first).
+    `scales`: sigma multipliers per factor kind (an estimated noise model, `variance.py`)."""
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
@@ -107,24 +120,24 @@ def build(data: GraphInput, cfg: GraphConfig, fps: float) -> Built:
         raise TunnelgraphError("no usable registration: nothing to solve")
     rel, joint_ab = chain(res.qTp, res.ok, cycles)
     X0, R0 = initial_values(res, cycles, frames, compose(rel))
-    ctx = Context(data, frames, X0, R0, joint_ab, fps, cfg.calibrating, Keys.make())
-    g = gtsam.NonlinearFactorGraph()
+    keys = Keys.make()
+    ctx = Context(data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}))
+    g = Factors()
     v = gtsam.Values()
     for i in frames:
         v.insert(Xk(int(i)), gtsam.Pose3(X0[int(i)]))
         v.insert(Rk(int(i)), gtsam.Pose3(R0[int(i)]))
     first = int(in_cycle(frames, cycles[0])[0])
     gauge = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-    g.add(gtsam.PriorFactorPose3(Rk(first), gtsam.Pose3(R0[first]), gauge))
-    counts: Counts = {}
+    g.add("gauge", gtsam.PriorFactorPose3(Rk(first), gtsam.Pose3(R0[first]), gauge))
     if ctx.calibrating:
-        counts |= add_calibration(g, v, ctx, cfg)
+        add_calibration(g, v, ctx, cfg)
     for name, add in FAMILIES.items():
         if getattr(cfg, name).enabled:
-            counts |= add(g, v, ctx, cfg)
+            add(g, v, ctx, cfg)
     if ctx.calibrating:
-        counts |= add_odometry_scale_priors(g, v, ctx, cfg, counts)
-    return Built(g, v, ctx, first, counts, time.perf_counter() - t0)
+        add_odometry_scale_priors(g, v, ctx, cfg)
+    return Built(g.graph, v, ctx, first, g.kinds, time.perf_counter() - t0)
 
 
 @dataclass(frozen=True)
@@ -136,8 +149,9 @@ class Optimized:
     seconds: float
 
 
-def optimize(b: Built, cfg: GraphConfig) -> Optimized:
-    """Levenberg-Marquardt on the built graph (the calibration variables eliminated last)."""
+def optimize(b: Built, cfg: GraphConfig, initial: Any = None) -> Optimized:
+    """Levenberg-Marquardt on the built graph (the calibration variables eliminated last),
+    from its own initial values or from `initial` (Values with the same keys)."""
     import gtsam
 
     params = gtsam.LevenbergMarquardtParams()
@@ -149,14 +163,15 @@ def optimize(b: Built, cfg: GraphConfig) -> Optimized:
         k = b.ctx.keys
         last = [k.bias, k.scale, *k.odometry_scale.values()]
         params.setOrdering(gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(b.graph, last))
-    opt = gtsam.LevenbergMarquardtOptimizer(b.graph, b.values, params)
+    start = b.values if initial is None else initial
+    opt = gtsam.LevenbergMarquardtOptimizer(b.graph, start, params)
     t1 = time.perf_counter()
     result = opt.optimize()
     seconds = time.perf_counter() - t1
     return Optimized(
         result,
         int(opt.iterations()),
-        float(b.graph.error(b.values)),
+        float(b.graph.error(start)),
         float(b.graph.error(result)),
         seconds,
     )
@@ -226,16 +241,155 @@ def to_solution(b: Built, o: Optimized, covs: Array | None, seconds_marginals: f
     return Solution("graph", sec, poses, np.stack(cyc), joints, info, covs, calibration_of(b, o))
 
 
+def estimate_noise(
+    data: GraphInput, cfg: GraphConfig, fps: float, b: Built, o: Optimized
+) -> tuple[Built, Optimized, dict[str, object]]:
+    """Variance component estimation (`variance.py`): re-weight every factor kind by its
+    estimated variance factor and re-solve from the last solution until the sigma multipliers
+    settle. Returns the final graph, its solution and the record of the iterations."""
+    from .variance import kind_statistics, update_scales
+
+    nc = cfg.noise
+    t0 = time.perf_counter()
+    scales: dict[str, float] = {}
+    history = []
+    converged = False
+    for it in range(nc.iterations):
+        try:
+            stats = kind_statistics(b.graph, o.result, b.kinds, nc.probes)
+        except RuntimeError as exc:  # free directions: no redundancy to estimate from
+            log.warning("noise model not estimated: the normal equations are singular (%s)", exc)
+            break
+        scales, change = update_scales(scales, stats, nc.min_redundancy, nc.correlated)
+        history.append(
+            {
+                "variance_factors": {
+                    k: round(float(s.variance_factor), 4) for k, s in stats.items()
+                },
+                "max_change": round(float(change), 4),
+            }
+        )
+        log.info("noise model, iteration %d: sigma x %s", it + 1, _fmt_scales(scales))
+        if change <= nc.tolerance:
+            converged = True
+            break
+        b = build(data, cfg, fps, scales)
+        o = optimize(b, cfg, initial=o.result)
+    if history and not converged:
+        log.warning(
+            "noise model: the variance factors did not settle in %d iterations (last change "
+            "%.0f %%); solve.graph.noise.iterations raises the limit",
+            nc.iterations,
+            100 * history[-1]["max_change"],  # type: ignore[operator]
+        )
+    record: dict[str, object] = {
+        "sigma_scales": {k: round(float(v), 4) for k, v in sorted(scales.items())},
+        "iterations": len(history),
+        "converged": converged,
+        "history": history,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    return b, o, record
+
+
+def _fmt_scales(scales: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.2f}" for k, v in sorted(scales.items()))
+
+
+def self_check(b: Built, o: Optimized, probes: int) -> dict[str, dict[str, Any]]:
+    """The global model test per factor kind and data snooping (`variance.global_test`):
+    a warning for every kind whose residuals exceed its sigmas (the configured noise is too
+    optimistic) and for every suspected blunder; residuals smaller than their sigmas are
+    logged only (pessimistic sigmas lose precision, not correctness)."""
+    from .variance import FIXED_KINDS, global_test, kind_statistics
+
+    try:
+        tests = global_test(kind_statistics(b.graph, o.result, b.kinds, probes))
+    except RuntimeError as exc:  # a graph with free directions (e.g. families switched off)
+        log.info("model test skipped: the normal equations are singular (%s)", exc)
+        return {}
+    for k, r in tests.items():
+        if k in FIXED_KINDS or r.get("variance_factor") is None:
+            continue
+        vf, (lo, hi) = r["variance_factor"], r["interval"]
+        if vf > hi:
+            log.warning(
+                "model test: %s residuals are %.2fx the variance of their sigmas (expected "
+                "%.3f-%.3f): the configured noise is too optimistic (solve.graph.noise.estimate "
+                "estimates it)",
+                k,
+                vf,
+                lo,
+                hi,
+            )
+        elif vf < lo:
+            log.info("model test: %s residuals are %.2fx the variance of their sigmas", k, vf)
+        if r["suspected_blunder"]:
+            log.warning(
+                "data snooping: %s factor %d has a normalised residual of %.1f (critical %.1f): "
+                "a suspected blunder",
+                k,
+                r["worst_factor"],
+                r["max_normalised_residual"],
+                r["critical_normalised_residual"],
+            )
+    return tests
+
+
+def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
+    """Each calibration estimate's distance from its prior in prior sigmas (the families that
+    are on): a pull beyond 3 says the calibration absorbed something it should not have (or
+    the prior is wrong)."""
+    out: dict[str, float] = {}
+    if cfg.section_scale.enabled:
+        out["section_scale"] = (cal.section_scale - 1.0) / cfg.section_scale.sigma
+    if cfg.section_bias.enabled:
+        rot = geo.log_so3(cal.section_bias[:3, :3])
+        s_rot = np.radians(cfg.section_bias.sigma_deg)
+        out["section_bias_rx"] = float(rot[0] / s_rot)
+        out["section_bias_ry"] = float(rot[1] / s_rot)
+        for ax, v in zip("xyz", cal.section_bias[:3, 3], strict=True):
+            out[f"section_bias_t{ax}"] = float(v / cfg.section_bias.sigma_m)
+    if cfg.odometry_scale.enabled:
+        for u, k in cal.odometry_scale.items():
+            out[f"odometry_scale_{u}"] = (k - 1.0) / cfg.odometry_scale.sigma
+    for name, pull in out.items():
+        if abs(pull) > 3.0:
+            log.warning(
+                "calibration: %s is %.1f prior sigmas from its prior: it may absorb an "
+                "unmodelled error (or the prior is too tight)",
+                name,
+                pull,
+            )
+    return {k: round(float(v), 3) for k, v in out.items()}
+
+
 def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
-    """One graph: build, optimise, marginals (with `cfg.marginals`), solution."""
+    """One graph: build, optimise, the noise model estimated (with `cfg.noise.estimate`, not
+    in the calibration stage), marginals (with `cfg.marginals`), solution."""
     b = build(data, cfg, fps)
     o = optimize(b, cfg)
+    noise: dict[str, object] | None = None
+    if cfg.noise.estimate and not b.ctx.calibrating:
+        b, o, noise = estimate_noise(data, cfg, fps, b, o)
     covs, t_marg = None, 0.0
     if cfg.marginals:
         t2 = time.perf_counter()
         covs = marginals(b, o, sections(b))
         t_marg = time.perf_counter() - t2
-    return to_solution(b, o, covs, t_marg)
+    sol = to_solution(b, o, covs, t_marg)
+    if noise is not None:
+        sol = replace(sol, info={**sol.info, "noise_model": noise})
+    if cfg.noise.self_check and not b.ctx.calibrating:
+        t3 = time.perf_counter()
+        test = self_check(b, o, cfg.noise.probes)
+        info = {
+            **sol.info,
+            "model_test": test,
+            "seconds_model_test": round(time.perf_counter() - t3, 3),
+        }
+        sol = replace(sol, info=info)
+    return sol
 
 
 def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
@@ -292,4 +446,5 @@ def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 3
     info["calibration_seconds"] = round(t_cal, 3)
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
     info["calibration_iterations"] = est.info["iterations"]
+    info["calibration_pulls"] = calibration_pulls(cal, cfg)
     return replace(sol, info=info, calibration=cal)

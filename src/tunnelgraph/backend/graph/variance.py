@@ -1,0 +1,244 @@
+"""The noise model estimated from the survey: variance component estimation (VCE) per factor
+kind, and the adjustment's self-checks (global model test per kind, largest normalised
+residuals, calibration pulls).
+
+Every factor kind k (registration, each UAV's odometry, hover, hand-off, marker corners, ...)
+has a variance factor s_k^2 that multiplies its configured covariances. Förstner's iterative
+estimator (as geodetic adjustment software uses it, e.g. Koch, *Parameter Estimation and
+Hypothesis Testing in Linear Models*, §3.6): after a solve,
+
+    s_k^2 <- s_k^2 * Omega_k / r_k,    r_k = n_k - tr(H_kk),    H = A (A^T A)^-1 A^T,
+
+with A the whitened (and robust-reweighted) Jacobian at the solution, Omega_k the kind's sum
+of squared whitened residuals, n_k its residual dimensions and r_k its redundancy (the part of
+its n_k residuals not absorbed by the estimate). At convergence Omega_k / r_k = 1 for every
+kind: the configured sigmas are only starting values. tr(H_kk) of every kind at once comes
+from Hutchinson's estimator, E[z^T P_k H z] = tr(H_kk) for Rademacher z, with one sparse
+factorisation of A^T A (scipy's SuperLU) and `probes` solves.
+
+Kinds whose redundancy is too small to estimate (`min_redundancy`) keep their sigmas; the
+printed marker size (a known print tolerance), the gauge and the calibration priors are never
+estimated.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+# kinds whose factors follow each other in time (one per solved frame or step): their
+# residuals' lag-1 autocorrelation measures how much of their error is slow (drift, bias)
+TIME_SERIES_KINDS = frozenset(
+    {"registration", "odometry_measurement", "odometry_registration", "hover", "gravity"}
+)
+FIXED_KINDS = frozenset(
+    {"gauge", "calibration_prior", "odometry_scale_prior", "landmark_sizes"}
+)  # never estimated: a gauge, priors, and the printed marker size (a known print tolerance)
+
+
+@dataclass(frozen=True)
+class KindStats:
+    """Residual statistics of one factor kind at a solution.
+
+    factors: count; rows: residual dimensions n_k; omega: sum of squared whitened (robust
+    reweighted) residuals; redundancy: r_k = n_k - tr(H_kk) (Hutchinson estimate);
+    max_w: the largest normalised residual |e_i| / (sigma sqrt(r_i)) over the kind's scalar
+    residuals, with r_i approximated by the kind's mean redundancy fraction (data snooping);
+    worst_factor: the factor index of that residual."""
+
+    kind: str
+    factors: int
+    rows: int
+    omega: float
+    redundancy: float
+    max_w: float
+    worst_factor: int
+    rho: float = 0.0  # lag-1 autocorrelation of consecutive factors' residuals (time series)
+
+    @property
+    def variance_factor(self) -> float:
+        """Omega_k / r_k: 1 when the kind's sigmas fit its residuals (NaN without redundancy)."""
+        return self.omega / self.redundancy if self.redundancy > 0 else float("nan")
+
+
+def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int64]]:
+    """(A, b, row_factor): the whitened, robust-reweighted Jacobian (scipy CSR) and
+    right-hand side of `graph` linearised at `values` (rows in factor order), and the factor
+    index of every row."""
+    import scipy.sparse as sp
+
+    lin = graph.linearize(values)
+    S = lin.sparseJacobian_()  # 3 x nnz: row, column (1-based), value; last column is b
+    i = S[0].astype(np.int64) - 1
+    j = S[1].astype(np.int64) - 1
+    dims = np.array([graph.at(k).dim() for k in range(graph.size())], np.int64)
+    m = int(dims.sum())
+    zero = values.zeroVectors()
+    nb = int(sum(len(zero.at(k)) for k in values.keys()))  # the augmented column b
+    on_b = j == nb
+    b = np.zeros(m)
+    np.add.at(b, i[on_b], S[2][on_b])
+    A = sp.csr_matrix((S[2][~on_b], (i[~on_b], j[~on_b])), shape=(m, nb))
+    row_factor = np.repeat(np.arange(graph.size(), dtype=np.int64), dims)
+    return A, b, row_factor
+
+
+def fill_reducing_permutation(graph: Any, values: Any) -> NDArray[np.int64]:
+    """Columns of `whitened_system`'s A (the variables in key order) in GTSAM's COLAMD order
+    of the variables: A^T A factorises with little fill in that order (measured on the paper
+    survey: 0.4 s and 8 M non-zeros, against 8 s and 67 M with SuperLU's own COLAMD)."""
+    import gtsam
+
+    zero = values.zeroVectors()
+    keys = sorted(values.keys())
+    dims = np.array([len(zero.at(k)) for k in keys], np.int64)
+    start = dict(zip(keys, np.r_[0, np.cumsum(dims)[:-1]], strict=True))
+    dim = dict(zip(keys, dims, strict=True))
+    order = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    ks = [order.at(i) for i in range(order.size())]
+    return np.concatenate([np.arange(start[k], start[k] + dim[k]) for k in ks]).astype(np.int64)
+
+
+def hat_diagonal_traces(
+    A: Any,
+    groups: NDArray[np.int64],
+    n_groups: int,
+    probes: int,
+    seed: int = 0,
+    perm: NDArray[np.int64] | None = None,
+) -> Array:
+    """tr(H_gg) for each row group g of H = A (A^T A)^-1 A^T, by Hutchinson's estimator with
+    `probes` Rademacher vectors (deterministic for the seed); `perm`: a fill-reducing order
+    of A's columns."""
+    import scipy.sparse.linalg as spla
+
+    N = (A.T @ A).tocsc()
+    if perm is None:
+        lu = spla.splu(N, permc_spec="COLAMD")
+    else:
+        Np = N[perm][:, perm].tocsc()
+        opts = {"SymmetricMode": True}
+        lu = spla.splu(Np, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=opts)
+    rng = np.random.default_rng(seed)
+    Z = rng.choice(np.array([-1.0, 1.0]), size=(A.shape[0], probes))
+    B = np.asarray(A.T @ Z)
+    if perm is None:
+        X = lu.solve(B)
+    else:
+        X = np.empty_like(B)
+        X[perm] = lu.solve(B[perm])
+    per_row = np.mean(Z * (A @ X), axis=1)
+    return np.asarray(np.bincount(groups, weights=per_row, minlength=n_groups), float)
+
+
+def kind_statistics(
+    graph: Any, values: Any, kinds: list[str], probes: int = 48, seed: int = 0
+) -> dict[str, KindStats]:
+    """Residual statistics of every factor kind of `graph` at `values` (the solution)."""
+    A, b, row_factor = whitened_system(graph, values)
+    names = sorted(set(kinds))
+    index = {k: n for n, k in enumerate(names)}
+    kind_of_factor = np.array([index[k] for k in kinds], np.int64)
+    groups = kind_of_factor[row_factor]
+    perm = fill_reducing_permutation(graph, values)
+    traces = hat_diagonal_traces(A, groups, len(names), probes, seed, perm)
+    out = {}
+    for k, n in index.items():
+        rows = groups == n
+        nk = int(rows.sum())
+        omega = float(b[rows] @ b[rows])
+        red = float(nk - traces[n])
+        frac = min(max(red / nk, 1e-6), 1.0) if nk else 1.0
+        w = np.abs(b[rows]) / np.sqrt(frac * max(omega / max(red, 1e-9), 1e-300))
+        worst = int(np.argmax(w)) if nk else 0
+        rho = lag1_correlation(b[rows], nk // max(1, int(np.sum(kind_of_factor == n))))
+        out[k] = KindStats(
+            k,
+            int(np.sum(kind_of_factor == n)),
+            nk,
+            omega,
+            red,
+            float(w[worst]) if nk else 0.0,
+            int(row_factor[np.flatnonzero(rows)[worst]]) if nk else -1,
+            rho if k in TIME_SERIES_KINDS else 0.0,
+        )
+    return out
+
+
+def lag1_correlation(residuals: Array, dim: int) -> float:
+    """Mean lag-1 autocorrelation over the components of a kind's residual vectors (factors
+    in time order, `dim` rows each), clipped to [0, 0.99]."""
+    if dim < 1 or residuals.size < 4 * dim or residuals.size % dim:
+        return 0.0
+    E = residuals.reshape(-1, dim)
+    E = E - E.mean(axis=0)
+    num = np.sum(E[1:] * E[:-1], axis=0)
+    den = np.sum(E * E, axis=0)
+    ok = den > 0
+    if not np.any(ok):
+        return 0.0
+    return float(np.clip(np.mean(num[ok] / den[ok]), 0.0, 0.99))
+
+
+def update_scales(
+    scales: dict[str, float],
+    stats: dict[str, KindStats],
+    min_redundancy: float,
+    correlated: bool = False,
+    bounds: tuple[float, float] = (1e-2, 1e2),
+) -> tuple[dict[str, float], float]:
+    """New sigma multipliers (s_k <- s_k sqrt(Omega_k / r_k)) for every estimable kind, and
+    the largest relative change of a multiplier. With `correlated`, a time-series kind's
+    variance is inflated by (1 + rho) / (1 - rho), the variance of a mean of AR(1) errors
+    against independent ones: its factors then carry the information of independent
+    measurements, not of the frame rate."""
+    new = dict(scales)
+    change = 0.0
+    for k, st in stats.items():
+        if k in FIXED_KINDS or st.redundancy < min_redundancy:
+            continue
+        old = scales.get(k, 1.0)
+        vf = max(st.variance_factor, 1e-12)
+        if correlated:
+            vf *= (1.0 + st.rho) / (1.0 - st.rho)
+        s = float(np.clip(old * np.sqrt(vf), *bounds))
+        new[k] = s
+        change = max(change, abs(s / old - 1.0))
+    return new, change
+
+
+def global_test(stats: dict[str, KindStats], alpha: float = 0.001) -> dict[str, dict[str, Any]]:
+    """The global model test per kind: Omega_k / r_k against chi^2(r_k) / r_k at level alpha
+    (two-sided); and data snooping: the largest normalised residual against the critical value
+    of `alpha` spread over the kind's residuals (Bonferroni; Baarda's 3.29 for one residual),
+    above which it is a suspected blunder. What a surveyor reads after an adjustment."""
+    from scipy.stats import chi2, norm
+
+    out: dict[str, dict[str, Any]] = {}
+    for k, st in stats.items():
+        r = st.redundancy
+        if r <= 1:
+            out[k] = {"factors": st.factors, "redundancy": float(r), "variance_factor": None}
+            continue
+        lo, hi = float(chi2.ppf(alpha / 2, r) / r), float(chi2.ppf(1 - alpha / 2, r) / r)
+        vf = float(st.variance_factor)
+        w_crit = float(norm.ppf(1 - alpha / (2 * max(st.rows, 1))))
+        out[k] = {
+            "factors": st.factors,
+            "redundancy": round(float(r), 1),
+            "variance_factor": round(vf, 4),
+            "interval": [round(lo, 4), round(hi, 4)],
+            "passed": bool(lo <= vf <= hi),
+            "max_normalised_residual": round(float(st.max_w), 2),
+            "critical_normalised_residual": round(w_crit, 2),
+            "worst_factor": int(st.worst_factor),
+            "suspected_blunder": bool(st.max_w > w_crit),
+        }
+    return out
