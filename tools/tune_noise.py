@@ -1,0 +1,73 @@
+"""The noise-model decision on the tuning set: the graph with its configured sigmas against the
+noise model estimated from the survey (`solve.graph.noise`), on surveys of the tuning seeds
+7-9 of the paper config (simulate them with `tunnelgraph simulate ... --seed N` and run
+`tunnelgraph frontend` first).
+
+    .venv/bin/python tools/tune_noise.py --survey S7 --survey S8 --survey S9 [--work DIR]
+
+Prints per survey and variant the checkpoint error (mm), NEES, the axial 3-sigma coverage and
+the solve time, then the mean over the surveys as a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from tunnelgraph.config import load_config
+from tunnelgraph.stages import load_inputs, solve_survey
+
+ROOT = Path(__file__).resolve().parents[1]
+VARIANTS = {
+    "defaults (configured sigmas)": {},
+    "`estimate`": {"estimate": True},
+    "`estimate`, `correlated`": {"estimate": True, "correlated": True},
+}
+AXES = ("lateral", "vertical", "axial")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--survey", action="append", required=True, help="a tuning survey folder")
+    ap.add_argument("--config", default=str(ROOT / "configs/sim/paper_model_tunnel.yaml"))
+    ap.add_argument("--work", default=None, help="result folders (default: a temp folder)")
+    args = ap.parse_args()
+    base = load_config(args.config)
+    work = Path(args.work or tempfile.mkdtemp(prefix="tune_noise."))
+    rows: dict[str, list[dict[str, float]]] = {v: [] for v in VARIANTS}
+    for n, root in enumerate(args.survey):
+        inputs = load_inputs(root)
+        for name, noise in VARIANTS.items():
+            g = base.solve.graph
+            g = g.model_copy(update={"noise": g.noise.model_copy(update=noise)})
+            out = base.solve.output.model_copy(update={"cloud": False})
+            cfg = base.model_copy(
+                update={"solve": base.solve.model_copy(update={"graph": g, "output": out})}
+            )
+            r = solve_survey(cfg, inputs, "graph", work / f"{n}_{len(rows[name])}_{name[:8]}")
+            m = r.metrics or {}
+            row = {a: m["checkpoint_error_mm"][a]["mean"] for a in AXES}
+            row |= {"nees": m["nees"]["mean"], "cov3": m["coverage"]["axial"][2]}
+            row["solve_s"] = m["solve_seconds"]
+            print(json.dumps({"survey": root, "variant": name, **row}), flush=True)
+            rows[name].append(row)
+    print(
+        "\n| `solve.graph.noise` | lateral | vertical | axial | NEES (6) | axial 3σ coverage | "
+        "solve s |\n|---|---|---|---|---|---|---|"
+    )
+    for name, rs in rows.items():
+        mean = {k: float(np.mean([r[k] for r in rs])) for k in rs[0]}
+        c = [r["cov3"] for r in rs]
+        s = [r["solve_s"] for r in rs]
+        print(
+            f"| {name} | {mean['lateral']:.1f} | {mean['vertical']:.1f} | {mean['axial']:.1f} "
+            f"| {mean['nees']:.0f} | {min(c):.2f}–{max(c):.2f} | {min(s):.0f}–{max(s):.0f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
