@@ -125,10 +125,12 @@ class _Html(html.parser.HTMLParser):
 def test_report_is_self_contained_and_every_image_decodes(ran):
     import cv2
 
+    from tunnelgraph.report.html import FIGURES
+
     _, out = ran
     p = _Html()
     p.feed((out / "report" / "report.html").read_text())
-    assert len(p.images) == 4
+    assert len(FIGURES) == 5 and len(p.images) == len(FIGURES)
     for src in p.images:
         assert src.startswith("data:image/png;base64,")
         img = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), 1)
@@ -137,7 +139,7 @@ def test_report_is_self_contained_and_every_image_decodes(ran):
     md = (out / "report" / "summary.md").read_text()
     assert "| graph |" in md
     links = re.findall(r"\]\(([^)]+)\)$", md, flags=re.M)
-    assert len(links) == 4
+    assert len(links) == len(FIGURES)
     for name in links:
         assert (out / "report" / name).exists(), name
 

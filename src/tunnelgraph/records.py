@@ -537,3 +537,4 @@ class MethodResult:
     pose_errors: dict[str, Array] | None
     sigma_q1_mm: Array | None
     calibration: Calibration | None = None
+    model_test: dict[str, dict[str, Any]] | None = None  # the graph's self-check per factor kind

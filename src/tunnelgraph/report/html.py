@@ -38,6 +38,7 @@ FIGURES = (
     ("checkpoints.png", "Checkpoint error per axis (Table II)"),
     ("pose_errors.png", "Pose error along the chainage"),
     ("directions.png", "Travel-direction angles to the window mean (Table I)"),
+    ("coverage.png", "Calibration of the marginals: share of sections within k sigma"),
 )
 
 
@@ -130,6 +131,33 @@ def fig_pose_errors(results: list[MethodResult]) -> bytes:
     return _png(fig)
 
 
+def fig_coverage(results: list[MethodResult]) -> bytes:
+    """Observed against expected share of sections whose error lies within 1, 2, 3 sigma of
+    its marginal, per axis (metrics.json `coverage`): on the diagonal when the sigmas are
+    honest, below it when they are optimistic."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, label="consistent")
+    shown = False
+    for r in results:
+        c = (r.metrics or {}).get("coverage")
+        if not c:
+            continue
+        exp = c["expected"]
+        for a, m in zip(AXES, ("o", "s", "^"), strict=True):
+            ax.plot(exp, c[a], marker=m, label=f"{r.name} {a}")
+        shown = True
+    if not shown:
+        ax.text(0.5, 0.5, "no marginals or no ground truth", ha="center", transform=ax.transAxes)
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("expected share (1σ, 2σ, 3σ)")
+    ax.set_ylabel("observed share of sections")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
 def fig_directions(angles: dict[str, Array]) -> bytes:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -163,6 +191,12 @@ def _sigma_q1_mm(poses: Array, covs: Array | None) -> Array | None:
 PE_KEYS = ("chainage_m", "lateral_mm", "vertical_mm", "axial_mm")
 
 
+def _model_test(sol: Solution) -> dict[str, dict[str, Any]] | None:
+    """The graph's self-check per factor kind (solution info `model_test`), if any."""
+    test = sol.info.get("model_test")
+    return test if isinstance(test, dict) and test else None
+
+
 def method_result(
     name: str,
     sol: Solution,
@@ -175,7 +209,7 @@ def method_result(
     pts = np.zeros((0, 3)) if cloud is None else _subsample(cloud, max_points)
     pe = None if pose_errors is None else {k: np.atleast_1d(pose_errors[k]) for k in PE_KEYS}
     sig = _sigma_q1_mm(sol.poses, sol.covariances)
-    return MethodResult(name, metrics, pts, pe, sig, sol.calibration)
+    return MethodResult(name, metrics, pts, pe, sig, sol.calibration, _model_test(sol))
 
 
 def read_method(folder: Path, name: str, max_points: int = 60_000) -> MethodResult:
@@ -192,9 +226,8 @@ def read_method(folder: Path, name: str, max_points: int = 60_000) -> MethodResu
         a = np.genfromtxt(folder / POSE_ERRORS, delimiter=",", names=True)
         pe = {k: np.atleast_1d(a[k]) for k in PE_KEYS}
     sol = load_solution(folder)
-    return MethodResult(
-        name, m, cloud, pe, _sigma_q1_mm(sol.poses, sol.covariances), sol.calibration
-    )
+    sig = _sigma_q1_mm(sol.poses, sol.covariances)
+    return MethodResult(name, m, cloud, pe, sig, sol.calibration, _model_test(sol))
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -264,6 +297,7 @@ def write_report(
         "checkpoints.png": fig_checkpoints(results),
         "pose_errors.png": fig_pose_errors(results),
         "directions.png": fig_directions(angles),
+        "coverage.png": fig_coverage(results),
     }
     for name, data in pngs.items():
         write_bytes_atomic(rep / name, data)
@@ -290,6 +324,34 @@ def write_report(
     ]
     if calib:
         parts += ["<h2>Graph calibration estimates</h2>", _html_table(["", "value"], calib)]
+    tests = [r for r in results if r.model_test]
+    for r in tests:
+        head = [
+            "factor kind",
+            "factors",
+            "redundancy",
+            "variance factor",
+            "expected",
+            "passed",
+            "max normalised residual",
+            "blunder?",
+        ]
+        rows_t = [
+            [
+                k,
+                str(v["factors"]),
+                f"{v['redundancy']:.0f}",
+                f"{v['variance_factor']:.3f}",
+                "–".join(f"{x:.3f}" for x in v["interval"]),
+                "yes" if v["passed"] else "NO",
+                f"{v['max_normalised_residual']:.1f} "
+                f"(critical {v['critical_normalised_residual']:.1f})",
+                "suspected" if v["suspected_blunder"] else "",
+            ]
+            for k, v in (r.model_test or {}).items()
+            if v.get("variance_factor") is not None
+        ]
+        parts += [f"<h2>Model test ({html.escape(r.name)})</h2>", _html_table(head, rows_t)]
     if stages:
         parts += ["<h2>Stages</h2>", _html_table(["stage", "status", "seconds"], stages)]
     for name, title in FIGURES:
