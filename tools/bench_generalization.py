@@ -62,7 +62,6 @@ import multiprocessing
 import os
 import resource
 import sys
-import tempfile
 import time
 import traceback
 import warnings
@@ -73,6 +72,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from tunnelgraph.config import Config, load_config, parse_config
+from tunnelgraph.io.atomic import write_text_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_CONFIG = REPO / "configs" / "sim" / "paper_model_tunnel.yaml"
@@ -422,7 +422,7 @@ def run_job(job: Job) -> dict[str, Any]:
                 _, costs["simulate"] = _timed(simulate_survey, scfg, root, name, True)
                 stage = "frontend"
                 _, costs["frontend"] = _timed(lambda: frontend_survey(scfg, load_survey(root)))
-                _write_atomic(key_file, json.dumps({"key": key, "costs": costs}, indent=1))
+                write_text_atomic(key_file, json.dumps({"key": key, "costs": costs}, indent=1))
             stage = "load"
             inputs, costs["load"] = _timed(load_inputs, root)
             costs["frames"] = int(inputs.survey.frames.n)
@@ -847,20 +847,6 @@ def estimate_text(jobs: list[Job], workers: int, full: list[Job] | None) -> str:
     return text + " (without --reuse; per-frame CPU costs measured on the shortened survey)"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -884,7 +870,7 @@ def main() -> None:
         table = render(doc)
         sys.stdout.write(table)
         if args.out:
-            _write_atomic(Path(args.out), table)
+            write_text_atomic(Path(args.out), table)
         return
 
     base = load_config(PAPER_CONFIG)
@@ -983,11 +969,11 @@ def main() -> None:
         ],
     }
     json_path = Path(args.out).with_suffix(".json") if args.out else work / "results.json"
-    _write_atomic(json_path, json.dumps(doc, indent=1, default=str) + "\n")
+    write_text_atomic(json_path, json.dumps(doc, indent=1, default=str) + "\n")
     table = render(doc)
     sys.stdout.write(table)
     if args.out:
-        _write_atomic(Path(args.out), table)
+        write_text_atomic(Path(args.out), table)
     print(f"raw numbers: {json_path}", file=sys.stderr)
 
 

@@ -37,11 +37,11 @@ import yaml
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError, TunnelgraphError
 from .io.atomic import write_text_atomic
+from .io.survey import TRUTH_NPZ
 from .records import MethodResult
 
 log = logging.getLogger(__name__)
 STAGES = "stages.yaml"
-TRUTH = "ground_truth/truth.npz"
 Progress = Callable[[str, int], Callable[[int], None]]  # (label, total) -> advance(n)
 
 
@@ -221,7 +221,9 @@ def _solve_stage(
     from .report.html import read_method
     from .stages import SurveyInputs, load_inputs, solve_survey
 
-    k_in = _key(_fingerprint(root / "frontend" / "measurements.npz"), _fingerprint(root / TRUTH))
+    k_in = _key(
+        _fingerprint(root / "frontend" / "measurements.npz"), _fingerprint(root / TRUTH_NPZ)
+    )
     solve_cfg = cfg.solve.model_copy(update={"methods": ["none"]})  # methods do not matter
     advance = progress("solve", len(cfg.solve.methods))
     inputs: SurveyInputs | None = None
@@ -258,7 +260,7 @@ def _report_stage(
         v: np.degrees(np.concatenate([w.angles for w in ws] + [np.zeros(0)]))
         for v, ws in load_direction_windows(root).items()
     }
-    if not (root / TRUTH).exists():
+    if not (root / TRUTH_NPZ).exists():
         log.info("report: no ground truth, so no errors to show; poses and clouds only")
     result.stages.append(["report", "ran", ""])
     result.report = write_report(out, results, config_to_yaml(cfg), angles, result.stages)

@@ -139,10 +139,16 @@ class Factors:
 
     def counts(self) -> Counts:
         """Factors per kind, in the order the kinds first appear."""
-        out: Counts = {}
-        for k in self.kinds:
+        return count_kinds(self.kinds)
+
+
+def count_kinds(kinds: list[str], skip: tuple[str, ...] = ()) -> Counts:
+    """Factors per kind (in the order the kinds first appear), the kinds in `skip` left out."""
+    out: Counts = {}
+    for k in kinds:
+        if k not in skip:
             out[k] = out.get(k, 0) + 1
-        return out
+    return out
 
 
 def in_cycle(frames: NDArray[np.int64], c: CycleInfo) -> NDArray[np.int64]:

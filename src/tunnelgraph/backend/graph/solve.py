@@ -24,6 +24,7 @@ from ...errors import TunnelgraphError
 from ...records import Calibration, CycleInfo, FrontendResult, Odometry, Solution
 from ..sequential import chain, compose, unadjusted_joints
 from .families import (
+    CALIBRATION_FAMILIES,
     FAMILIES,
     Context,
     Counts,
@@ -32,8 +33,10 @@ from .families import (
     Keys,
     add_calibration,
     add_odometry_scale_priors,
+    count_kinds,
     in_cycle,
 )
+from .variance import KindStats
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -96,11 +99,7 @@ class Built:
     @property
     def counts(self) -> Counts:
         """Factors per kind (the gauge and the calibration priors left out)."""
-        out: Counts = {}
-        for k in self.kinds:
-            if k not in ("gauge", "calibration_prior", "odometry_scale_prior"):
-                out[k] = out.get(k, 0) + 1
-        return out
+        return count_kinds(self.kinds, skip=("gauge", "calibration_prior", "odometry_scale_prior"))
 
 
 def build(
@@ -243,7 +242,7 @@ def to_solution(b: Built, o: Optimized, covs: Array | None, seconds_marginals: f
 
 def estimate_noise(
     data: GraphInput, cfg: GraphConfig, fps: float, b: Built, o: Optimized
-) -> tuple[Built, Optimized, dict[str, object]]:
+) -> tuple[Built, Optimized, dict[str, object], dict[str, KindStats] | None]:
     """Variance component estimation (`variance.py`): re-weight every factor kind by its
     estimated variance factor and re-solve from the last solution until the sigma multipliers
     settle. Returns the final graph, its solution and the record of the iterations."""
@@ -252,6 +251,7 @@ def estimate_noise(
     nc = cfg.noise
     t0 = time.perf_counter()
     scales: dict[str, float] = {}
+    stats: dict[str, KindStats] | None = None
     history = []
     converged = False
     for it in range(nc.iterations):
@@ -259,6 +259,7 @@ def estimate_noise(
             stats = kind_statistics(b.graph, o.result, b.kinds, nc.probes)
         except RuntimeError as exc:  # free directions: no redundancy to estimate from
             log.warning("noise model not estimated: the normal equations are singular (%s)", exc)
+            stats = None
             break
         scales, change = update_scales(scales, stats, nc.min_redundancy, nc.correlated)
         history.append(
@@ -275,6 +276,7 @@ def estimate_noise(
             break
         b = build(data, cfg, fps, scales)
         o = optimize(b, cfg, initial=o.result)
+        stats = None  # of the graph before this re-solve
     if history and not converged:
         log.warning(
             "noise model: the variance factors did not settle in %d iterations (last change "
@@ -289,22 +291,26 @@ def estimate_noise(
         "history": history,
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    return b, o, record
+    return b, o, record, stats
 
 
 def _fmt_scales(scales: dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.2f}" for k, v in sorted(scales.items()))
 
 
-def self_check(b: Built, o: Optimized, probes: int) -> dict[str, dict[str, Any]]:
+def self_check(
+    b: Built, o: Optimized, probes: int, stats: dict[str, KindStats] | None = None
+) -> dict[str, dict[str, Any]]:
     """The global model test per factor kind and data snooping (`variance.global_test`):
     a warning for every kind whose residuals exceed its sigmas (the configured noise is too
     optimistic) and for every suspected blunder; residuals smaller than their sigmas are
-    logged only (pessimistic sigmas lose precision, not correctness)."""
+    logged only (pessimistic sigmas lose precision, not correctness). `stats`: the residual
+    statistics of this very solution, when already computed (the noise model's last pass)."""
     from .variance import FIXED_KINDS, global_test, kind_statistics
 
     try:
-        tests = global_test(kind_statistics(b.graph, o.result, b.kinds, probes))
+        stats = stats or kind_statistics(b.graph, o.result, b.kinds, probes)
+        tests = global_test(stats)
     except RuntimeError as exc:  # a graph with free directions (e.g. families switched off)
         log.info("model test skipped: the normal equations are singular (%s)", exc)
         return {}
@@ -370,8 +376,9 @@ def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
     b = build(data, cfg, fps)
     o = optimize(b, cfg)
     noise: dict[str, object] | None = None
+    stats: dict[str, KindStats] | None = None
     if cfg.noise.estimate and not b.ctx.calibrating:
-        b, o, noise = estimate_noise(data, cfg, fps, b, o)
+        b, o, noise, stats = estimate_noise(data, cfg, fps, b, o)
     covs, t_marg = None, 0.0
     if cfg.marginals:
         t2 = time.perf_counter()
@@ -382,7 +389,7 @@ def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
         sol = replace(sol, info={**sol.info, "noise_model": noise})
     if cfg.noise.self_check and not b.ctx.calibrating:
         t3 = time.perf_counter()
-        test = self_check(b, o, cfg.noise.probes)
+        test = self_check(b, o, cfg.noise.probes, stats)
         info = {
             **sol.info,
             "model_test": test,
@@ -439,7 +446,7 @@ def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 3
     )
     odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = cfg
-    for f in ("section_bias", "section_scale", "odometry_scale"):
+    for f in CALIBRATION_FAMILIES:
         stage2 = stage2.toggled(f, False)
     sol = solve_stage(replace(data, res=fixed, odometry=odo), stage2, fps)
     info = dict(sol.info)
