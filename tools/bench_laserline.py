@@ -29,6 +29,7 @@ from tunnelgraph.frontend.laserline import LineSettings, laser_centres
 from tunnelgraph.sim.media import build_scene, exposure_on, laser_view, look_from_config
 from tunnelgraph.sim.render import arm_mask, densify, render_view
 from tunnelgraph.sim.simulate import (
+    arm_sectors,
     body_T_cameras,
     build_cameras,
     build_lasers,
@@ -63,12 +64,7 @@ def main() -> None:
     ids, wTm, _ = place_landmarks(cfg, tunnel, tl)
     scene = build_scene(cfg, tunnel, ids, wTm)
     look = look_from_config(cfg.render)
-    sectors = np.array(
-        [
-            [np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2]
-            for s in cfg.measurement_camera.body_occlusion
-        ]
-    )
+    sectors = arm_sectors(cfg)
     arms = arm_mask(p_cam, sectors)
     times = np.linspace(0.05, 0.95, args.frames) * tl.duration
     frames = {"measurement": [], "registration": []}

@@ -27,6 +27,7 @@ from ..io import media as mio
 from ..records import LaserPlane, csr
 from ..tunnel import Tunnel, line_of_sight_clear
 from .render import LaserView, Look, Marker, Scene, arm_mask, aruco_sheet, make_scene, render_view
+from .simulate import arm_sectors
 
 if TYPE_CHECKING:
     from .simulate import SimulatedSurvey
@@ -252,9 +253,7 @@ def render_media(
     mio.write_calibration(root / "media" / "measurement.yaml", survey.measurement_camera)
     mio.write_calibration(root / "media" / "registration.yaml", survey.registration_camera)
     mc, rc = cfg.measurement_camera, cfg.registration_camera
-    sectors = np.array(
-        [[np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2] for s in mc.body_occlusion]
-    ).reshape(-1, 2)
+    sectors = arm_sectors(cfg)
     on_p, on_q = exposure_on(cfg, times), exposure_on(cfg, t_q)
     step = r.chapter_frames
     jobs = [

@@ -673,6 +673,15 @@ class SimulatedSurvey:
     world: World
 
 
+def arm_sectors(cfg: SimulationConfig) -> Array:
+    """(n, 2) image sectors of the fisheye hidden by the UAV's arms: centre azimuth and
+    half-width (rad)."""
+    occ = cfg.measurement_camera.body_occlusion
+    return np.array([[np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2] for s in occ]).reshape(
+        -1, 2
+    )
+
+
 def simulate(
     cfg: SimulationConfig,
     name: str = "simulated",
@@ -705,9 +714,7 @@ def simulate(
         laser_on = np.mod(times, bl.period_s) >= bl.off_s
 
     mc, rc = cfg.measurement_camera, cfg.registration_camera
-    sectors = np.array(
-        [[np.deg2rad(s.center_deg), np.deg2rad(s.width_deg) / 2] for s in mc.body_occlusion]
-    ).reshape(-1, 2)
+    sectors = arm_sectors(cfg)
     jobs = [
         ChunkJob(
             k,
