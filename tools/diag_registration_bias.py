@@ -8,7 +8,8 @@ OpenCV axes, so y ~ the tunnel's vertical, the yaw of the section) and translati
 depth along the tunnel), mean and spread per depth band of the measurement camera in front of
 the registration camera. A bias that grows with depth is a calibration error the registration
 converts into pose (a laser-plane tilt moves the ring across the tunnel; a fisheye focal error
-scales it), not noise.
+scales it), not noise. (`tools/bench_frontend.py` measures the error magnitudes on freshly
+simulated cycles; this reads the signed bias of an existing survey's front-end output.)
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.evaluation.metrics import coverage, nees
+from tunnelgraph.evaluation.metrics import coverage, nees, tangent_errors
 
 gtsam = pytest.importorskip("gtsam")
 
@@ -26,16 +26,17 @@ def perturbed(n: int, sig: np.ndarray, seed: int = 0):
 def test_consistent_marginals_cover_68_95_997_percent():
     sig = np.array([0.001, 0.002, 0.001, 0.01, 0.02, 0.05])
     true, est, cov = perturbed(4000, sig)
-    cov_ = coverage(est, true, cov)
+    xi = tangent_errors(est, true)
+    cov_ = coverage(xi, cov)
     for axis in ("lateral", "vertical", "axial"):
         assert np.allclose(cov_[axis], [0.683, 0.954, 0.997], atol=0.02), (axis, cov_[axis])
-    assert abs(nees(est, true, cov)[0].mean() - 6) < 0.3
+    assert abs(nees(xi, cov)[0].mean() - 6) < 0.3
 
 
 def test_optimistic_marginals_undercover():
     sig = np.array([0.001, 0.002, 0.001, 0.01, 0.02, 0.05])
     true, est, cov = perturbed(2000, sig)
-    cov_ = coverage(est, true, cov / 9.0)  # told sigma / 3
+    cov_ = coverage(tangent_errors(est, true), cov / 9.0)  # told sigma / 3
     assert all(cov_[a][0] < 0.35 for a in ("lateral", "vertical", "axial"))
 
 

@@ -241,33 +241,36 @@ def direction_spread(windows: dict[str, tuple[DirectionWindow, ...]]) -> dict[st
     return out
 
 
-def nees(est_wTp: Array, true_wTp: Array, cov: Array) -> tuple[Array, Array]:
-    """Normalised estimation error squared per pose (6 dof) and of its position part (3 dof).
-
-    The error is Log(true^-1 est) in GTSAM's Pose3 tangent [rotation, translation] (right
-    perturbation, the convention of the graph's marginals); its expectation is 6 (resp. 3) when
-    the covariances are consistent with the actual errors."""
+def tangent_errors(est_wTp: Array, true_wTp: Array) -> Array:
+    """Pose errors (K, 6) Log(true^-1 est) in GTSAM's Pose3 tangent [rotation, translation]
+    (right perturbation, the convention of the graph's marginals)."""
     import gtsam
 
+    return np.stack(
+        [
+            gtsam.Pose3.Logmap(gtsam.Pose3(geo.invert_pose(t) @ e))
+            for e, t in zip(est_wTp, true_wTp, strict=True)
+        ]
+    ).reshape(-1, 6)
+
+
+def nees(xi: Array, cov: Array) -> tuple[Array, Array]:
+    """Normalised estimation error squared per pose (6 dof) and of its position part (3 dof),
+    for the errors `xi` of `tangent_errors`; its expectation is 6 (resp. 3) when the
+    covariances are consistent with the actual errors."""
     full, pos = np.empty(len(cov)), np.empty(len(cov))
     for k in range(len(cov)):
-        xi = gtsam.Pose3.Logmap(gtsam.Pose3(geo.invert_pose(true_wTp[k]) @ est_wTp[k]))
-        full[k] = xi @ np.linalg.solve(cov[k], xi)
-        pos[k] = xi[3:] @ np.linalg.solve(cov[k][3:, 3:], xi[3:])
+        full[k] = xi[k] @ np.linalg.solve(cov[k], xi[k])
+        pos[k] = xi[k, 3:] @ np.linalg.solve(cov[k][3:, 3:], xi[k, 3:])
     return full, pos
 
 
-def coverage(est_wTp: Array, true_wTp: Array, cov: Array) -> dict[str, list[float]]:
-    """Fraction of sections whose error lies within 1, 2 and 3 sigma of the marginals, per
-    translation axis of the measurement camera (x lateral, y vertical, z axial: the camera
-    looks along the tunnel), for the same error as `nees`; consistent marginals give
-    0.683 / 0.954 / 0.997."""
-    import gtsam
-
-    z = np.empty((len(cov), 3))
-    for k in range(len(cov)):
-        xi = gtsam.Pose3.Logmap(gtsam.Pose3(geo.invert_pose(true_wTp[k]) @ est_wTp[k]))
-        z[k] = np.abs(xi[3:]) / np.sqrt(np.diag(cov[k])[3:])
+def coverage(xi: Array, cov: Array) -> dict[str, list[float]]:
+    """Fraction of sections whose error (`tangent_errors`) lies within 1, 2 and 3 sigma of the
+    marginals, per translation axis of the measurement camera (x lateral, y vertical, z
+    axial: the camera looks along the tunnel); consistent marginals give 0.683 / 0.954 /
+    0.997."""
+    z = np.abs(xi[:, 3:]) / np.sqrt(np.diagonal(cov, axis1=1, axis2=2)[:, 3:])
     return {
         a: [float(np.mean(z[:, i] <= n)) for n in (1, 2, 3)]
         for i, a in enumerate(("lateral", "vertical", "axial"))
@@ -386,7 +389,8 @@ def evaluate(
         "solve_seconds": solve_seconds,
     }
     if sol.covariances is not None and sol.frames.size:
-        full, pos = nees(est, truth.wTp[sol.frames], sol.covariances)
+        xi = tangent_errors(est, truth.wTp[sol.frames])
+        full, pos = nees(xi, sol.covariances)
         metrics["nees"] = {
             "mean": float(full.mean()),
             "median": float(np.median(full)),
@@ -395,7 +399,7 @@ def evaluate(
             "position_mean": float(pos.mean()),
         }
         metrics["coverage"] = {
-            **coverage(est, truth.wTp[sol.frames], sol.covariances),
+            **coverage(xi, sol.covariances),
             "expected": [0.683, 0.954, 0.997],
         }
     return metrics, pe
