@@ -20,6 +20,7 @@ TINY = (ROOT / "configs/sim/tiny.yaml").read_text() + "frontend: {workers: 2}\n"
 # Every test here uses a full `tunnelgraph run` of tiny.yaml (simulate, front-end, solve,
 # report: ~30 s), several run it again: all slow.
 pytestmark = pytest.mark.slow
+RUN_METHODS = ("none", "sequential", "graph")
 
 
 @pytest.fixture(scope="module")
@@ -163,20 +164,27 @@ def test_rerun_reuses_finished_stages_and_recomputes_what_changed(ran, caplog):
     assert (out / "graph" / "poses.npz").stat().st_mtime_ns != before["graph"]
 
 
+def _external_survey_config(copy, tmp_path, extra=""):
+    """A config reading the copied run folder's survey (so `run` does not re-simulate it)."""
+    changed = tmp_path / "c.yaml"
+    changed.write_text(TINY + f"survey: {copy / 'survey'}\n" + extra)
+    return changed
+
+
 def test_a_failing_stage_exits_2_and_keeps_what_was_written(ran, tmp_path, capsys):
     import shutil
+
+    from tunnelgraph.io.survey import TRUTH_NPZ
 
     cfg, out = ran
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
-    meas = copy / "survey" / "frontend" / "measurements.npz"
-    meas.write_bytes(b"not a zip")
+    (copy / "survey" / TRUTH_NPZ).write_bytes(b"not a zip")  # an input, not an output
     metrics = (copy / "none" / "metrics.json").read_text()
-    changed = tmp_path / "c.yaml"
-    changed.write_text(TINY + "solve: {graph: {robust: {k: 3.0}}}\n")  # the solves must rerun
+    changed = _external_survey_config(copy, tmp_path, "solve: {graph: {robust: {k: 3.0}}}\n")
     assert main(["run", str(changed), "--out", str(copy), "-q"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "measurements.npz" in err
+    assert err.count("\n") == 1 and TRUTH_NPZ.split("/")[-1] in err
     assert (copy / "survey" / "survey.yaml").exists()
     assert json.loads((copy / "none" / "metrics.json").read_text()) == json.loads(metrics)
 
@@ -187,13 +195,54 @@ def test_a_failed_stage_forgets_its_key_before_writing(ran, tmp_path):
 
     import yaml
 
+    from tunnelgraph.io.survey import TRUTH_NPZ
+
     cfg, out = ran
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
     assert "solve none" in yaml.safe_load((copy / "stages.yaml").read_text())
-    (copy / "survey" / "frontend" / "measurements.npz").write_bytes(b"not a zip")
-    assert main(["run", str(cfg), "--out", str(copy), "-q"]) == 2
+    (copy / "survey" / TRUTH_NPZ).write_bytes(b"not a zip")
+    assert main(["run", str(_external_survey_config(copy, tmp_path)), "--out", str(copy)]) == 2
     assert "solve none" not in yaml.safe_load((copy / "stages.yaml").read_text())
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "delete graph/metrics.json",
+        "truncate graph/poses.npz",
+        "truncate survey/frames.npz",
+        "truncate survey/frontend/measurements.npz",
+        "delete survey/frontend/summary.yaml",
+    ],
+)
+def test_a_damaged_output_is_recomputed_not_reused(ran, tmp_path, caplog, damage):
+    """Issue 16: deleting or truncating a finished stage's output makes `run` recompute that
+    stage (and say why), and the rerun's metrics equal the undamaged run's."""
+    import shutil
+
+    cfg, out = ran
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    assert main(["run", str(cfg), "--out", str(copy), "-q"]) == 0  # other tests change `out`
+    before = {m: json.loads((copy / m / "metrics.json").read_text()) for m in RUN_METHODS}
+    how, name = damage.split()
+    path = copy / name
+    if how == "delete":
+        path.unlink()
+    else:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(cfg), "--out", str(copy), "-q"]) == 0
+    assert f"recomputing, {path}" in caplog.text
+    for m in RUN_METHODS:
+        a = before[m]
+        b = json.loads((copy / m / "metrics.json").read_text())
+        drop = ("solve_seconds",)
+        assert {k: v for k, v in a.items() if k not in drop} == {
+            k: v for k, v in b.items() if k not in drop
+        }, m
 
 
 def test_measurements_are_reused_only_with_their_own_frontend_config(ran, tmp_path, caplog):

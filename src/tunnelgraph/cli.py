@@ -12,15 +12,64 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
+from . import __version__
 from .errors import TunnelgraphError
+from .io.atomic import check_output_dir, folder_lock
 
 log = logging.getLogger("tunnelgraph")
+LINE_EVERY_S = 10.0  # progress line interval when stderr is not a terminal
+
+
+class _LineProgress:
+    """Progress for a non-terminal stderr (logs, CI, nohup): one log line every
+    LINE_EVERY_S seconds and one at the end, instead of a bar or silence."""
+
+    def __init__(self, total: int, desc: str) -> None:
+        self.total, self.desc, self.n = total, desc, 0
+        self.t0 = self.last = time.monotonic()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        now = time.monotonic()
+        if now - self.last >= LINE_EVERY_S:
+            self.last = now
+            pct = 100.0 * self.n / max(self.total, 1)
+            log.info(
+                "%s: %d/%d (%.0f %%, %.0f s)", self.desc, self.n, self.total, pct, now - self.t0
+            )
+
+    def close(self) -> None:
+        if self.total and self.n:
+            log.info(
+                "%s: %d/%d done in %.1f s",
+                self.desc,
+                self.n,
+                self.total,
+                time.monotonic() - self.t0,
+            )
+        self.total = 0  # close once
+
+    def __enter__(self) -> _LineProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _bar(total: int, desc: str, args: argparse.Namespace, enabled: bool = True) -> Any:
+    """A tqdm bar on a terminal, progress lines otherwise, nothing with -q or `enabled` off."""
+    if getattr(args, "quiet", False) or not enabled:
+        return _LineProgress(0, desc)
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        return tqdm(total=total, unit="frame", desc=desc, leave=True)
+    return _LineProgress(total, desc)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from .config import load_config
     from .sim.simulate import plan_timeline
     from .stages import simulate_survey
@@ -29,6 +78,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not args.force:
         raise TunnelgraphError(f"{out}: already exists (use --force to replace it)")
+    check_output_dir(out, "--out")
     sim_cfg = cfg.simulation
     if args.seed is not None:
         sim_cfg = sim_cfg.model_copy(update={"seed": args.seed})
@@ -38,12 +88,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     n = int(plan_timeline(sim_cfg).duration * sim_cfg.measurement_camera.fps) + 1
     t0 = time.perf_counter()
     rendering = sim_cfg.render.enabled
-    with (
-        tqdm(total=n, unit="frame", desc="simulate", disable=args.quiet or None) as bar,
-        tqdm(
-            total=n, unit="frame", desc="render", disable=(args.quiet or not rendering) or None
-        ) as rbar,
-    ):
+    with _bar(n, "simulate", args) as bar, _bar(n, "render", args, rendering) as rbar:
         sim = simulate_survey(
             resolved, out, Path(args.config).stem, args.force, bar.update, rbar.update
         )
@@ -63,8 +108,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_frontend(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from .config import load_config
     from .io.survey import load_survey
     from .stages import frontend_survey
@@ -76,6 +119,7 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     out = Path(root) / "frontend" / "measurements.npz"
     if out.exists() and not args.force:
         raise TunnelgraphError(f"{out}: already exists (use --force to recompute)")
+    check_output_dir(out.parent, "the survey's front-end folder")
     survey = load_survey(root)
     if args.workers is not None:
         fe = cfg.frontend.model_copy(update={"workers": args.workers})
@@ -83,18 +127,9 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     passes = 2 if cfg.frontend.stabilization.enabled else 1
     media = bool(survey.media) and cfg.frontend.media.source != "pixels"
     with (
-        tqdm(
-            total=2 * survey.frames.n,
-            unit="frame",
-            desc="extract",
-            disable=(args.quiet or not media) or None,
-        ) as mbar,
-        tqdm(
-            total=survey.frames.n * passes,
-            unit="frame",
-            desc="frontend",
-            disable=args.quiet or None,
-        ) as bar,
+        folder_lock(out.parent, "the survey's front-end folder"),
+        _bar(2 * survey.frames.n, "extract", args, media) as mbar,
+        _bar(survey.frames.n * passes, "frontend", args) as bar,
     ):
         m = frontend_survey(cfg, survey, bar.update, mbar.update)
     ok = float(m.raw.ok.mean())
@@ -132,7 +167,10 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if (out / "poses.npz").exists() and not args.force:
         raise TunnelgraphError(f"{out}: already holds a solution (use --force to replace it)")
-    r = solve_survey(cfg, load_inputs(root), args.method, out)
+    check_output_dir(out, "--out")
+    inputs = load_inputs(root)
+    with folder_lock(out, "--out"):
+        r = solve_survey(cfg, inputs, args.method, out)
     if r.metrics:
         log.info("%s", _summary_line(r.metrics))
     return 0
@@ -144,22 +182,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config) if args.config else Config()
     root = _survey_root(args, cfg.survey)
+    if not Path(args.result).is_dir():
+        raise TunnelgraphError(f"{args.result}: --result: no such result folder")
+    check_output_dir(args.result, "--result")
     metrics = evaluate_folder(cfg, root, args.result)
     log.info("%s", _summary_line(metrics))
     return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from .config import load_config
     from .run import run, summary_table
 
     cfg = load_config(args.config)
-    bars: list[tqdm] = []  # type: ignore[type-arg]
+    bars: list[Any] = []
 
     def progress(label: str, total: int):  # type: ignore[no-untyped-def]
-        bar = tqdm(total=total, desc=label, unit="step", disable=args.quiet or None, leave=True)
+        bar = _bar(total, label, args)
         bars.append(bar)
 
         def advance(n: int) -> None:
@@ -187,7 +226,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if (out / "comparison.json").exists() and not args.force:
         raise TunnelgraphError(f"{out}: already holds a comparison (use --force to replace it)")
-    _, md = compare(cfg, root, out, ablation=args.ablation)
+    check_output_dir(out, "--out")
+    with folder_lock(out, "--out"):
+        _, md = compare(cfg, root, out, ablation=args.ablation)
     sys.stdout.write(md)
     return 0
 
@@ -207,11 +248,20 @@ def build_parser() -> argparse.ArgumentParser:
         "Every verb takes a YAML config; `tunnelgraph dump-config` prints every key with its "
         "default.",
     )
+    p.add_argument("--version", action="version", version=f"tunnelgraph {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    # -v / -q after the verb as well; SUPPRESS keeps a verb from resetting the global flags
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS)
+    common.add_argument(
+        "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress output"
+    )
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     s = sub.add_parser(
         "simulate",
+        parents=[common],
         help="simulate a survey (sensor level) into a survey folder",
         description="Simulate the two-UAV survey described by the config's "
         "`simulation` section and write a survey folder (manifest, frames.npz, "
@@ -222,11 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="replace an existing folder")
     s.add_argument("--seed", type=int, help="override simulation.seed")
     s.add_argument("--workers", type=int, help="override simulation.workers")
-    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
 
     d = sub.add_parser(
         "dump-config",
+        parents=[common],
         help="print a config with every default filled in",
         description="Print the resolved config (all keys, defaults filled) as "
         "YAML; without CONFIG, print the defaults.",
@@ -236,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fe = sub.add_parser(
         "frontend",
+        parents=[common],
         help="triangulate, register, stabilise, travel directions, telemetry priors",
         description="Run the front-end on a survey and write "
         "SURVEY/frontend/measurements.npz (+ summary.yaml).",
@@ -244,11 +295,11 @@ def build_parser() -> argparse.ArgumentParser:
     fe.add_argument("--survey", help="survey folder (default: the config's `survey`)")
     fe.add_argument("--force", action="store_true", help="recompute existing measurements")
     fe.add_argument("--workers", type=int, help="override frontend.workers")
-    fe.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     fe.set_defaults(func=_cmd_frontend)
 
     so = sub.add_parser(
         "solve",
+        parents=[common],
         help="estimate every cross-section pose with one method",
         description="Solve the survey with --method none (chaining, eq. 1/3), sequential "
         "(the paper's correction, eq. 5-10) or graph (the joint GTSAM graph) and write poses "
@@ -264,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     co = sub.add_parser(
         "compare",
+        parents=[common],
         help="every method on one survey, side by side (Table II), optional ablation",
         description="Solve and evaluate the survey with every method of the config's "
         "`solve.methods` (default none, sequential, graph), print the Table II-style comparison "
@@ -280,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser(
         "run",
+        parents=[common],
         help="config to report in one go: simulate, front-end, solve, evaluate, export, report",
         description="Simulate the config's survey (or read its `survey` folder), run the "
         "front-end, solve with every method of `solve.methods`, evaluate against ground truth "
@@ -290,11 +343,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("config", help="YAML config file")
     r.add_argument("--out", required=True, help="run folder")
     r.add_argument("--force", action="store_true", help="recompute every stage")
-    r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=_cmd_run)
 
     ev = sub.add_parser(
         "evaluate",
+        parents=[common],
         help="errors of a result against the survey's ground truth",
         description="Evaluate a result folder against the survey's ground truth and write "
         "metrics.json and pose_errors.csv into it.",
@@ -307,6 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fail(message: str) -> int:
+    print(f"tunnelgraph: error: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
@@ -316,8 +374,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except TunnelgraphError as exc:
-        print(f"tunnelgraph: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(str(exc))
+    except MemoryError:
+        return _fail(
+            f"{args.verb}: out of memory; make the survey smaller (tunnel.length, fps, "
+            "points_per_ring) or free memory. Files already written are intact"
+        )
+    except ImportError as exc:  # e.g. `ulimit -v` too small to map a compiled library
+        return _fail(f"{args.verb}: cannot load {exc.name or 'a library'} ({exc}); low memory?")
+    except OSError as exc:  # a file-system failure the checks up front could not foresee
+        where = exc.filename or args.verb
+        return _fail(f"{where}: {exc.strerror or exc}. Files already written are intact")
     except KeyboardInterrupt:
         print("tunnelgraph: interrupted", file=sys.stderr)
         return 130

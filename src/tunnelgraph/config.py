@@ -1,6 +1,7 @@
 """Typed configuration: one pydantic model per stage, nested exactly like the YAML.
 
-`load_config(path)` reads YAML with `yaml.safe_load`, validates it (unknown keys are errors)
+`load_config(path)` reads YAML (safe loader; repeated keys are errors), validates it (unknown keys
+are errors)
 and resolves relative paths against the config file's folder. Any problem becomes a
 `ConfigError` whose one-line message names the file, the key path and what was expected.
 Units: metres, seconds, degrees where a field name says `_deg`, radians nowhere in configs.
@@ -15,15 +16,17 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import ConfigError
+from .io.yamlfile import DuplicateKeyError, load_yaml, yaml_error_text
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 
 
 class Model(BaseModel):
-    """Base: unknown keys are errors, instances are immutable."""
+    """Base: unknown keys are errors, instances are immutable, floats are finite (NaN and
+    infinity are refused wherever a number is asked for)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 # --- tunnel -------------------------------------------------------------------------------------
@@ -334,6 +337,35 @@ class RenderConfig(Model):
     grid_px: int = Field(24, ge=4, description="lining ray grid spacing (px)")
 
 
+BYTES_PER_LASER_POINT = 80  # simulator and front-end peak, measured: 1.1 GB for the paper survey
+
+
+def physical_memory_bytes() -> int:
+    """The machine's physical memory (bytes); a large number where it cannot be read."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 2**50
+
+
+def simulation_budget(sim: SimulationConfig) -> tuple[float, float]:
+    """(frames, peak bytes) a simulation will need, estimated from the config alone (the
+    timeline of `sim.simulate.plan_timeline`, two cameras' laser points per frame and, when
+    rendering, three frames of each camera in memory)."""
+    fl = sim.flight
+    cycles = max(1.0, -(-sim.tunnel.length // fl.cycle_length_m))
+    duration = cycles * 2 * fl.settle_s + sim.tunnel.length / fl.mean_speed_mps
+    duration += (cycles - 1) * fl.handoff_s
+    frames = duration * sim.measurement_camera.fps + 1
+    nbytes = frames * sim.laser.points_per_ring * 2 * BYTES_PER_LASER_POINT
+    if sim.render.enabled:
+        for cam in (sim.measurement_camera, sim.registration_camera):
+            nbytes += 3 * 4 * float(cam.width) * float(cam.height)
+    return frames, nbytes
+
+
 class SimulationConfig(Model):
     seed: int = Field(7, ge=0, description="seed of every random draw")
     tunnel: TunnelConfig = Field(default_factory=TunnelConfig)
@@ -350,6 +382,18 @@ class SimulationConfig(Model):
 
     @model_validator(mode="after")
     def _check(self) -> SimulationConfig:
+        frames, nbytes = simulation_budget(self)
+        ram = physical_memory_bytes()
+        if nbytes > ram:
+            raise ValueError(
+                f"the survey asked for is too large for this machine: {frames:.3g} frames "
+                f"x {self.laser.points_per_ring} laser points x 2 cameras need ~"
+                f"{nbytes / 2**30:.3g} GiB, this machine has {ram / 2**30:.3g} GiB "
+                "(keys: tunnel.length, flight.mean_speed_mps, flight.handoff_s, "
+                "flight.settle_s, measurement_camera.fps, laser.points_per_ring"
+                + (", measurement_camera.width/height" if self.render.enabled else "")
+                + ")"
+            )
         cycles = int(-(-self.tunnel.length // self.flight.cycle_length_m))
         need = cycles * self.landmarks.per_cycle
         have = aruco_dictionary_size(self.landmarks.dictionary) or 0
@@ -837,12 +881,11 @@ def load_config(path: str | Path) -> Config:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read config file ({exc})") from None
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
+    except DuplicateKeyError as exc:
+        raise ConfigError(f"{path}: {yaml_error_text(exc)}") from None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"{path}: {where}not valid YAML ({problem})") from None
+        raise ConfigError(f"{path}: not valid YAML ({yaml_error_text(exc)})") from None
     return parse_config(data, source=str(path), base=path.parent.resolve())
 
 

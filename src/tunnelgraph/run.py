@@ -8,14 +8,18 @@ bookkeeping):
    DIR/METHOD (poses NPZ/TUM/CSV, cloud PLY/LAS, metrics.json);
 4. report: DIR/report/{report.html, summary.md, *.png}.
 
-Re-running reuses a finished stage when its inputs are unchanged, and says so:
+Re-running reuses a finished stage when its inputs are unchanged and its outputs are intact, and
+says so (and why not, when it recomputes):
 - simulate: its key (SHA-256 of the `simulation` section) is in DIR/stages.yaml;
 - front-end: the survey's measurements are reused when they are newer than its frames and
   SURVEY/frontend/config.resolved.yaml holds this config's `frontend` section (whoever made
   them), otherwise recomputed;
 - solve METHOD: its key covers the `solve` and `evaluation` sections and the size and mtime of
   the measurements and the ground truth it read.
-A stage's key is removed from stages.yaml before the stage writes anything and written back
+A finished stage records [size, SHA-256] of every file it wrote beside its key; a missing or
+changed output means the stage is recomputed (the front-end's measurements, which
+`tunnelgraph frontend` may also write, are checked by content: NPZ CRCs, YAML parses).
+A stage's record is removed from stages.yaml before the stage writes anything and written back
 when it succeeds, so an interrupted stage never looks finished. `force` recomputes every stage.
 A failing stage raises; what earlier stages wrote stays (every file is atomic).
 """
@@ -36,7 +40,7 @@ import yaml
 
 from .config import Config, config_to_yaml
 from .errors import SurveyFormatError, TunnelgraphError
-from .io.atomic import write_text_atomic
+from .io.atomic import check_output_dir, folder_lock, write_text_atomic
 from .io.survey import TRUTH_NPZ
 from .records import MethodResult
 
@@ -95,33 +99,97 @@ def _no_progress(label: str, total: int) -> Callable[[int], None]:
     return lambda n: None
 
 
-class StageCache:
-    """The keys of the finished stages of a run folder (OUT/stages.yaml).
+def file_digest(path: Path) -> list[Any]:
+    """[size, SHA-256] of a file: what a finished stage records of each output."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return [path.stat().st_size, h.hexdigest()]
 
-    A stage's key is removed before the stage writes anything and written back when it
-    succeeds, so an interrupted stage never looks finished; starting a stage also forgets the
-    stages after it (a new survey invalidates its measurements and solves)."""
+
+def stage_outputs(folder: Path, skip: tuple[str, ...] = ()) -> list[Path]:
+    """Every file under `folder` (sorted), without hidden files and the sub-folders `skip`."""
+    return sorted(
+        p
+        for p in folder.rglob("*")
+        if p.is_file()
+        and not any(part.startswith(".") for part in p.relative_to(folder).parts)
+        and p.relative_to(folder).parts[0] not in skip
+    )
+
+
+def measurements_intact(root: Path) -> str | None:
+    """Why SURVEY/frontend cannot be reused as it is (a missing or damaged file), or None.
+    The front-end folder may be written by `tunnelgraph frontend` as well as by `run`, so it
+    is checked by content: every NPZ member's CRC and the YAML records parse."""
+    import zipfile
+
+    folder = root / "frontend"
+    for name in ("measurements.npz", "summary.yaml", "config.resolved.yaml"):
+        if not (folder / name).is_file():
+            return f"{folder / name} is missing"
+    try:
+        with zipfile.ZipFile(folder / "measurements.npz") as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"{folder / 'measurements.npz'} is damaged ({exc})"
+    if bad is not None:
+        return f"{folder / 'measurements.npz'}: {bad} is damaged (CRC)"
+    try:
+        yaml.safe_load((folder / "summary.yaml").read_text())
+    except (yaml.YAMLError, OSError, UnicodeDecodeError):
+        return f"{folder / 'summary.yaml'} is damaged"
+    return None
+
+
+class StageCache:
+    """What the finished stages of a run folder were made from and what they wrote
+    (OUT/stages.yaml): per stage its key and [size, SHA-256] of every output file.
+
+    A stage is reused only when its key matches and every recorded output is still there
+    with the same bytes; otherwise it is recomputed, with a log line saying why. A stage's
+    record is removed before the stage writes anything and written back when it succeeds, so
+    an interrupted stage never looks finished; starting a stage also forgets the stages after
+    it (a new survey invalidates its measurements and solves)."""
 
     ORDER = ("simulate", "frontend", "solve")
 
-    def __init__(self, path: Path, force: bool) -> None:
-        self.path, self.force = path, force
-        self.stamps: dict[str, str] = {}
-        if path.exists() and not force:
+    def __init__(self, out: Path, force: bool) -> None:
+        self.out, self.path, self.force = out, out / STAGES, force
+        self.stamps: dict[str, Any] = {}
+        if self.path.exists() and not force:
             try:
-                self.stamps = dict(yaml.safe_load(path.read_text()) or {})
-            except yaml.YAMLError as exc:
-                raise SurveyFormatError(f"{path}: not YAML ({exc}); use --force") from None
+                stamps = yaml.safe_load(self.path.read_text()) or {}
+            except (yaml.YAMLError, UnicodeDecodeError):
+                log.info("%s: unreadable, every stage is recomputed", self.path)
+                stamps = {}
+            if isinstance(stamps, dict):
+                self.stamps = {k: v for k, v in stamps.items() if isinstance(v, dict)}
 
     def _save(self) -> None:
         write_text_atomic(self.path, yaml.safe_dump(self.stamps, sort_keys=True))
 
-    def fresh(self, stage: str, key: str, exists: bool) -> bool:
-        """The stage finished with this key and its output exists (and no --force)."""
-        ok = exists and not self.force and self.stamps.get(stage) == key
-        if ok:
-            log.info("%s: reusing the finished stage (same inputs; --force recomputes)", stage)
-        return ok
+    def fresh(self, stage: str, key: str) -> bool:
+        """The stage finished with this key and its outputs are as it wrote them."""
+        rec = self.stamps.get(stage)
+        if self.force or rec is None or rec.get("key") != key:
+            return False
+        outputs = rec.get("outputs")
+        if not isinstance(outputs, dict) or not outputs:
+            return False
+        for name, want in sorted(outputs.items()):
+            path = self.out / name
+            why = None
+            if not path.is_file():
+                why = "is missing"
+            elif path.stat().st_size != want[0] or file_digest(path) != list(want):
+                why = "changed since the stage wrote it"
+            if why:
+                log.info("%s: recomputing, %s %s", stage, path, why)
+                return False
+        log.info("%s: reusing the finished stage (same inputs; --force recomputes)", stage)
+        return True
 
     def starting(self, stage: str) -> None:
         head = stage.split()[0]
@@ -131,8 +199,9 @@ class StageCache:
                 del self.stamps[k]
         self._save()
 
-    def done(self, stage: str, key: str) -> None:
-        self.stamps[stage] = key
+    def done(self, stage: str, key: str, outputs: list[Path]) -> None:
+        files = {p.relative_to(self.out).as_posix(): file_digest(p) for p in outputs}
+        self.stamps[stage] = {"key": key, "outputs": files}
         self._save()
 
 
@@ -145,12 +214,16 @@ def run(
 ) -> RunResult:
     """Config to report: survey, front-end, solve every method, report (module doc)."""
     out = Path(out)
-    cache = StageCache(out / STAGES, force)
-    result = RunResult(out / "survey")
-    root = _survey_stage(cfg, name, out, cache, result, progress)
-    _frontend_stage(cfg, root, cache, result, progress, force)
-    results = _solve_stage(cfg, root, out, cache, result, progress)
-    _report_stage(cfg, root, out, results, result)
+    check_output_dir(out, "--out")
+    if cfg.survey is not None:
+        check_output_dir(Path(cfg.survey) / "frontend", "the survey's front-end folder")
+    with folder_lock(out, "the run folder"):
+        cache = StageCache(out, force)
+        result = RunResult(out / "survey")
+        root = _survey_stage(cfg, name, out, cache, result, progress)
+        _frontend_stage(cfg, root, cache, result, progress, force)
+        results = _solve_stage(cfg, root, out, cache, result, progress)
+        _report_stage(cfg, root, out, results, result)
     return result
 
 
@@ -171,13 +244,13 @@ def _survey_stage(
     else:
         root = out / "survey"
         k_sim = _key("simulate", _dump(cfg.simulation))
-        if cache.fresh("simulate", k_sim, (root / "survey.yaml").exists()):
+        if cache.fresh("simulate", k_sim):
             result.stages.append(["simulate", "reused", "0.0"])
         else:
             cache.starting("simulate")
             n = int(plan_timeline(cfg.simulation).duration * cfg.simulation.measurement_camera.fps)
             simulate_survey(cfg, root, name, True, progress("simulate", n + 1))
-            cache.done("simulate", k_sim)
+            cache.done("simulate", k_sim, stage_outputs(root, skip=("frontend",)))
             result.stages.append(["simulate", "ran", f"{time.perf_counter() - t0:.1f}"])
     result.survey = root
     return root
@@ -200,11 +273,14 @@ def _frontend_stage(
 
     t0 = time.perf_counter()
     meas = root / "frontend" / "measurements.npz"
-    if not force and _frontend_matches(root, cfg):
+    damage = measurements_intact(root) if meas.exists() else None
+    if damage:
+        log.info("frontend: recomputing, %s", damage)
+    elif not force and _frontend_matches(root, cfg):
         log.info("frontend: reusing the survey's measurements (same front-end config)")
         result.stages.append(["frontend", "reused", "0.0"])
         return
-    if meas.exists():
+    elif meas.exists():
         log.info("frontend: replacing %s (other front-end config or inputs)", meas)
     cache.starting("frontend")
     survey = load_survey(root)
@@ -233,14 +309,14 @@ def _solve_stage(
         folder = out / method
         k_m = _key(k_in, method, _dump(solve_cfg), _dump(cfg.evaluation))
         stage = f"solve {method}"
-        if cache.fresh(stage, k_m, (folder / "poses.npz").exists()):
+        if cache.fresh(stage, k_m):
             r = read_method(folder, method)
             result.stages.append([stage, "reused", "0.0"])
         else:
             cache.starting(stage)
             inputs = inputs or load_inputs(root)
             r = solve_survey(cfg, inputs, method, folder)
-            cache.done(stage, k_m)
+            cache.done(stage, k_m, stage_outputs(folder))
             result.stages.append([stage, "ran", f"{time.perf_counter() - t0:.1f}"])
         result.metrics[method] = r.metrics or {}
         results.append(r)

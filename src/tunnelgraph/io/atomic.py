@@ -18,6 +18,8 @@ from typing import IO
 
 import numpy as np
 
+from ..errors import TunnelgraphError
+
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
@@ -100,3 +102,60 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
 def write_npz_atomic(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Path:
     """Write `arrays` as a deterministic NPZ file, atomically."""
     return write_bytes_atomic(path, npz_bytes(arrays))
+
+
+def check_output_dir(path: str | Path, what: str) -> Path:
+    """Raise a one-line TunnelgraphError unless `path` is, or can become, a writable folder.
+
+    Checked before any work starts, without writing anything that stays: `path` (and every
+    existing parent) must be a folder, not a file, and the nearest existing one must accept a
+    new file (probed by creating and removing a temporary file, which also catches read-only
+    file systems and pseudo file systems like /proc, whatever the permission bits say)."""
+    path = Path(path)
+    probe = path
+    while not probe.exists():
+        if probe.is_symlink():  # dangling link
+            raise TunnelgraphError(f"{probe}: {what} is a broken symbolic link")
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        where = "is a file" if probe == path else f"cannot be created: {probe} is a file"
+        raise TunnelgraphError(f"{path}: {what} {where}, not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tunnelgraph-probe.", dir=probe)
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise TunnelgraphError(f"{path}: {what} is not writable ({probe}: {reason})") from None
+    os.close(fd)
+    os.unlink(tmp)
+    return path
+
+
+@contextmanager
+def folder_lock(folder: str | Path, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on `folder` (FOLDER/.tunnelgraph.lock, with the holder's pid)
+    for the block; a second process gets a one-line TunnelgraphError naming the holder.
+
+    The lock is an advisory `flock`: the kernel releases it when the holder exits, however it
+    exits (SIGKILL included), so a stale lock file never blocks a later run."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / ".tunnelgraph.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+            raise TunnelgraphError(
+                f"{folder}: {what} is in use by another tunnelgraph process (pid {holder}); "
+                "wait for it to finish or stop it"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        yield
+    finally:
+        os.close(fd)

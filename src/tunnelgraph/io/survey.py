@@ -31,6 +31,7 @@ from ..config import aruco_dictionary_size
 from ..errors import SurveyFormatError
 from ..records import TRUTH_ARRAYS, CycleInfo, Frames, LaserPlane, Survey, Truth
 from .atomic import npz_bytes, write_bytes_atomic
+from .yamlfile import DuplicateKeyError, load_yaml, yaml_error_text
 
 FORMAT_VERSION = 1
 MANIFEST = "survey.yaml"
@@ -335,15 +336,15 @@ def _check_frames(
 
 def _read_yaml(path: Path) -> Any:
     try:
-        return yaml.safe_load(path.read_text(encoding="utf-8"))
+        return load_yaml(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SurveyFormatError(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SurveyFormatError(f"{path}: cannot read ({exc})") from None
+    except DuplicateKeyError as exc:
+        raise SurveyFormatError(f"{path}: {yaml_error_text(exc)}") from None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}: " if mark else ""
-        raise SurveyFormatError(f"{path}: {where}not valid YAML") from None
+        raise SurveyFormatError(f"{path}: not valid YAML ({yaml_error_text(exc)})") from None
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
