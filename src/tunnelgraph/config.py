@@ -16,7 +16,6 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import ConfigError
-from .io.yamlfile import DuplicateKeyError, load_yaml, yaml_error_text
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -880,6 +879,8 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(f"{path}: config file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read config file ({exc})") from None
+    from .io.yamlfile import DuplicateKeyError, load_yaml, yaml_error_text  # keeps io unloaded
+
     try:
         data = load_yaml(text)
     except DuplicateKeyError as exc:
