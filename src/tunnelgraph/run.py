@@ -216,6 +216,9 @@ def run(
     out = Path(out)
     check_output_dir(out, "--out")
     if cfg.survey is not None:
+        from .io.survey import load_survey
+
+        load_survey(cfg.survey)  # a damaged survey fails here, before anything is written
         check_output_dir(Path(cfg.survey) / "frontend", "the survey's front-end folder")
     with folder_lock(out, "the run folder"):
         cache = StageCache(out, force)

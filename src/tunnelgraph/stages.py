@@ -87,6 +87,9 @@ def simulate_survey(
     return dataclasses.replace(sim, survey=survey)
 
 
+MIN_SECTIONS = 2  # cross-section frames a survey needs (one section has no travel direction)
+
+
 def frontend_survey(
     cfg: Config,
     survey: Survey,
@@ -117,7 +120,19 @@ def frontend_survey(
         ex = extract_media(survey, cfg.frontend.media, cfg.frontend.workers, media_progress)
         survey = dataclasses.replace(survey, frames=ex.frames)
         record = media_record(ex)
+    sections = int(np.count_nonzero((survey.frames.section > 0) & survey.frames.laser_on))
+    if sections < MIN_SECTIONS:
+        raise TunnelgraphError(
+            f"{survey.root}: frames: {sections} cross-section frame(s) with the laser on; "
+            f"a survey needs at least {MIN_SECTIONS}"
+        )
     m = run_frontend(survey, settings_from_config(cfg.frontend), progress=progress)
+    if not m.raw.ok.any():
+        raise TunnelgraphError(
+            f"{survey.root}: frames: no frame registered (0 of {survey.frames.n}): the "
+            "registration camera's laser pixels give no pose, so there is nothing to solve; "
+            "nothing was written"
+        )
     resolved = cfg.model_copy(update={"survey": Path(survey.root)})
     write_measurements(survey.root, m, config_to_yaml(resolved))
     media_yaml = Path(survey.root) / "frontend" / "media.yaml"
@@ -260,7 +275,13 @@ def load_inputs(root: str | Path) -> SurveyInputs:
     """The survey, its front-end measurements and (when present) its ground truth."""
     survey = load_survey(root)
     truth = load_truth(root) if has_truth(root) else None
-    return SurveyInputs(survey, load_solve_input(survey), truth)
+    data = load_solve_input(survey)
+    if not data.raw.ok.any():
+        raise TunnelgraphError(
+            f"{Path(root) / 'frontend' / 'measurements.npz'}: raw_status: no frame registered "
+            f"(0 of {data.raw.ok.size}): nothing to solve"
+        )
+    return SurveyInputs(survey, data, truth)
 
 
 def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path) -> MethodResult:

@@ -28,6 +28,7 @@ Metrics (schema in `METRICS_SCHEMA`, pinned by a test; see docs/metrics.md)
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +40,7 @@ from ..records import DirectionWindow, FrontendResult, LaserPlane, Solution, Sur
 from ..tunnel import Alignment, Bump, Profile, Tunnel
 
 Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 AXES = ("lateral", "vertical", "axial")
@@ -49,7 +51,15 @@ METRICS_SCHEMA: dict[str, tuple[str, ...]] = {
     "survey": (),
     "variant": (),
     "frames_with_pose": (),
-    "checkpoint_error_mm": ("lateral", "vertical", "axial", "norm", "n_sections", "markers"),
+    "checkpoint_error_mm": (
+        "lateral",
+        "vertical",
+        "axial",
+        "norm",
+        "n_sections",
+        "markers",
+        "uncovered",
+    ),
     "direction_angle_deg": ("mean", "std", "n", "variant", "by_variant"),
     "pose_error_mm": ("rms", "max", "final", "lateral", "vertical", "axial"),
     "rotation_error_deg": ("rms", "max", "final"),
@@ -117,6 +127,14 @@ def checkpoint_errors(
     pts = np.asarray(t.checkpoint_points, float)  # (S, A, 3)
     S, A = pts.shape[:2]
     true_wTp = t.wTp[sol_frames]
+    if true_wTp.shape[0] == 0:  # no section has a pose: every checkpoint is uncovered
+        out: dict[str, Any] = {a: _stats(np.zeros(0)) for a in (*AXES, "norm")}
+        uncovered = [
+            {"section": i, "chainage_m": float(c), "plane_distance_mm": None}
+            for i, c in enumerate(t.checkpoint_chainage)
+        ]
+        log.warning("evaluation: no section has a pose, so no checkpoint is covered")
+        return out | {"n_sections": 0, "markers": [], "uncovered": uncovered}
     dist = plane_distances(t.laser, true_wTp, pts.reshape(-1, 3))  # (S*A, K)
     best = np.argmin(dist, axis=1)
     Rs = start_frame_rotation(t)
@@ -142,11 +160,30 @@ def checkpoint_errors(
         )
     per_section = np.abs(err).reshape(S, A, 3).mean(axis=1) * 1e3  # (S, 3)
     covered = np.array([m["covered"] for m in markers]).reshape(S, A).all(axis=1)
-    out: dict[str, Any] = {a: _stats(per_section[covered, i]) for i, a in enumerate(AXES)}
+    out = {a: _stats(per_section[covered, i]) for i, a in enumerate(AXES)}
     norm = np.linalg.norm(err, axis=1).reshape(S, A).mean(axis=1) * 1e3
     out["norm"] = _stats(norm[covered])
     out["n_sections"] = int(covered.sum())
     out["markers"] = markers
+    # sections whose markers no estimated laser plane passes within the distance: listed,
+    # never dropped silently (their errors are not in the statistics)
+    out["uncovered"] = [
+        {
+            "section": int(i),
+            "chainage_m": float(t.checkpoint_chainage[i]),
+            "plane_distance_mm": max(m["plane_distance_mm"] for m in markers[i * A : (i + 1) * A]),
+        }
+        for i in np.flatnonzero(~covered)
+    ]
+    if out["uncovered"]:
+        log.warning(
+            "evaluation: %d of %d checkpoint sections are not covered by any ring within "
+            "%.0f mm (chainage %s m); their errors are left out",
+            len(out["uncovered"]),
+            S,
+            settings.max_checkpoint_distance_m * 1e3,
+            ", ".join(f"{u['chainage_m']:.2f}" for u in out["uncovered"]),
+        )
     return out
 
 

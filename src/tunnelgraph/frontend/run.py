@@ -15,6 +15,7 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 from .. import geometry as geo
 from ..cameras import FisheyeCamera
 from ..config import FrontendConfig
-from ..errors import TunnelgraphError
+from ..errors import TelemetryError, TunnelgraphError
 from ..records import (
     STATUS_CODES,
     DirectionWindow,
@@ -45,6 +46,9 @@ from .landmarks import (
 from .lightsection import LightSectionSettings, cross_section
 from .registration import RegistrationResult, RegistrationSettings, initial_guess, register
 from .telemetry import TelemetryNoise, estimate_clock_offset, telemetry_priors
+
+if TYPE_CHECKING:
+    from ..io.tlog import TelemetryLog
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -326,18 +330,39 @@ def _camera_speed(survey: Survey, res: FrontendResult, window_s: float = 1.0) ->
     return np.where(ok, v, np.nan)
 
 
-def _telemetry(
-    survey: Survey, res: FrontendResult, settings: FrontendSettings
-) -> tuple[dict[str, TelemetryPriors], dict[str, str]]:
+def _read_logs(survey: Survey, settings: FrontendSettings) -> dict[str, TelemetryLog]:
+    """Every telemetry log of the survey, read (and so validated) before any registration."""
     from ..io.tlog import read_tlog
 
+    if not (settings.telemetry and survey.telemetry):
+        return {}
+    span = float(survey.frames.time[-1] - survey.frames.time[0])
+    logs = {}
+    for uav, path in survey.telemetry.items():
+        lg = read_tlog(path).log
+        for stream, t in (("ATTITUDE", lg.attitude_t), ("LOCAL_POSITION_NED", lg.position_t)):
+            covered = float(t[-1] - t[0]) if t.size > 1 else 0.0
+            if covered < span:
+                raise TelemetryError(
+                    f"{path}: {stream}: {t.size} messages over {covered:.1f} s, shorter than "
+                    f"the survey's {span:.1f} s of frames (a truncated or wrong log?)"
+                )
+        logs[uav] = lg
+    return logs
+
+
+def _telemetry(
+    survey: Survey,
+    res: FrontendResult,
+    settings: FrontendSettings,
+    logs: dict[str, TelemetryLog],
+) -> tuple[dict[str, TelemetryPriors], dict[str, str]]:
     f = survey.frames
     priors: dict[str, TelemetryPriors] = {}
     source: dict[str, str] = {}
     speed = _camera_speed(survey, res)
     overrides = dict(settings.clock_offsets)
-    for uav, path in survey.telemetry.items():
-        lg = read_tlog(path).log
+    for uav, lg in logs.items():
         bTc = survey.bTp if uav == "measurement" else survey.bTq
         offset = overrides.get(uav, survey.telemetry_clock_offset_s.get(uav))
         if offset is not None:
@@ -373,6 +398,7 @@ def run_frontend(
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
     f = survey.frames
+    logs = _read_logs(survey, settings)  # a bad log fails here, not after the registrations
     rays = registration_rays(survey)
     raw = run_tracking(
         survey, rays, settings.lightsection, settings.registration, settings.tracking, progress
@@ -400,8 +426,8 @@ def run_frontend(
     t3 = time.perf_counter()
     tele: dict[str, TelemetryPriors] = {}
     source: dict[str, str] = {}
-    if settings.telemetry and survey.telemetry:
-        tele, source = _telemetry(survey, raw, settings)
+    if logs:
+        tele, source = _telemetry(survey, raw, settings, logs)
     secs["telemetry"] = time.perf_counter() - t3
     secs["total"] = time.perf_counter() - t0
     return Measurements(raw, stab, stab_ok, s_r, t_r, obs, lm_rays, directions, tele, source, secs)

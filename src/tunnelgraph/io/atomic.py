@@ -138,24 +138,42 @@ def folder_lock(folder: str | Path, what: str) -> Iterator[None]:
     for the block; a second process gets a one-line TunnelgraphError naming the holder.
 
     The lock is an advisory `flock`: the kernel releases it when the holder exits, however it
-    exits (SIGKILL included), so a stale lock file never blocks a later run."""
+    exits (SIGKILL included), so a stale lock file never blocks a later run. On a normal exit
+    the lock file is removed, and so is `folder` when this call created it and it stayed
+    empty: a command that fails before writing leaves nothing behind."""
     import fcntl
 
     folder = Path(folder)
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     lock = folder / ".tunnelgraph.lock"
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
-    try:
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+            os.close(fd)
             raise TunnelgraphError(
                 f"{folder}: {what} is in use by another tunnelgraph process (pid {holder}); "
                 "wait for it to finish or stop it"
             ) from None
+        try:  # the holder before us may have removed the file after we opened it
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
         yield
     finally:
+        lock.unlink(missing_ok=True)  # while holding it: a waiter re-checks the inode
         os.close(fd)
+        if created:
+            try:
+                folder.rmdir()  # only when empty
+            except OSError:
+                pass

@@ -425,6 +425,8 @@ def load_survey(root: str | Path) -> Survey:
     if size <= 0:
         raise r.fail("landmarks.marker_size", "must be positive")
     frames_name = r.get("files.frames", str)
+    if not (root / frames_name).is_file():
+        raise r.fail("files.frames", f"{root / frames_name}: file not found")
     frames = _check_frames(
         str(root / frames_name), _read_npz(root / frames_name), tuple(cycles), str(mpath)
     )

@@ -260,6 +260,16 @@ def summary_rows(results: list[MethodResult]) -> list[list[str]]:
     return rows
 
 
+def uncovered_rows(results: list[MethodResult]) -> list[list[str]]:
+    """Rows (method, section, chainage m, nearest ring mm) of the uncovered checkpoints."""
+    rows = []
+    for r in results:
+        for u in ((r.metrics or {}).get("checkpoint_error_mm") or {}).get("uncovered", []):
+            d = u["plane_distance_mm"]
+            rows.append([r.name, str(u["section"]), f"{u['chainage_m']:.2f}", fmt(d, 0)])
+    return rows
+
+
 TABLE_HEAD = ["method", "lateral mm", "vertical mm", "axial mm", "pose RMS mm", "solve s"]
 
 
@@ -322,6 +332,12 @@ def write_report(
         "<h2>Checkpoint error (Table II)</h2>",
         _html_table(TABLE_HEAD, rows),
     ]
+    uncovered = uncovered_rows(results)
+    if uncovered:
+        parts += [
+            "<p>Checkpoint sections no ring covers (left out of the statistics above):</p>",
+            _html_table(["method", "section", "chainage m", "nearest ring mm"], uncovered),
+        ]
     if calib:
         parts += ["<h2>Graph calibration estimates</h2>", _html_table(["", "value"], calib)]
     tests = [r for r in results if r.model_test]
@@ -362,6 +378,9 @@ def write_report(
     write_text_atomic(rep / "report.html", "\n".join(parts))
     md = ["# tunnelgraph run summary", "", "| " + " | ".join(TABLE_HEAD) + " |"]
     md += ["|" + "---|" * len(TABLE_HEAD)] + ["| " + " | ".join(r) + " |" for r in rows]
+    if uncovered:
+        md += ["", "Checkpoint sections no ring covers (left out of the statistics):", ""]
+        md += [f"- {m}: section {i} at {c} m (nearest ring {d} mm)" for m, i, c, d in uncovered]
     md += [""] + [f"![{t}]({n})" for n, t in FIGURES] + [""]
     write_text_atomic(rep / "summary.md", "\n".join(md))
     return rep / "report.html"
