@@ -23,33 +23,37 @@ LINE_EVERY_S = 10.0  # progress line interval when stderr is not a terminal
 
 
 class _LineProgress:
-    """Progress for a non-terminal stderr (logs, CI, nohup): one log line every
-    LINE_EVERY_S seconds and one at the end, instead of a bar or silence."""
+    """Progress for a non-terminal stderr (logs, CI, nohup): a log line every LINE_EVERY_S
+    seconds while the stage runs (from a timer thread, so a stage whose work arrives in large
+    pieces is not silent either) and one at the end, instead of a bar or silence."""
 
     def __init__(self, total: int, desc: str) -> None:
+        import threading
+
         self.total, self.desc, self.n = total, desc, 0
-        self.t0 = self.last = time.monotonic()
+        self.t0 = time.monotonic()
+        self._stop = threading.Event()
+        self._thread = None
+        if total:
+            self._thread = threading.Thread(target=self._beat, daemon=True)
+            self._thread.start()
+
+    def _beat(self) -> None:
+        while not self._stop.wait(max(LINE_EVERY_S, 0.05)):
+            pct = 100.0 * self.n / max(self.total, 1)
+            elapsed = time.monotonic() - self.t0
+            log.info("%s: %d/%d (%.0f %%, %.0f s)", self.desc, self.n, self.total, pct, elapsed)
 
     def update(self, n: int = 1) -> None:
         self.n += n
-        now = time.monotonic()
-        if now - self.last >= LINE_EVERY_S:
-            self.last = now
-            pct = 100.0 * self.n / max(self.total, 1)
-            log.info(
-                "%s: %d/%d (%.0f %%, %.0f s)", self.desc, self.n, self.total, pct, now - self.t0
-            )
 
     def close(self) -> None:
-        if self.total and self.n:
-            log.info(
-                "%s: %d/%d done in %.1f s",
-                self.desc,
-                self.n,
-                self.total,
-                time.monotonic() - self.t0,
-            )
-        self.total = 0  # close once
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+            secs = time.monotonic() - self.t0
+            log.info("%s: %d/%d done in %.1f s", self.desc, self.n, self.total, secs)
 
     def __enter__(self) -> _LineProgress:
         return self
