@@ -197,3 +197,15 @@ def test_corrupt_chapter_is_named(rendered, tmp_path):
     assert main(["frontend", str(cfg), "--survey", str(root), "-q"]) == 2
     assert (root / "survey.yaml").read_bytes() == before
     assert not (root / "frontend" / "measurements.npz").exists()
+
+
+def test_a_truncated_chapter_fails_at_indexing_before_any_extraction(rendered, tmp_path):
+    """Issue 16, item 5: media are validated before the first expensive stage."""
+    from tunnelgraph.errors import SurveyFormatError
+
+    root = tmp_path / "survey"
+    shutil.copytree(rendered, root)
+    chapter = sorted((root / "media" / "measurement").iterdir())[0]
+    chapter.write_bytes(chapter.read_bytes()[: chapter.stat().st_size * 2 // 3])
+    with pytest.raises(SurveyFormatError, match=str(chapter)):
+        index_media(root / "media" / "measurement")

@@ -59,9 +59,19 @@ def _video_count(path: Path) -> int:
     if not cap.isOpened():
         raise SurveyFormatError(f"{path}: cannot open the video")
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    cap.release()
     if n <= 0:
+        cap.release()
         raise SurveyFormatError(f"{path}: the video has no frames")
+    # The container's count comes from its header: decode the last frame too, so that a
+    # truncated or damaged file fails here, before any extraction work, not halfway through.
+    cap.set(cv2.CAP_PROP_POS_FRAMES, n - 1)
+    ok, _ = cap.read()
+    cap.release()
+    if not ok:
+        raise SurveyFormatError(
+            f"{path}: cannot decode frame {n - 1}, the last of the {n} its header announces "
+            "(truncated or damaged video?)"
+        )
     return n
 
 
