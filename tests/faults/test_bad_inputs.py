@@ -149,6 +149,8 @@ BAD_YAML = {
     "absurd-render": "simulation: {render: {enabled: true}, measurement_camera: "
     "{width: 10000000, height: 10000000}}\n",
     "infinite-length": "simulation: {tunnel: {length: .inf}}\n",
+    "infinite-pixel-noise": "simulation: {measurement_camera: {pixel_noise_px: .inf}}\n",
+    "minus-infinite-offset": "simulation: {flight: {start_chainage_m: -.inf}}\n",
     "nan-seed": "simulation: {seed: .nan}\n",
     "negative-seed": "simulation: {seed: -1}\n",
     "unknown-method": "solve: {methods: [bogus]}\n",

@@ -137,6 +137,19 @@ def test_out_of_memory_is_one_line_at_the_cli(tmp_path, capsys, monkeypatch):
     assert "out of memory" in _one_error_line(capsys)
 
 
+def test_a_library_that_cannot_load_is_one_line_at_the_cli(tmp_path, capsys, monkeypatch):
+    """What `ulimit -v` does to a compiled module's import, as one line, not a traceback."""
+    import tunnelgraph.config as config
+
+    def cannot_map(*a, **k):
+        raise ImportError("failed to map segment from shared object", name="_pydantic_core")
+
+    monkeypatch.setattr(config, "load_config", cannot_map)
+    assert main(["run", str(_cfg(tmp_path)), "--out", str(tmp_path / "o")]) == 2
+    line = _one_error_line(capsys)
+    assert "_pydantic_core" in line and "low memory" in line
+
+
 def test_version_and_verbosity_after_the_verb(tmp_path, capsys):
     from tunnelgraph import __version__
 
