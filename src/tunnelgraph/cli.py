@@ -159,6 +159,11 @@ def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
     from .evaluation.tables import cell, checkpoint_stats
 
     parts = [f"{a} {cell(*v)}" for a, v in checkpoint_stats(m).items() if v[0] is not None]
+    if not parts:
+        return (
+            f"{m['method']}: no checkpoint section is covered by a ring, so no checkpoint "
+            "error (metrics.json: checkpoint_error_mm.uncovered)"
+        )
     return f"{m['method']}: checkpoint error (mm) " + ", ".join(parts)
 
 

@@ -70,6 +70,21 @@ def test_one_cycle_solves_and_lists_the_checkpoints_no_ring_covers(tmp_path, cap
         assert "not covered by any ring" in caplog.text
 
 
+def test_no_covered_checkpoint_is_said_plainly(tmp_path, caplog):
+    """A survey that ends before its first covered checkpoint: the solve succeeds and says
+    there is no checkpoint error to give, instead of an empty summary."""
+    root = cut_sample(tmp_path / "s", 40)
+    cfg = _cfg(tmp_path)
+    assert main(["frontend", str(cfg), "--survey", str(root), "-q"]) == 0
+    out = tmp_path / "g"
+    with caplog.at_level(logging.INFO):
+        argv = ["solve", str(cfg), "--survey", str(root), "--method", "none", "--out", str(out)]
+        assert main(argv) == 0
+    assert "no checkpoint section is covered by a ring" in caplog.text
+    ck = json.loads((out / "metrics.json").read_text())["checkpoint_error_mm"]
+    assert ck["n_sections"] == 0 and len(ck["uncovered"]) == 3
+
+
 def test_a_bad_log_fails_before_any_registration(tmp_path, capsys, monkeypatch):
     import tunnelgraph.frontend.run as fr
 
