@@ -118,6 +118,49 @@ class OcclusionConfig(Model):
     max_deg: Pos = Field(20.0, description="longest occluded arc (deg of ring)")
 
 
+class FaultConfig(Model):
+    """Registration-camera faults on a fraction of frames (issue 16, item 9; off by default).
+
+    On a faulty frame the registration camera sees (a) a second bright laser ring, as a
+    reflection of the sheet on a wet lining or a stray second ring would draw it: the ring
+    the laser would cast from an emitter displaced along its plane normal (and optionally
+    across it), traced on the true lining; and (b) a large occluded arc of the true ring. The
+    front-end's registration then runs on these pixels unchanged; whether it converges to the
+    wrong ring is up to the estimator. Faulty frames come in bursts of `burst_frames`
+    consecutive frames; each burst is faulty with probability `fraction` (seeded, drawn on
+    their own stream: the other frames' pixels are those of the survey without faults). Only
+    the pixel lists model faults, not the rendered frames."""
+
+    fraction: float = Field(
+        0.0, ge=0, le=1, description="probability that a burst of frames is faulty; 0 = off"
+    )
+    burst_frames: int = Field(1, ge=1, description="consecutive frames sharing one fault")
+    ghost_axial_m: tuple[NonNeg, NonNeg] = Field(
+        (0.1, 0.25),
+        description="range of the second ring's emitter offset along the laser-plane normal "
+        "(m; the sign drawn at random per burst)",
+    )
+    ghost_lateral_m: NonNeg = Field(
+        0.0, description="largest offset of that emitter across the plane normal (m)"
+    )
+    ghost_visible: float = Field(
+        1.0, ge=0, le=1, description="fraction of the second ring's samples that are lit"
+    )
+    occluded_deg: tuple[NonNeg, NonNeg] = Field(
+        (180.0, 270.0),
+        description="range of the one arc of the true ring hidden on a faulty frame (deg of "
+        "ring; 0 = none)",
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> FaultConfig:
+        if self.ghost_axial_m[0] > self.ghost_axial_m[1]:
+            raise ValueError("ghost_axial_m must be (min, max)")
+        if self.occluded_deg[0] > self.occluded_deg[1] or self.occluded_deg[1] > 360:
+            raise ValueError("occluded_deg must be (min, max) within 0-360")
+        return self
+
+
 class RegistrationCameraConfig(Model):
     width: int = Field(2720, gt=0, description="image width (px)")
     height: int = Field(1530, gt=0, description="image height (px)")
@@ -130,6 +173,10 @@ class RegistrationCameraConfig(Model):
     spurious_fraction: NonNeg = Field(0.03, description="spurious pixels per true laser pixel")
     occlusion: OcclusionConfig = Field(default_factory=OcclusionConfig, description="occlusion")
     pitch_deg: float = Field(3.0, ge=-45, le=45, description="camera pitch up on its gimbal (deg)")
+    faults: FaultConfig = Field(
+        default_factory=FaultConfig,
+        description="a second laser ring and large occlusions on a fraction of frames (off)",
+    )
 
 
 class BlinkConfig(Model):
@@ -350,6 +397,11 @@ class SimulationConfig(Model):
 
     @model_validator(mode="after")
     def _check(self) -> SimulationConfig:
+        if self.registration_camera.faults.fraction > 0 and self.render.enabled:
+            raise ValueError(
+                "registration_camera.faults are simulated in the pixel lists only; switch "
+                "render.enabled off or set faults.fraction to 0"
+            )
         cycles = int(-(-self.tunnel.length // self.flight.cycle_length_m))
         need = cycles * self.landmarks.per_cycle
         have = aruco_dictionary_size(self.landmarks.dictionary) or 0
@@ -681,9 +733,55 @@ class NoiseModelConfig(Model):
     )
 
 
+GncKind = Literal[
+    "registration",
+    "landmark_corners",
+    "travel",
+    "odometry_measurement",
+    "odometry_registration",
+    "gravity",
+]
+
+
+class GncConfig(Model):
+    """Graduated non-convexity (GTSAM's `GncLMOptimizer`, `solve.graph.robust.loss: gnc`):
+    the factors of the `reject` kinds start as least squares and are turned, step by step,
+    into a truncated loss that drops those whose cost exceeds the inlier threshold; every
+    other factor is a known inlier (never down-weighted)."""
+
+    loss: Literal["tls", "gm"] = Field(
+        "tls", description="tls: truncated least squares; gm: Geman-McClure"
+    )
+    reject: list[GncKind] = Field(
+        ["registration", "landmark_corners"],
+        description="factor kinds GNC may down-weight (the front-end's per-frame measurements); "
+        "priors, hover, hand-off and the rest are known inliers",
+    )
+    probability: float = Field(
+        0.99,
+        gt=0,
+        lt=1,
+        description="inlier cost threshold of a factor: the chi-square quantile of its "
+        "dimension at this probability (whitened)",
+    )
+    max_iterations: int = Field(100, ge=1, description="GNC steps (each a full LM solve)")
+    calibration_loss: Literal["huber", "cauchy", "none", "screened"] = Field(
+        "cauchy",
+        description="loss of the calibration stage, whose custom factors GncLMOptimizer cannot "
+        "take (it clones every factor); cauchy: the most outlier-tolerant of the M-estimators; "
+        "screened: Huber on the registrations that GNC keeps in the same thinned graph "
+        "without the calibration variables (one more, native, GNC solve)",
+    )
+
+
 class RobustConfig(Model):
-    loss: Literal["huber", "cauchy", "none"] = Field("huber", description="robust loss")
-    k: Pos = Field(1.345, description="robust loss threshold (whitened units)")
+    loss: Literal["huber", "cauchy", "gnc", "none"] = Field(
+        "huber",
+        description="robust loss of the measurement factors; gnc: graduated non-convexity "
+        "(`gnc`), least squares inside",
+    )
+    k: Pos = Field(1.345, description="huber/cauchy: robust loss threshold (whitened units)")
+    gnc: GncConfig = Field(default_factory=GncConfig, description="loss gnc: its settings")
 
 
 class GraphConfig(Model):
@@ -712,6 +810,15 @@ class GraphConfig(Model):
         "1e-6's on the paper survey, in 7 instead of 11 iterations)",
     )
     marginals: bool = Field(True, description="compute every section's marginal covariance")
+
+    @model_validator(mode="after")
+    def _check(self) -> GraphConfig:
+        if self.robust.loss == "gnc" and self.joint_linearity.enabled:
+            raise ValueError(
+                "robust.loss gnc cannot take joint_linearity's custom factors (GncLMOptimizer "
+                "clones every factor); switch one of them off"
+            )
+        return self
 
     def toggled(self, family: str, enabled: bool) -> GraphConfig:
         """This config with one family switched on or off."""

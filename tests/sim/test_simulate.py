@@ -15,7 +15,7 @@ from tunnelgraph.sim.simulate import (
 )
 from tunnelgraph.tunnel import cast_rays
 
-from conftest import tiny
+from conftest import NOISE_FREE, tiny
 
 
 @pytest.fixture(scope="module")
@@ -234,3 +234,74 @@ def test_fisheye_body_occlusion_hides_its_sectors():
     assert len(px) > 1000
     assert not np.any(np.abs(az - 90.0) < 14.9)
     assert np.any(np.abs(az - 90.0) < 20.0)
+
+
+# --- registration-camera faults (issue 16, item 9) ----------------------------------------------
+
+FAULTS = {"faults": {"fraction": 0.3, "ghost_axial_m": [0.15, 0.25], "occluded_deg": [240, 270]}}
+
+
+@pytest.fixture(scope="module")
+def faulty_pair(tiny_noise_free):
+    """(clean, faulty) tiny surveys of the same seed, noise free."""
+    from tunnelgraph.sim.simulate import simulate
+
+    clean = tiny_noise_free[1]
+    over = dict(NOISE_FREE)
+    over["registration_camera"] = {**NOISE_FREE["registration_camera"], **FAULTS}
+    return clean, simulate(tiny(**over))
+
+
+def test_faults_are_off_by_default(tiny_sim, tiny_config):
+    assert tiny_config.simulation.registration_camera.faults.fraction == 0
+    assert tiny_sim.faults is None
+
+
+def test_faults_change_only_the_registration_pixels_of_faulty_frames(faulty_pair):
+    clean, bad = faulty_pair
+    plan = bad.faults
+    assert plan is not None
+    fc, fb = clean.survey.frames, bad.survey.frames
+    assert np.array_equal(fc.p_px, fb.p_px) and np.array_equal(fc.lm_corners, fb.lm_corners)
+    assert 0.2 < plan.faulty.mean() < 0.4 and not np.any(plan.faulty & ~fc.laser_on)
+    for i in range(fc.n):
+        same = np.array_equal(fc.q_pixels(i), fb.q_pixels(i))
+        assert same != bool(plan.faulty[i]), i
+
+
+def test_a_faulty_frame_shows_a_second_ring_and_hides_most_of_the_first(faulty_pair):
+    """Noise free: every pixel of a faulty frame lies on the true ring or on the ring the
+    laser casts from its emitter moved by the planned offset; most of the true ring is gone."""
+    from tunnelgraph.sim.simulate import ring_world
+
+    clean, bad = faulty_pair
+    cam, t = bad.truth.registration_camera, bad.truth
+    i = int(np.flatnonzero(bad.faults.faulty)[len(np.flatnonzero(bad.faults.faulty)) // 2])
+    uv_c, uv_b = clean.survey.frames.q_pixels(i), bad.survey.frames.q_pixels(i)
+    phi = np.linspace(0, 2 * np.pi, 4000, endpoint=False)[None]
+    wTe = t.wTp[i : i + 1] @ geo.make_pose(np.eye(3), bad.faults.ghost_p[i])
+    ghost, _ = cam.project(
+        geo.transform_points(
+            geo.invert_pose(t.wTq[i]), ring_world(bad.world.tunnel, wTe, t.laser, phi)[0]
+        )
+    )
+    from scipy.spatial import cKDTree
+
+    on_true = cKDTree(uv_c).query(uv_b)[0] < 1e-6
+    on_ghost = cKDTree(ghost[np.isfinite(ghost).all(axis=1)]).query(uv_b)[0] < 2.0
+    assert np.all(on_true | on_ghost)
+    assert on_true.sum() < 0.5 * len(uv_c) and on_ghost.sum() > 0.5 * len(uv_c)
+
+
+def test_faults_are_not_rendered():
+    from tunnelgraph.config import parse_config
+
+    with pytest.raises(Exception, match="pixel lists only"):
+        parse_config(
+            {
+                "simulation": {
+                    "registration_camera": {"faults": {"fraction": 0.2}},
+                    "render": {"enabled": True},
+                }
+            }
+        )

@@ -49,7 +49,15 @@ solve:
     travel: {enabled: false, every: 30, sigma_m: 0.003, points: 300}
     landmarks: {enabled: true, every: 10, size_sigma_m: 0.0005}
     calibration: {stride: 30, cycles: 5}
-    robust: {loss: huber, k: 1.345}
+    robust:
+      loss: huber
+      k: 1.345
+      gnc:
+        loss: tls
+        reject: [registration, landmark_corners]
+        probability: 0.99
+        max_iterations: 100
+        calibration_loss: cauchy
     noise: {estimate: false, iterations: 6, tolerance: 0.05, probes: 48, min_redundancy: 20.0, self_check: true,
       correlated: false}
     frame_stride: 1
@@ -90,6 +98,13 @@ simulation:
     spurious_fraction: 0.03
     occlusion: {arcs_per_frame: 0.3, min_deg: 3.0, max_deg: 20.0}
     pitch_deg: 3.0
+    faults:
+      fraction: 0.0
+      burst_frames: 1
+      ghost_axial_m: [0.1, 0.25]
+      ghost_lateral_m: 0.0
+      ghost_visible: 1.0
+      occluded_deg: [180.0, 270.0]
   laser:
     offset_m: 0.45
     points_per_ring: 240

@@ -4,7 +4,9 @@ It models sensors, never answers: it produces laser pixels in both cameras, ArUc
 and MAVLink telemetry from true geometry plus sensor noise, and it writes the *assumed*
 calibration (true calibration plus a configured error) into the manifest. No pose is ever
 perturbed to imitate an estimation error; every downstream error comes from running the
-estimators on these measurements.
+estimators on these measurements. That holds for the faults too (`registration_camera.faults`,
+off by default): on a fraction of frames the registration camera sees a second laser ring and
+loses most of the true one, and the front-end's registration makes of it what it makes.
 
 Time line of one survey (camera clock, frame i at t = i / fps):
     cycle c: settle (both hover) | measure (measurement UAV flies L m) | settle
@@ -380,6 +382,49 @@ class ChunkJob:
     occ_rate: float
     occ_min: float
     occ_max: float
+    faults: FaultPlan | None = None  # this chunk's rows of the survey's fault plan
+
+
+@dataclass(frozen=True)
+class FaultPlan:
+    """Which frames carry a registration-camera fault and what it is (`FaultConfig`), per
+    frame: the second ring's emitter offset in P (m) and the hidden arc of the true ring
+    (centre, half-width, rad of ring angle)."""
+
+    faulty: NDArray[np.bool_]  # (n,)
+    ghost_p: Array  # (n, 3) emitter offset of the second ring in P (m)
+    occluded: Array  # (n, 2) centre, half-width (rad)
+    ghost_visible: float
+
+    def rows(self, a: int, b: int) -> FaultPlan:
+        return FaultPlan(
+            self.faulty[a:b], self.ghost_p[a:b], self.occluded[a:b], self.ghost_visible
+        )
+
+
+def plan_faults(cfg: SimulationConfig, n: int, laser_on: NDArray[np.bool_]) -> FaultPlan | None:
+    """The survey's fault plan (None when faults are off): bursts of `burst_frames` frames,
+    each faulty with probability `fraction`, drawn on their own random stream; frames with the
+    laser off carry none."""
+    fc = cfg.registration_camera.faults
+    if fc.fraction <= 0:
+        return None
+    rng = np.random.default_rng([cfg.seed, 20])
+    bursts = -(-n // fc.burst_frames)
+    hit = rng.uniform(size=bursts) < fc.fraction
+    axial = rng.uniform(*fc.ghost_axial_m, bursts) * rng.choice([-1.0, 1.0], bursts)
+    ang = rng.uniform(0, 2 * np.pi, bursts)
+    lat = fc.ghost_lateral_m * np.sqrt(rng.uniform(size=bursts))
+    ghost = np.stack([lat * np.cos(ang), lat * np.sin(ang), axial], axis=1)
+    occ = np.stack(
+        [
+            rng.uniform(0, 2 * np.pi, bursts),
+            0.5 * np.deg2rad(rng.uniform(*fc.occluded_deg, bursts)),
+        ],
+        axis=1,
+    )
+    idx = np.arange(n) // fc.burst_frames
+    return FaultPlan(hit[idx] & laser_on, ghost[idx], occ[idx], fc.ghost_visible)
 
 
 def laser_rays(plane: LaserPlane, phi: Array) -> tuple[Array, Array]:
@@ -422,10 +467,35 @@ def _spurious(rng: np.random.Generator, mean: float, w: int, h: int, radius: flo
     return uv
 
 
+def _fault_pixels(job: ChunkJob, i: int, uv: Array, phi: Array, rng: np.random.Generator) -> Array:
+    """Registration-camera pixels of frame i with its fault: the true ring's pixels `uv` (at
+    ring angles `phi`) less the hidden arc, plus the second ring's pixels (noisy, in view,
+    line of sight clear)."""
+    assert job.faults is not None
+    f = job.faults
+    centre, half = f.occluded[i]
+    uv = uv[np.abs(np.angle(np.exp(1j * (phi - centre)))) > half]
+    m = job.points_per_ring
+    g_phi = _ring_angles(rng, 1, m)
+    g_phi = g_phi[:, rng.uniform(size=m) < f.ghost_visible]
+    wTe = job.wTp[i : i + 1] @ geo.make_pose(np.eye(3), f.ghost_p[i])
+    g_world = ring_world(job.tunnel, wTe, job.laser, g_phi)[0]
+    qc = job.q_cam
+    g_q = geo.transform_points(geo.invert_pose(job.wTq[i]), g_world)
+    g_uv, ok = qc.project(g_q)
+    ok &= np.isfinite(g_q).all(axis=1)
+    if np.any(ok):
+        vis = line_of_sight_clear(job.tunnel, job.wTq[i, :3, 3], g_world[ok])
+        ok[np.flatnonzero(ok)[~vis]] = False
+    g_uv = g_uv[ok] + rng.normal(0.0, job.q_noise, (int(ok.sum()), 2))
+    return np.vstack([uv, g_uv])
+
+
 def simulate_chunk(job: ChunkJob) -> tuple[list[Array], list[Array], list[Array]]:
     """Laser pixels of both cameras for one chunk: lists of (k, 2) per frame, plus the true
     (noise-free, unclipped) ring points of the measurement camera in its frame for tests."""
     rng = np.random.default_rng([job.seed, 1000 + job.index])
+    frng = np.random.default_rng([job.seed, 3000 + job.index])  # faults: their own stream
     n, m = job.wTp.shape[0], job.points_per_ring
     p_ring = ring_world(job.tunnel, job.wTp, job.laser, _ring_angles(rng, n, m))
     q_phi = _ring_angles(rng, n, m)
@@ -467,6 +537,8 @@ def simulate_chunk(job: ChunkJob) -> tuple[list[Array], list[Array], list[Array]
                 ok[np.flatnonzero(ok)[~vis]] = False
             uv = uv[ok] + rng.normal(0.0, job.q_noise, (int(ok.sum()), 2))
             n_true = len(uv)
+            if job.faults is not None and job.faults.faulty[i]:
+                uv = _fault_pixels(job, i, uv, q_phi[i][ok], frng)
         else:
             uv, n_true = np.zeros((0, 2)), 0
         spur = _spurious(rng, job.q_spurious * max(n_true, m // 4), qc.width, qc.height, None)
@@ -671,6 +743,7 @@ class SimulatedSurvey:
     tlogs: dict[str, bytes]
     p_true_points: list[Array]  # per frame, true ring in the measurement-camera frame
     world: World
+    faults: FaultPlan | None = None  # the registration-camera faults (not written to disk)
 
 
 def arm_sectors(cfg: SimulationConfig) -> Array:
@@ -715,6 +788,7 @@ def simulate(
 
     mc, rc = cfg.measurement_camera, cfg.registration_camera
     sectors = arm_sectors(cfg)
+    faults = plan_faults(cfg, len(times), laser_on)
     jobs = [
         ChunkJob(
             k,
@@ -735,6 +809,7 @@ def simulate(
             rc.occlusion.arcs_per_frame,
             np.deg2rad(rc.occlusion.min_deg),
             np.deg2rad(rc.occlusion.max_deg),
+            None if faults is None else faults.rows(a, a + CHUNK),
         )
         for k, a in enumerate(range(0, len(times), CHUNK))
     ]
@@ -847,4 +922,4 @@ def simulate(
         tunnel_heading_rad=float(np.deg2rad(cfg.telemetry.tunnel_heading_deg)),
     )
     world = World(tunnel, p_true, q_true, laser_true, bTp, bTq, motion)
-    return SimulatedSurvey(survey, truth, tlogs, p_true_pts, world)
+    return SimulatedSurvey(survey, truth, tlogs, p_true_pts, world, faults)

@@ -19,10 +19,11 @@ Array = np.ndarray
 
 
 def robust(base, cfg: RobustConfig):  # type: ignore[no-untyped-def]
-    """`base` wrapped in the configured robust loss (every measurement factor uses this)."""
+    """`base` wrapped in the configured robust loss (every measurement factor uses this);
+    with `gnc` the factor stays least squares (the GNC optimiser weights it, `solve.optimize`)."""
     import gtsam
 
-    if cfg.loss == "none":
+    if cfg.loss in ("none", "gnc"):
         return base
     m = gtsam.noiseModel.mEstimator
     losses: dict[str, type[m.Huber] | type[m.Cauchy]] = {"huber": m.Huber, "cauchy": m.Cauchy}

@@ -46,6 +46,9 @@ Calibration (`section_bias`, `section_scale`, `odometry_scale`): variables with 
 before the families (`add_calibration`) and after them (`add_odometry_scale_priors`, which
 holds the odometry scales unless marker sizes give the survey a metric scale).
 Gauge: `PriorFactorPose3(R(first), identity)`.
+Robustness (`solve.graph.robust`): every measurement factor carries the Huber or Cauchy loss,
+or, with `gnc`, stays least squares inside GTSAM's graduated non-convexity, which may reject
+only the kinds of `robust.gnc.reject` (registrations and marker corners by default).
 Not yet: height-above-floor priors.
 """
 

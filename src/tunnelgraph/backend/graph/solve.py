@@ -142,15 +142,17 @@ def build(
 @dataclass(frozen=True)
 class Optimized:
     result: Any  # gtsam.Values
-    iterations: int
+    iterations: int  # LM iterations (-1 with GNC: GncLMOptimizer does not report them)
     error_initial: float
     error_final: float
     seconds: float
+    weights: Array | None = None  # GNC: every factor's final weight, in graph order
 
 
 def optimize(b: Built, cfg: GraphConfig, initial: Any = None) -> Optimized:
     """Levenberg-Marquardt on the built graph (the calibration variables eliminated last),
-    from its own initial values or from `initial` (Values with the same keys)."""
+    from its own initial values or from `initial` (Values with the same keys); with
+    `robust.loss: gnc` inside GTSAM's graduated non-convexity (`_optimize_gnc`)."""
     import gtsam
 
     params = gtsam.LevenbergMarquardtParams()
@@ -163,6 +165,8 @@ def optimize(b: Built, cfg: GraphConfig, initial: Any = None) -> Optimized:
         last = [k.bias, k.scale, *k.odometry_scale.values()]
         params.setOrdering(gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(b.graph, last))
     start = b.values if initial is None else initial
+    if cfg.robust.loss == "gnc":
+        return _optimize_gnc(b, cfg, params, start)
     opt = gtsam.LevenbergMarquardtOptimizer(b.graph, start, params)
     t1 = time.perf_counter()
     result = opt.optimize()
@@ -174,6 +178,83 @@ def optimize(b: Built, cfg: GraphConfig, initial: Any = None) -> Optimized:
         float(b.graph.error(result)),
         seconds,
     )
+
+
+def gnc_known_inliers(kinds: list[str], reject: list[str]) -> list[int]:
+    """Indices of the factors GNC must not down-weight: every kind not in `reject` (the gauge
+    and the priors, hover, hand-off, odometry unless listed)."""
+    out = set(reject)
+    return [i for i, k in enumerate(kinds) if k not in out]
+
+
+def _optimize_gnc(b: Built, cfg: GraphConfig, lm: Any, start: Any) -> Optimized:
+    """GTSAM's `GncLMOptimizer` (Yang et al. 2020) with `lm` inside: known inliers from
+    `robust.gnc.reject`, TLS or Geman-McClure, the inlier threshold of each factor the
+    chi-square quantile of its dimension at `robust.gnc.probability`."""
+    import gtsam
+
+    g = cfg.robust.gnc
+    params = gtsam.GncLMParams(lm)
+    params.setLossType(gtsam.GncLossType.TLS if g.loss == "tls" else gtsam.GncLossType.GM)
+    if g.max_iterations != params.maxIterations:  # GTSAM prints a warning on every call
+        params.setMaxIterations(g.max_iterations)
+    params.setKnownInliers(gnc_known_inliers(b.kinds, list(g.reject)))
+    opt = gtsam.GncLMOptimizer(b.graph, start, params)
+    opt.setInlierCostThresholdsAtProbability(g.probability)
+    t1 = time.perf_counter()
+    result = opt.optimize()
+    seconds = time.perf_counter() - t1
+    weights = np.asarray(opt.getWeights(), float)
+    kept = _inlier_graph(b.graph, weights)
+    return Optimized(
+        result, -1, float(kept.error(start)), float(kept.error(result)), seconds, weights
+    )
+
+
+def _inlier_graph(graph: Any, weights: Array) -> Any:
+    """The factors GNC kept (weight >= 0.5; TLS weights end at 0 or 1)."""
+    import gtsam
+
+    out = gtsam.NonlinearFactorGraph()
+    for i in np.flatnonzero(weights >= 0.5):
+        out.add(graph.at(int(i)))
+    return out
+
+
+def inliers(b: Built, o: Optimized) -> Built:
+    """The built graph without the factors GNC rejected (itself without GNC): what the
+    marginals, the model test and the noise model see."""
+    if o.weights is None:
+        return b
+    keep = o.weights >= 0.5
+    kinds = [k for k, m in zip(b.kinds, keep, strict=True) if m]
+    return replace(b, graph=_inlier_graph(b.graph, o.weights), kinds=kinds)
+
+
+def gnc_record(b: Built, o: Optimized) -> dict[str, object]:
+    """Factors GNC rejected per kind and the frames of the rejected registrations, for
+    solution.yaml."""
+    if o.weights is None:
+        return {}
+    out = np.flatnonzero(o.weights < 0.5)
+    return {
+        "rejected": count_kinds([b.kinds[i] for i in out]),
+        "rejected_registration_frames": rejected_registrations(b, o),
+        "weight_min": round(float(o.weights.min()), 4),
+    }
+
+
+def rejected_registrations(b: Built, o: Optimized) -> list[int]:
+    """The frames whose registration factor GNC rejected (none without GNC)."""
+    import gtsam
+
+    if o.weights is None:
+        return []
+    return [
+        int(gtsam.Symbol(b.graph.at(int(i)).keys()[0]).index())
+        for i in np.flatnonzero(o.weights < 0.5)
+        if b.kinds[i] == "registration"
+    ]
 
 
 def sections(b: Built) -> NDArray[np.int64]:
@@ -274,8 +355,9 @@ def estimate_noise(
         if change <= nc.tolerance:
             converged = True
             break
-        b = build(data, cfg, fps, scales)
-        o = optimize(b, cfg, initial=o.result)
+        full = build(data, cfg, fps, scales)
+        o = optimize(full, cfg, initial=o.result)
+        b = inliers(full, o)
         stats = None  # of the graph before this re-solve
     if history and not converged:
         log.warning(
@@ -373,8 +455,10 @@ def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
 def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
     """One graph: build, optimise, the noise model estimated (with `cfg.noise.estimate`, not
     in the calibration stage), marginals (with `cfg.marginals`), solution."""
-    b = build(data, cfg, fps)
-    o = optimize(b, cfg)
+    full = build(data, cfg, fps)
+    o = optimize(full, cfg)
+    gnc = gnc_record(full, o)
+    b = inliers(full, o)
     noise: dict[str, object] | None = None
     stats: dict[str, KindStats] | None = None
     if cfg.noise.estimate and not b.ctx.calibrating:
@@ -382,9 +466,18 @@ def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
     covs, t_marg = None, 0.0
     if cfg.marginals:
         t2 = time.perf_counter()
-        covs = marginals(b, o, sections(b))
+        try:
+            covs = marginals(b, o, sections(b))
+        except RuntimeError as exc:
+            if b is full:
+                raise
+            # GNC dropped every view of some variable: its marginal is the full graph's
+            log.warning("marginals of GNC's inliers failed (%s); from every factor instead", exc)
+            covs = marginals(full, o, sections(full))
         t_marg = time.perf_counter() - t2
     sol = to_solution(b, o, covs, t_marg)
+    if o.weights is not None:
+        sol = replace(sol, info={**sol.info, "gnc": gnc})
     if noise is not None:
         sol = replace(sol, info={**sol.info, "noise_model": noise})
     if cfg.noise.self_check and not b.ctx.calibrating:
@@ -425,6 +518,23 @@ def calibrated_sections(res: FrontendResult, cal: Calibration | None) -> Fronten
     return replace(res, p_y=p)
 
 
+def screen_registrations(
+    data: GraphInput, cfg: GraphConfig, fps: float
+) -> tuple[GraphInput, list[int]]:
+    """The registrations GNC rejects in the calibration stage's graph without the calibration
+    variables (native factors: GNC can take them), and the input with their covariances set
+    to NaN, so that the calibration stage adds no factor for them."""
+    plain = cfg
+    for f in CALIBRATION_FAMILIES:
+        plain = plain.toggled(f, False)
+    b = build(data, plain, fps)
+    o = optimize(b, plain)
+    rejected = rejected_registrations(b, o)
+    cov = data.res.qTp_cov.copy()
+    cov[rejected] = np.nan
+    return replace(data, res=replace(data.res, qTp_cov=cov)), rejected
+
+
 def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 30.0) -> Solution:
     """Build and solve the graph; poses of the cycles' sections in Q_1 (= the gauge frame),
     in two stages when calibrating (module doc)."""
@@ -436,7 +546,15 @@ def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 3
     # the calibration is constant over a survey: estimate it on its first cycles, so this
     # stage's cost does not grow with the survey (measured: Python callbacks inside GTSAM's
     # optimiser cost superlinearly, 2.0 s for 5 cycles, 18.5 s for 15)
-    est = solve_stage(replace(data, cycles=data.cycles[: cfg.calibration.cycles]), stage1, fps)
+    data1 = replace(data, cycles=data.cycles[: cfg.calibration.cycles])
+    screened: list[int] = []
+    if cfg.robust.loss == "gnc":  # GncLMOptimizer cannot take the stage's custom factors
+        loss = cfg.robust.gnc.calibration_loss
+        if loss == "screened":
+            data1, screened = screen_registrations(data1, stage1, fps)
+            loss = "huber"
+        stage1 = stage1.model_copy(update={"robust": cfg.robust.model_copy(update={"loss": loss})})
+    est = solve_stage(data1, stage1, fps)
     t_cal = time.perf_counter() - t0
     cal = est.calibration
     assert cal is not None
@@ -454,4 +572,6 @@ def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 3
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
     info["calibration_iterations"] = est.info["iterations"]
     info["calibration_pulls"] = calibration_pulls(cal, cfg)
+    if cfg.robust.loss == "gnc" and cfg.robust.gnc.calibration_loss == "screened":
+        info["calibration_screened_registrations"] = screened
     return replace(sol, info=info, calibration=cal)
