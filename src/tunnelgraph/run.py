@@ -285,6 +285,7 @@ def _frontend_stage(
         return
     elif meas.exists():
         log.info("frontend: replacing %s (other front-end config or inputs)", meas)
+    check_output_dir(root / "frontend", "the survey's front-end folder")
     cache.starting("frontend")
     survey = load_survey(root)
     passes = 2 if cfg.frontend.stabilization.enabled else 1
