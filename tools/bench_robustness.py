@@ -25,10 +25,10 @@ Protocol
   the truth, so the truth is no reference for "wrong"). The table gives the fraction of the
   `ok` registrations (those the graph uses) that are gross, and how the faulty frames ended.
 - Methods: `none`, `sequential` and the graph with `solve.graph.robust.loss` huber, cauchy,
-  gnc (TLS) and gnc with Geman-McClure (both with the calibration stage on Cauchy, the gnc
-  default), and gnc (TLS) with the calibration stage on Huber (`gnc_cal_huber`) and on Huber
-  after a GNC screening of its registrations (`gnc_cal_screened`); every other setting is the
-  default. Per row the mean
+  gnc (TLS) and gnc with Geman-McClure (both with the calibration stage on Cauchy), and gnc
+  (TLS) with the calibration stage on Huber (`gnc_cal_huber`) and on Huber
+  after a GNC screening of its registrations (`gnc_cal_screened`, the gnc default since it was
+  chosen on the tuning seeds); every other setting is the default. Per row the mean
   over seeds of the checkpoint error per axis (mm), the worst axis (largest mean), its ratio
   to the same loss's worst axis on the clean surveys and to clean huber's (the default), the
   solve seconds, and for GNC the registrations it rejected.
@@ -78,8 +78,8 @@ RUNS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("sequential", "sequential", {}),
     ("huber", "graph", {"loss": "huber"}),
     ("cauchy", "graph", {"loss": "cauchy"}),
-    ("gnc", "graph", {"loss": "gnc"}),
-    ("gnc_gm", "graph", {"loss": "gnc", "gnc": {"loss": "gm"}}),
+    ("gnc", "graph", {"loss": "gnc", "gnc": {"calibration_loss": "cauchy"}}),
+    ("gnc_gm", "graph", {"loss": "gnc", "gnc": {"loss": "gm", "calibration_loss": "cauchy"}}),
     ("gnc_cal_huber", "graph", {"loss": "gnc", "gnc": {"calibration_loss": "huber"}}),
     ("gnc_cal_screened", "graph", {"loss": "gnc", "gnc": {"calibration_loss": "screened"}}),
 )
@@ -254,7 +254,8 @@ def render(doc: dict[str, Any]) -> str:
         f"Made by `{doc['command']}` ({doc['wall_s'] / 60:.0f} min wall, --jobs "
         f"{doc['jobs']}). Config `configs/sim/paper_model_tunnel.yaml` shortened to "
         f"{doc['length_m']:g} m at {doc['fps']:g} fps (tools/bench_generalization.py's "
-        f"shortening), fresh seeds {seeds}; every value a mean over the seeds. Faults are "
+        f"shortening), {'tuning' if doc.get('tuning') else 'fresh'} seeds {seeds}; every value "
+        "a mean over the seeds. Faults are "
         "sensor-level (`simulation.registration_camera.faults`): a second laser ring (emitter "
         "0.1-0.25 m ahead or behind) and 180-270 deg of the true ring hidden on each faulty "
         f"frame; per frame (`faulty`) or in bursts of {doc['burst']} frames (`faulty_bursts`), "

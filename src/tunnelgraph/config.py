@@ -809,11 +809,12 @@ class GncConfig(Model):
     )
     max_iterations: int = Field(100, ge=1, description="GNC steps (each a full LM solve)")
     calibration_loss: Literal["huber", "cauchy", "none", "screened"] = Field(
-        "cauchy",
+        "screened",
         description="loss of the calibration stage, whose custom factors GncLMOptimizer cannot "
-        "take (it clones every factor); cauchy: the most outlier-tolerant of the M-estimators; "
-        "screened: Huber on the registrations that GNC keeps in the same thinned graph "
-        "without the calibration variables (one more, native, GNC solve)",
+        "take (it clones every factor); screened (default, chosen on the tuning seeds 7-9 by "
+        "tools/bench_robustness.py --tuning): Huber on the registrations that GNC keeps in the "
+        "same thinned graph without the calibration variables (one more, native, GNC solve); "
+        "cauchy: the most outlier-tolerant of the M-estimators",
     )
 
 

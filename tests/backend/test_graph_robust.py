@@ -96,7 +96,8 @@ def test_gnc_with_the_calibration_stage_runs_its_calibration_on_the_cauchy_loss(
     bad = gross_case()
     wTp, wTq, _, cycles = case()
     od = {"measurement": exact_odometry(wTp, 1e-3, 2e-3), "registration": exact_odometry(wTq)}
-    cfg = GraphConfig(marginals=False, robust={"loss": "gnc"})
+    rob = {"loss": "gnc", "gnc": {"calibration_loss": "cauchy"}}
+    cfg = GraphConfig(marginals=False, robust=rob)
     sol = solve_graph(GraphInput(bad, cycles, np.zeros(20, bool), od), cfg)
     assert "calibration_pulls" in sol.info and sol.info["gnc"]["rejected"]["registration"] >= 1
 

@@ -57,7 +57,7 @@ solve:
         reject: [registration, landmark_corners]
         probability: 0.99
         max_iterations: 100
-        calibration_loss: cauchy
+        calibration_loss: screened
     noise: {estimate: false, iterations: 6, tolerance: 0.05, probes: 48, min_redundancy: 20.0, self_check: true,
       correlated: false}
     frame_stride: 1
