@@ -654,3 +654,13 @@ def test_missing_folder_is_rejected(tmp_path: Path) -> None:
 def test_frames_dataclass_lists_every_checked_array() -> None:
     names = {f.name for f in dataclasses.fields(Frames)}
     assert names == set(FRAME_DTYPES) | {"p_points"}
+
+
+def test_the_survey_folder_gets_a_plain_mkdirs_permissions(
+    survey_dir: Path, tmp_path: Path
+) -> None:
+    """The folder is built in a temporary sibling (mkdtemp: 0700) and renamed into place; it
+    must end with the permissions a plain mkdir gives, so other users can read the survey."""
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    assert (survey_dir.stat().st_mode & 0o777) == (plain.stat().st_mode & 0o777)

@@ -559,6 +559,9 @@ def write_survey(
         raise SurveyFormatError(f"{root}: already exists (use --force to replace it)")
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o777 & ~mask)  # a plain mkdir's permissions (mkdtemp's are 0700)
     try:
         files: dict[str, bytes] = {
             MANIFEST: _dump_yaml(manifest_dict(survey)),
