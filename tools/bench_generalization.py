@@ -65,6 +65,7 @@ import sys
 import time
 import traceback
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -545,6 +546,18 @@ def _cost_text(c: dict[str, Any], reused: bool) -> str:
 # --- the table ---------------------------------------------------------------------------------
 
 
+def publish(
+    doc: dict[str, Any], json_path: Path, render: Callable[[dict[str, Any]], str], out: str | None
+) -> None:
+    """The raw numbers to `json_path`, the rendered table to stdout and to `out` (atomically)."""
+    write_text_atomic(json_path, json.dumps(doc, indent=1, default=str) + "\n")
+    table = render(doc)
+    sys.stdout.write(table)
+    if out:
+        write_text_atomic(Path(out), table)
+    print(f"raw numbers: {json_path}", file=sys.stderr)
+
+
 def _mean(v: list[float]) -> float | None:
     return sum(v) / len(v) if v else None
 
@@ -969,12 +982,7 @@ def main() -> None:
         ],
     }
     json_path = Path(args.out).with_suffix(".json") if args.out else work / "results.json"
-    write_text_atomic(json_path, json.dumps(doc, indent=1, default=str) + "\n")
-    table = render(doc)
-    sys.stdout.write(table)
-    if args.out:
-        write_text_atomic(Path(args.out), table)
-    print(f"raw numbers: {json_path}", file=sys.stderr)
+    publish(doc, json_path, render, args.out)
 
 
 if __name__ == "__main__":

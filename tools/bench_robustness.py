@@ -63,10 +63,12 @@ from bench_generalization import (
     deep_merge,
     extract,
     parse_seeds,
+    publish,
     shortening,
     survey_key,
 )
 
+from tunnelgraph import geometry as geo
 from tunnelgraph.config import load_config, parse_config
 from tunnelgraph.io.atomic import write_text_atomic
 
@@ -117,9 +119,8 @@ class Job:
 
 def pose_delta(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(translation m, rotation deg) of a^-1 b per frame."""
-    d = np.linalg.inv(a) @ b
-    cos = np.clip((np.trace(d[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)
-    return np.linalg.norm(d[:, :3, 3], axis=1), np.degrees(np.arccos(cos))
+    d = geo.invert_pose(a) @ b
+    return np.linalg.norm(d[:, :3, 3], axis=1), np.degrees(geo.rotation_angle(d[:, :3, :3]))
 
 
 def registration_stats(clean: Any, faulty: Any, plan: Any) -> dict[str, Any]:
@@ -415,13 +416,7 @@ def main() -> None:
         "surveys": sum(len(r["cases"]) for r in results),
         "reused": sum(bool(c.get("reused")) for r in results for c in r["cases"].values()),
     }
-    json_path = work / "results.json"
-    write_text_atomic(json_path, json.dumps(doc, indent=1, default=str) + "\n")
-    table = render(doc)
-    sys.stdout.write(table)
-    if args.out:
-        write_text_atomic(Path(args.out), table)
-    print(f"raw numbers: {json_path}", file=sys.stderr)
+    publish(doc, work / "results.json", render, args.out)
 
 
 if __name__ == "__main__":

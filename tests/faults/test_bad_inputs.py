@@ -68,6 +68,10 @@ def good_config(tmp: Path, extra: str = "") -> Path:
     return write(tmp / "c.yaml", "frontend: {workers: 1}\n" + extra)
 
 
+def frontend_argv(tmp: Path, root: Path) -> list[str]:
+    return ["frontend", str(good_config(tmp)), "--survey", str(root)]
+
+
 def survey_copy(tmp: Path, fx: Fixtures) -> Path:
     return Path(shutil.copytree(fx.measured, tmp / "survey"))
 
@@ -202,7 +206,7 @@ def _(tmp, fx):
 # --- file system ------------------------------------------------------------------------------
 
 
-def _solve_argv(tmp: Path, fx: Fixtures, out: str) -> list[str]:
+def _solve_argv(tmp: Path, fx: Fixtures) -> list[str]:
     return ["solve", str(good_config(tmp)), "--survey", str(survey_copy(tmp, fx))]
 
 
@@ -216,7 +220,7 @@ VERB_ARGV: dict[str, Callable[[Path, Fixtures, Path], list[str]]] = {
     "run": lambda tmp, fx, out: ["run", str(good_config(tmp)), "--out", str(out)],
     "simulate": lambda tmp, fx, out: ["simulate", str(good_config(tmp)), "--out", str(out)],
     "solve": lambda tmp, fx, out: [
-        *_solve_argv(tmp, fx, str(out)),
+        *_solve_argv(tmp, fx),
         "--method",
         "none",
         "--out",
@@ -255,7 +259,7 @@ def _(tmp, fx):
 def _(tmp, fx):
     root = raw_survey(tmp)
     write(root / "frontend", "a file")
-    return ["frontend", str(good_config(tmp)), "--survey", str(root)], [str(root / "frontend")]
+    return frontend_argv(tmp, root), [str(root / "frontend")]
 
 
 @case("fs:run:survey-frontend-is-a-file")
@@ -280,30 +284,28 @@ def _(tmp, fx):
     return ["evaluate", str(good_config(tmp)), "--survey", str(root), "--result", str(f)], [str(f)]
 
 
+def _survey_tail(verb: str, tmp: Path) -> list[str]:
+    """The arguments after `--survey DIR` that make `verb` a complete command."""
+    return {
+        "frontend": [],
+        "solve": ["--method", "none", "--out", str(tmp / "out")],
+        "compare": ["--out", str(tmp / "out")],
+        "evaluate": ["--result", str(tmp)],
+    }[verb]
+
+
 for _verb in ("frontend", "solve", "compare", "evaluate"):
 
-    def _b(tmp, fx, verb=_verb, kind="missing"):
-        tail = {
-            "frontend": [],
-            "solve": ["--method", "none", "--out", str(tmp / "out")],
-            "compare": ["--out", str(tmp / "out")],
-            "evaluate": ["--result", str(tmp)],
-        }[verb]
-        return [verb, str(good_config(tmp)), "--survey", str(tmp / "nope"), *tail], [
-            str(tmp / "nope")
-        ]
+    def _b(tmp, fx, verb=_verb):
+        argv = [verb, str(good_config(tmp)), "--survey", str(tmp / "nope")]
+        return [*argv, *_survey_tail(verb, tmp)], [str(tmp / "nope")]
 
     CASES.append(Case(f"fs:{_verb}:survey-missing", _b))
 
     def _f(tmp, fx, verb=_verb):
         f = write(tmp / "file", "x")
-        tail = {
-            "frontend": [],
-            "solve": ["--method", "none", "--out", str(tmp / "out")],
-            "compare": ["--out", str(tmp / "out")],
-            "evaluate": ["--result", str(tmp)],
-        }[verb]
-        return [verb, str(good_config(tmp)), "--survey", str(f), *tail], [str(f)]
+        argv = [verb, str(good_config(tmp)), "--survey", str(f)]
+        return [*argv, *_survey_tail(verb, tmp)], [str(f)]
 
     CASES.append(Case(f"fs:{_verb}:survey-is-a-file", _f))
 
@@ -317,7 +319,7 @@ def _manifest_case(edit: Callable[[dict], object], key: str) -> Build:
         m = yaml.safe_load((root / "survey.yaml").read_text())
         edit(m)
         write(root / "survey.yaml", yaml.safe_dump(m, sort_keys=False))
-        return ["frontend", str(good_config(tmp)), "--survey", str(root)], [
+        return frontend_argv(tmp, root), [
             str(root / "survey.yaml"),
             key,
         ]
@@ -402,14 +404,14 @@ for _name, (_edit, _key) in MANIFEST_EDITS.items():
 def _(tmp, fx):
     root = raw_survey(tmp)
     (root / "survey.yaml").unlink()
-    return ["frontend", str(good_config(tmp)), "--survey", str(root)], [str(root / "survey.yaml")]
+    return frontend_argv(tmp, root), [str(root / "survey.yaml")]
 
 
 @case("survey:manifest-not-yaml")
 def _(tmp, fx):
     root = raw_survey(tmp)
     write(root / "survey.yaml", "cycles: [\n")
-    return ["frontend", str(good_config(tmp)), "--survey", str(root)], [str(root / "survey.yaml")]
+    return frontend_argv(tmp, root), [str(root / "survey.yaml")]
 
 
 @case("survey:manifest-duplicate-key")
@@ -417,7 +419,7 @@ def _(tmp, fx):
     root = raw_survey(tmp)
     text = (root / "survey.yaml").read_text()
     write(root / "survey.yaml", text + "fps: 25.0\n")
-    return ["frontend", str(good_config(tmp)), "--survey", str(root)], [
+    return frontend_argv(tmp, root), [
         str(root / "survey.yaml"),
         "duplicate key 'fps'",
     ]
@@ -427,27 +429,37 @@ def _(tmp, fx):
 def _(tmp, fx):
     root = raw_survey(tmp)
     write(root / "survey.yaml", "- a\n")
-    return ["frontend", str(good_config(tmp)), "--survey", str(root)], [str(root / "survey.yaml")]
+    return frontend_argv(tmp, root), [str(root / "survey.yaml")]
 
 
 # --- frames.npz -------------------------------------------------------------------------------
+
+
+def _npz_damage(path: Path, how: str | bytes | Callable[[dict], None]) -> None:
+    """Damage an NPZ file: replace its bytes, truncate it, overwrite it with random bytes,
+    delete it, or rewrite it with its arrays edited in place."""
+    if isinstance(how, bytes):
+        write(path, how)
+    elif how == "truncate":
+        write(path, path.read_bytes()[: path.stat().st_size // 2])
+    elif how == "random":
+        write(path, os.urandom(2048))
+    elif how == "delete":
+        path.unlink()
+    else:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        how(arrays)  # type: ignore[operator]
+        with path.open("wb") as f:
+            np.savez(f, **arrays)
 
 
 def _frames_case(edit: Callable[[dict], None] | bytes | str, key: str) -> Build:
     def build(tmp: Path, fx: Fixtures) -> tuple[list[str], list[str]]:
         root = raw_survey(tmp)
         path = root / "frames.npz"
-        if isinstance(edit, bytes):
-            write(path, edit)
-        elif edit == "truncate":
-            write(path, path.read_bytes()[: path.stat().st_size // 2])
-        else:
-            with np.load(path) as z:
-                arrays = {k: z[k] for k in z.files}
-            edit(arrays)  # type: ignore[operator]
-            with path.open("wb") as f:
-                np.savez(f, **arrays)
-        return ["frontend", str(good_config(tmp)), "--survey", str(root)], [str(path), key]
+        _npz_damage(path, edit)
+        return frontend_argv(tmp, root), [str(path), key]
 
     return build
 
@@ -526,27 +538,12 @@ for _uav in ("measurement", "registration"):
             root = raw_survey(tmp)
             path = root / "telemetry" / f"{uav}.tlog"
             write(path, damage(path.read_bytes()))
-            return ["frontend", str(good_config(tmp)), "--survey", str(root)], [str(path)]
+            return frontend_argv(tmp, root), [str(path)]
 
         CASES.append(Case(f"tlog:{_uav}:{_name}", _b))
 
 
 # --- measurements, results, ground truth ------------------------------------------------------
-
-
-def _npz_damage(path: Path, how: str | Callable[[dict], None]) -> None:
-    if how == "truncate":
-        write(path, path.read_bytes()[: path.stat().st_size // 2])
-    elif how == "random":
-        write(path, os.urandom(2048))
-    elif how == "delete":
-        path.unlink()
-    else:
-        with np.load(path) as z:
-            arrays = {k: z[k] for k in z.files}
-        how(arrays)  # type: ignore[operator]
-        with path.open("wb") as f:
-            np.savez(f, **arrays)
 
 
 def _no_registration(a: dict) -> None:
@@ -596,10 +593,7 @@ for _name, (_file, _how) in RESULT_DAMAGE.items():
         root = survey_copy(tmp, fx)
         result = Path(shutil.copytree(fx.solved, tmp / "result"))
         path = result / file
-        if isinstance(how, bytes):
-            write(path, how)
-        else:
-            _npz_damage(path, how)
+        _npz_damage(path, how)
         argv = ["evaluate", str(good_config(tmp)), "--survey", str(root), "--result"]
         return [*argv, str(result)], [str(path)]
 

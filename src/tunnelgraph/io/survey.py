@@ -30,7 +30,7 @@ from ..cameras import FisheyeCamera, PinholeCamera
 from ..config import aruco_dictionary_size
 from ..errors import SurveyFormatError
 from ..records import TRUTH_ARRAYS, CycleInfo, Frames, LaserPlane, Survey, Truth
-from .atomic import npz_bytes, write_bytes_atomic
+from .atomic import current_umask, npz_bytes, write_bytes_atomic
 from .yamlfile import DuplicateKeyError, load_yaml, yaml_error_text
 
 FORMAT_VERSION = 1
@@ -559,9 +559,7 @@ def write_survey(
         raise SurveyFormatError(f"{root}: already exists (use --force to replace it)")
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o777 & ~mask)  # a plain mkdir's permissions (mkdtemp's are 0700)
+    os.chmod(tmp, 0o777 & ~current_umask())  # a plain mkdir's permissions (mkdtemp's: 0700)
     try:
         files: dict[str, bytes] = {
             MANIFEST: _dump_yaml(manifest_dict(survey)),
