@@ -123,7 +123,6 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     out = Path(root) / "frontend" / "measurements.npz"
     if out.exists() and not args.force:
         raise TunnelgraphError(f"{out}: already exists (use --force to recompute)")
-    check_output_dir(out.parent, "the survey's front-end folder")
     survey = load_survey(root)
     if args.workers is not None:
         fe = cfg.frontend.model_copy(update={"workers": args.workers})
@@ -131,7 +130,6 @@ def _cmd_frontend(args: argparse.Namespace) -> int:
     passes = 2 if cfg.frontend.stabilization.enabled else 1
     media = bool(survey.media) and cfg.frontend.media.source != "pixels"
     with (
-        folder_lock(out.parent, "the survey's front-end folder"),
         _bar(2 * survey.frames.n, "extract", args, media) as mbar,
         _bar(survey.frames.n * passes, "frontend", args) as bar,
     ):

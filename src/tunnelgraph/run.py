@@ -42,7 +42,7 @@ from .config import Config, config_to_yaml
 from .errors import SurveyFormatError, TunnelgraphError
 from .io.atomic import check_output_dir, folder_lock, write_text_atomic
 from .io.survey import TRUTH_NPZ
-from .records import MethodResult
+from .records import MethodResult, Survey
 
 log = logging.getLogger(__name__)
 STAGES = "stages.yaml"
@@ -215,17 +215,17 @@ def run(
     """Config to report: survey, front-end, solve every method, report (module doc)."""
     out = Path(out)
     check_output_dir(out, "--out")
+    given = None  # a config's own survey: read (and so checked) before anything is written
     if cfg.survey is not None:
         from .io.survey import load_survey
 
-        load_survey(cfg.survey)  # a damaged survey fails here, before anything is written
-        check_output_dir(Path(cfg.survey) / "frontend", "the survey's front-end folder")
+        given = load_survey(cfg.survey)
     with folder_lock(out, "the run folder"):
         cache = StageCache(out, force)
         result = RunResult(out / "survey")
         root = _survey_stage(cfg, name, out, cache, result, progress)
-        _frontend_stage(cfg, root, cache, result, progress, force)
-        results = _solve_stage(cfg, root, out, cache, result, progress)
+        _frontend_stage(cfg, root, cache, result, progress, force, given)
+        results = _solve_stage(cfg, root, out, cache, result, progress, given)
         _report_stage(cfg, root, out, results, result)
     return result
 
@@ -266,8 +266,10 @@ def _frontend_stage(
     result: RunResult,
     progress: Progress,
     force: bool,
+    given: Survey | None = None,
 ) -> None:
-    """2. The front-end. The measurements describe themselves
+    """2. The front-end (on `given`, the survey already read from `root`, when there is one).
+    The measurements describe themselves
     (SURVEY/frontend/config.resolved.yaml), so they are reused only when made with this
     front-end config from these survey files, whichever run (or `tunnelgraph frontend`) made
     them."""
@@ -285,19 +287,27 @@ def _frontend_stage(
         return
     elif meas.exists():
         log.info("frontend: replacing %s (other front-end config or inputs)", meas)
+    # checked here as well as in `frontend_survey`: a failure must precede the stage record
     check_output_dir(root / "frontend", "the survey's front-end folder")
     cache.starting("frontend")
-    survey = load_survey(root)
+    survey = given if given is not None else load_survey(root)
     passes = 2 if cfg.frontend.stabilization.enabled else 1
     frontend_survey(cfg, survey, progress("frontend", survey.frames.n * passes))
     result.stages.append(["frontend", "ran", f"{time.perf_counter() - t0:.1f}"])
 
 
 def _solve_stage(
-    cfg: Config, root: Path, out: Path, cache: StageCache, result: RunResult, progress: Progress
+    cfg: Config,
+    root: Path,
+    out: Path,
+    cache: StageCache,
+    result: RunResult,
+    progress: Progress,
+    given: Survey | None = None,
 ) -> list[MethodResult]:
     """3. Solve, evaluate and export every method into OUT/METHOD; the survey's inputs are
-    loaded once, and only when a method must be solved."""
+    loaded once (the survey itself not again when `given`), and only when a method must be
+    solved."""
     from .report.html import read_method
     from .stages import SurveyInputs, load_inputs, solve_survey
 
@@ -318,7 +328,7 @@ def _solve_stage(
             result.stages.append([stage, "reused", "0.0"])
         else:
             cache.starting(stage)
-            inputs = inputs or load_inputs(root)
+            inputs = inputs or load_inputs(root, given)
             r = solve_survey(cfg, inputs, method, folder)
             cache.done(stage, k_m, stage_outputs(folder))
             result.stages.append([stage, "ran", f"{time.perf_counter() - t0:.1f}"])

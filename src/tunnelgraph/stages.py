@@ -99,7 +99,22 @@ def frontend_survey(
     """Run the front-end on a loaded survey and write SURVEY/frontend/ (measurements.npz,
     summary.yaml, the resolved config). A survey with media (and `frontend.media.source` auto or
     media) is first extracted from its frames (`media.extract_media`); SURVEY/frontend/media.yaml
-    then records the cameras' sync and the extraction counts."""
+    then records the cameras' sync and the extraction counts. The front-end folder is checked
+    first and locked while the front-end runs (`io.atomic.folder_lock`), whoever calls."""
+    from .io.atomic import check_output_dir, folder_lock
+
+    folder = Path(survey.root) / "frontend"
+    check_output_dir(folder, "the survey's front-end folder")
+    with folder_lock(folder, "the survey's front-end folder"):
+        return _frontend_locked(cfg, survey, progress, media_progress)
+
+
+def _frontend_locked(
+    cfg: Config,
+    survey: Survey,
+    progress: Callable[[int], None] | None,
+    media_progress: Callable[[int], None] | None,
+) -> Measurements:
     import dataclasses
 
     import yaml
@@ -271,9 +286,10 @@ class SurveyInputs:
     truth: Truth | None  # simulated surveys only
 
 
-def load_inputs(root: str | Path) -> SurveyInputs:
-    """The survey, its front-end measurements and (when present) its ground truth."""
-    survey = load_survey(root)
+def load_inputs(root: str | Path, survey: Survey | None = None) -> SurveyInputs:
+    """The survey (read unless given, already loaded from `root`), its front-end measurements
+    and (when present) its ground truth."""
+    survey = survey if survey is not None else load_survey(root)
     truth = load_truth(root) if has_truth(root) else None
     data = load_solve_input(survey)
     if not data.raw.ok.any():
