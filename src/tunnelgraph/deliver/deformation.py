@@ -1,0 +1,391 @@
+"""The lining against its design profile: deviation, developed map, local deformations,
+convergence, ovality and clearance.
+
+Input: the cloud in section coordinates (s, u, v) of the tunnel frame (`deliver.frame`) and
+the design `Profile` (polar about its centre). Sign convention (as `tunnel.Bump`): deviation =
+design radius - measured radius, positive where the lining lies *inside* the design (intrudes
+into the tunnel), in metres.
+
+- The *developed map*: the deviation's median per cell of chainage x polar angle.
+- *Local deformations*: the map minus a smooth background (a median over a window several times
+  a local deformation's size, which leaves the survey's long-wave shape errors out of the
+  detection), cells beyond a threshold grouped into connected regions, each measured by a
+  least-squares Gaussian bump with a local linear background fitted to the map (amplitude,
+  chainage, angle, widths).
+- *Convergence*: at stations along the chainage, chords between standard points of the ring
+  (pairs of polar angles), measured minus design; *ovality*: the spread of the diameters'
+  deviation from design over the mean design diameter ((D_max - D_min) / D for a circular
+  design, the common definition).
+- *Clearance*: regions where the lining intrudes beyond a tolerance, listed by chainage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import TunnelgraphError
+from ..tunnel import Profile
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DevelopedMap:
+    """Median deviation (m) per cell: `median` (S, A), NaN where no point; `count` (S, A)."""
+
+    s_edges: Array  # (S+1,) chainage (m)
+    angle_edges: Array  # (A+1,) polar angle about the profile centre (rad), -pi..pi
+    median: Array
+    count: NDArray[np.int64]
+
+    @property
+    def s_centres(self) -> Array:
+        return np.asarray(0.5 * (self.s_edges[1:] + self.s_edges[:-1]))
+
+    @property
+    def angle_centres(self) -> Array:
+        return np.asarray(0.5 * (self.angle_edges[1:] + self.angle_edges[:-1]))
+
+
+@dataclass(frozen=True)
+class Anomaly:
+    """A local deformation: Gaussian in chainage and in arc length (as `tunnel.Bump`)."""
+
+    chainage_m: float
+    angle_deg: float  # polar angle about the profile centre (90 = crown)
+    amplitude_m: float  # + inward (intrusion), - outward
+    sigma_axial_m: float
+    sigma_arc_m: float
+    area_m2: float  # of the cells beyond the threshold
+    peak_m: float  # the map's extreme cell (background removed)
+
+
+@dataclass(frozen=True)
+class Station:
+    """Convergence and ovality at one chainage (m); chords in m, NaN where unmeasured."""
+
+    chainage_m: float
+    n_points: int
+    chord_design_m: Array  # (P,) per chord pair
+    chord_measured_m: Array
+    ovality: float  # (max - min) of the diameters' deviation / mean design diameter
+
+
+@dataclass(frozen=True)
+class Violation:
+    """A region where the lining intrudes beyond the clearance tolerance."""
+
+    chainage_from_m: float
+    chainage_to_m: float
+    angle_from_deg: float
+    angle_to_deg: float
+    max_intrusion_m: float
+
+
+@dataclass(frozen=True)
+class Deformation:
+    """Everything `analyse` measures; `noise_m`: robust σ (1.4826 MAD) of the map after its
+    background is removed, the level a detection must stand out of."""
+
+    map: DevelopedMap
+    background: Array  # (S, A) smooth part of the map (m)
+    anomalies: tuple[Anomaly, ...]
+    stations: tuple[Station, ...]
+    violations: tuple[Violation, ...]
+    chords_deg: tuple[tuple[float, float], ...]
+    threshold_m: float
+    tolerance_m: float
+    noise_m: float
+    deviation_rms_m: float
+    deviation_p95_m: float
+
+
+def polar(s: Array, u: Array, v: Array, profile: Profile) -> tuple[Array, Array]:
+    """(theta, r): polar angle (rad) and radius (m) of section points about the profile
+    centre."""
+    du, dv = np.asarray(u) - profile.center_u, np.asarray(v) - profile.center_v
+    return np.arctan2(dv, du), np.hypot(du, dv)
+
+
+def radial_deviation(s: Array, u: Array, v: Array, profile: Profile) -> tuple[Array, Array]:
+    """(theta, deviation): design radius - measured radius (m, + inward) of every point."""
+    th, r = polar(s, u, v, profile)
+    return th, profile.radius(th) - r
+
+
+def developed_map(s: Array, theta: Array, dev: Array, ds: float, dangle: float) -> DevelopedMap:
+    """The deviation's median per cell of `ds` m chainage x `dangle` rad of polar angle."""
+    if ds <= 0 or dangle <= 0:
+        raise TunnelgraphError("developed map: cell sizes must be positive")
+    s0, s1 = float(np.min(s)), float(np.max(s))
+    ns = max(1, int(np.ceil((s1 - s0) / ds)))
+    na = max(1, int(np.round(2 * np.pi / dangle)))
+    s_edges = np.asarray(s0 + ds * np.arange(ns + 1), float)
+    a_edges = np.linspace(-np.pi, np.pi, na + 1)
+    i = np.clip(((s - s0) / ds).astype(np.int64), 0, ns - 1)
+    j = np.clip(((theta + np.pi) / (2 * np.pi) * na).astype(np.int64), 0, na - 1)
+    cell = i * na + j
+    order = np.argsort(cell, kind="stable")
+    cs, dv = cell[order], dev[order]
+    starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+    ends = np.r_[starts[1:], len(cs)]
+    med = np.full(ns * na, np.nan)
+    cnt = np.zeros(ns * na, np.int64)
+    for a, b in zip(starts, ends, strict=True):
+        med[cs[a]] = np.median(dv[a:b])
+        cnt[cs[a]] = b - a
+    return DevelopedMap(s_edges, a_edges, med.reshape(ns, na), cnt.reshape(ns, na))
+
+
+def nan_median_filter(grid: Array, size: tuple[int, int]) -> Array:
+    """Median over a (size_s, size_a) window ignoring NaN; angle wraps around the ring."""
+    from scipy.ndimage import generic_filter
+
+    def med(x: Array) -> float:
+        x = x[np.isfinite(x)]
+        return float(np.median(x)) if len(x) else np.nan
+
+    pad = size[1] // 2
+    wrapped = np.concatenate([grid[:, -pad:], grid, grid[:, :pad]], axis=1) if pad else grid
+    out = generic_filter(wrapped, med, size=size, mode="nearest")
+    return np.asarray(out[:, pad : pad + grid.shape[1]] if pad else out)
+
+
+def _fit_bump(
+    m: DevelopedMap, hp: Array, profile: Profile, i: int, j: int, window_m: float
+) -> tuple[float, float, float, float, float] | None:
+    """Least-squares Gaussian bump (amplitude, s0, theta0, sigma_s, sigma_arc) with a local
+    linear background on the map cells within `window_m` of cell (i, j)."""
+    from scipy.optimize import least_squares
+
+    sc, ac = m.s_centres, m.angle_centres
+    s0, a0 = sc[i], ac[j]
+    rho = float(profile.radius(a0))
+    S, A = np.meshgrid(sc, ac, indexing="ij")
+    arc = np.angle(np.exp(1j * (A - a0))) * rho
+    sel = (np.abs(S - s0) <= window_m) & (np.abs(arc) <= window_m) & np.isfinite(m.median)
+    if sel.sum() < 12:
+        return None
+    x_s, x_a, y = S[sel] - s0, arc[sel], m.median[sel]
+    amp0 = float(hp[i, j])
+
+    def model(p: Array) -> Array:
+        a, ds, da, ss, sa, b0, b1, b2 = p
+        g = np.exp(-0.5 * ((x_s - ds) / ss) ** 2 - 0.5 * ((x_a - da) / sa) ** 2)
+        return np.asarray(a * g + b0 + b1 * x_s + b2 * x_a)
+
+    p0 = np.array([amp0, 0.0, 0.0, 0.4, 0.4, float(np.median(y)) - 0.0, 0.0, 0.0])
+    lo = [-np.inf, -window_m, -window_m, 0.05, 0.05, -np.inf, -np.inf, -np.inf]
+    hi = [np.inf, window_m, window_m, window_m, window_m, np.inf, np.inf, np.inf]
+    p0[5] = float(np.median(y[np.abs(y - np.median(y)) < 3 * np.std(y) + 1e-9])) - 0.0
+    sol = least_squares(lambda p: model(p) - y, p0, bounds=(lo, hi), loss="soft_l1", f_scale=0.005)
+    a, ds, da, ss, sa = sol.x[:5]
+    return float(a), float(s0 + ds), float(a0 + da / rho), float(ss), float(sa)
+
+
+def label_ring(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Connected regions (8-connected) of a chainage x angle mask; the angle axis is closed,
+    so regions meeting across -pi/pi are one."""
+    from scipy.ndimage import label
+
+    lab, n = label(mask, structure=np.ones((3, 3)))
+    lab = np.asarray(lab, np.int64)
+    if n and lab.shape[1] > 1:
+        for i in range(lab.shape[0]):
+            for di in (-1, 0, 1):
+                k = i + di
+                if not 0 <= k < lab.shape[0]:
+                    continue
+                a, b = lab[i, 0], lab[k, -1]
+                if a and b and a != b:
+                    lab[lab == b] = a
+    return lab
+
+
+def angle_range(angles: Array) -> tuple[float, float]:
+    """(from, to) rad of the shortest arc, counter-clockwise, that holds all `angles`."""
+    a = np.sort(np.mod(angles, 2 * np.pi))
+    gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+    k = int(np.argmax(gaps))
+    lo, hi = a[(k + 1) % len(a)], a[k]
+    return float(np.angle(np.exp(1j * lo))), float(np.angle(np.exp(1j * hi)))
+
+
+def find_anomalies(
+    m: DevelopedMap,
+    background: Array,
+    profile: Profile,
+    threshold: float,
+    min_area_m2: float,
+    window_m: float,
+) -> tuple[Anomaly, ...]:
+    """Connected regions of |map - background| > threshold (m) of at least `min_area_m2`,
+    each measured by `_fit_bump`."""
+    hp = m.median - background
+    cell_area = np.diff(m.s_edges)[:, None] * (
+        np.diff(m.angle_edges)[None, :] * profile.radius(m.angle_centres)[None, :]
+    )
+    out = []
+    for sign in (1.0, -1.0):
+        lab = label_ring(np.nan_to_num(sign * hp, nan=0.0) > threshold)
+        for k in np.unique(lab[lab > 0]):
+            reg = lab == k
+            area = float(cell_area[reg].sum())
+            if area < min_area_m2:
+                continue
+            vals = np.where(reg, sign * np.nan_to_num(hp, nan=0.0), -np.inf)
+            i, j = np.unravel_index(int(np.argmax(vals)), vals.shape)
+            fit = _fit_bump(m, hp, profile, int(i), int(j), window_m)
+            peak = float(hp[i, j])
+            if fit is None:
+                fit = (peak, float(m.s_centres[i]), float(m.angle_centres[j]), np.nan, np.nan)
+            a, s0, th, ss, sa = fit
+            out.append(
+                Anomaly(s0, float(np.degrees(np.angle(np.exp(1j * th)))), a, ss, sa, area, peak)
+            )
+    return tuple(sorted(out, key=lambda x: x.chainage_m))
+
+
+def _radius_at(theta: Array, dev: Array, profile: Profile, at: float, half: float) -> float:
+    """Measured radius (m) at polar angle `at`: the design radius there minus the median
+    deviation of the points within `half` rad (a median of radii would be biased where the
+    design radius changes fast with the angle, at a horseshoe's invert corners)."""
+    d = np.abs(np.angle(np.exp(1j * (theta - at))))
+    sel = d <= half
+    if sel.sum() < 5:
+        return float("nan")
+    return float(profile.radius(at)) - float(np.median(dev[sel]))
+
+
+def stations(
+    s: Array,
+    theta: Array,
+    dev: Array,
+    profile: Profile,
+    at: Array,
+    chords_deg: tuple[tuple[float, float], ...],
+    half_width_m: float,
+    half_angle_deg: float = 1.0,
+) -> tuple[Station, ...]:
+    """Convergence chords and ovality at each chainage of `at` (m) from the points within
+    `half_width_m` of it (`theta` about the profile centre, `dev` their radial deviation)."""
+    half = np.radians(half_angle_deg)
+    out = []
+    diam_angles = np.radians(np.arange(0.0, 180.0, 5.0))
+    for c in np.asarray(at, float):
+        sel = np.abs(s - c) <= half_width_m
+        th, dd_ = theta[sel], dev[sel]
+
+        def point(a_deg: float, th: Array = th, dd_: Array = dd_) -> Array:
+            a = np.radians(a_deg)
+            rad = _radius_at(th, dd_, profile, a, half)
+            return np.array([np.cos(a), np.sin(a)]) * rad
+
+        def design(a_deg: float) -> Array:
+            a = np.radians(a_deg)
+            return np.array([np.cos(a), np.sin(a)]) * float(profile.radius(a))
+
+        cd = np.array([np.linalg.norm(design(a) - design(b)) for a, b in chords_deg])
+        cm = np.array([np.linalg.norm(point(a) - point(b)) for a, b in chords_deg])
+        if len(th):
+            dm = np.array(
+                [
+                    _radius_at(th, dd_, profile, a, half)
+                    + _radius_at(th, dd_, profile, a + np.pi, half)
+                    for a in diam_angles
+                ]
+            )
+        else:
+            dm = np.full(len(diam_angles), np.nan)
+        dd = profile.radius(diam_angles) + profile.radius(diam_angles + np.pi)
+        ddev = dm - dd
+        ov = (
+            float((np.nanmax(ddev) - np.nanmin(ddev)) / np.mean(dd))
+            if np.isfinite(ddev).sum() >= 3
+            else float("nan")
+        )
+        out.append(Station(float(c), int(sel.sum()), cd, cm, ov))
+    return tuple(out)
+
+
+def violations(m: DevelopedMap, tolerance: float) -> tuple[Violation, ...]:
+    """Connected regions of the map intruding beyond `tolerance` (m), by chainage; angles of
+    a region from its first to its last cell counter-clockwise (the region may cross 180)."""
+    lab = label_ring(np.nan_to_num(m.median, nan=-np.inf) > tolerance)
+    da = np.diff(m.angle_edges)[0]
+    out = []
+    for k in np.unique(lab[lab > 0]):
+        i, j = np.nonzero(lab == k)
+        lo, hi = angle_range(m.angle_centres[j])
+        out.append(
+            Violation(
+                float(m.s_edges[i.min()]),
+                float(m.s_edges[i.max() + 1]),
+                float(np.degrees(lo - 0.5 * da)),
+                float(np.degrees(hi + 0.5 * da)),
+                float(np.max(m.median[i, j])),
+            )
+        )
+    return tuple(sorted(out, key=lambda x: (x.chainage_from_m, x.angle_from_deg)))
+
+
+@dataclass(frozen=True)
+class DeformationSettings:
+    """How `analyse` measures (see `config.DeformationAnalysisConfig` for each field)."""
+
+    cell_m: float = 0.1
+    cell_deg: float = 1.0
+    background_m: float = 3.0
+    threshold_m: float = 0.01
+    min_area_m2: float = 0.05
+    fit_window_m: float = 1.5
+    tolerance_m: float = 0.05
+    station_every_m: float = 1.0
+    station_half_width_m: float = 0.05
+    chords_deg: tuple[tuple[float, float], ...] = ((0.0, 180.0), (45.0, 135.0), (-90.0, 90.0))
+
+
+def analyse(
+    s: Array, u: Array, v: Array, profile: Profile, settings: DeformationSettings
+) -> Deformation:
+    """The lining's deviation from its design `profile` from cloud points in section
+    coordinates (s, u, v) of the tunnel frame (m)."""
+    s, u, v = (np.asarray(a, float) for a in (s, u, v))
+    if len(s) < 100:
+        raise TunnelgraphError("deformation: fewer than 100 cloud points")
+    theta, r = polar(s, u, v, profile)
+    dev = profile.radius(theta) - r
+    m = developed_map(s, theta, dev, settings.cell_m, np.radians(settings.cell_deg))
+    # the background window: `background_m` of chainage and of arc length at the mean radius
+    rho = float(np.mean(profile.rho))
+    ks = max(3, int(round(settings.background_m / settings.cell_m)) | 1)
+    ka = max(3, int(round(np.degrees(settings.background_m / rho) / settings.cell_deg)) | 1)
+    bg = nan_median_filter(m.median, (ks, ka))
+    hp = m.median - bg
+    fin = np.isfinite(hp)
+    noise = float(1.4826 * np.median(np.abs(hp[fin] - np.median(hp[fin])))) if fin.any() else 0.0
+    anomalies = find_anomalies(
+        m, bg, profile, settings.threshold_m, settings.min_area_m2, settings.fit_window_m
+    )
+    s0, s1 = float(s.min()), float(s.max())
+    # stations whose whole slab lies within the survey
+    hw = settings.station_half_width_m
+    at = np.arange(np.ceil(s0 + hw), s1 - hw + 1e-9, settings.station_every_m)
+    st = stations(s, theta, dev, profile, at, settings.chords_deg, settings.station_half_width_m)
+    fd = dev[np.isfinite(dev)]
+    return Deformation(
+        m,
+        bg,
+        anomalies,
+        st,
+        violations(m, settings.tolerance_m),
+        settings.chords_deg,
+        settings.threshold_m,
+        settings.tolerance_m,
+        noise,
+        float(np.sqrt(np.mean(fd**2))),
+        float(np.percentile(np.abs(fd), 95)),
+    )
