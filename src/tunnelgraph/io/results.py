@@ -7,9 +7,13 @@
                              graph only: covariances (K, 6, 6) marginals [rot rad, trans m],
                              right perturbation, and their 1-sigma `sigmas` (K, 6)
       poses.tum              the same poses as TUM text: time tx ty tz qx qy qz qw
-      cloud.ply              merged cloud in Q_1 (binary PLY: x y z, cycle, section, frame, time)
-      cloud.las              the same cloud as LAS 1.4 (format 6 + extra bytes; io/exports.py)
-      poses.csv              the poses with their 1-sigma marginals (graph), io/exports.py
+      cloud.ply              merged cloud in Q_1 (binary PLY: x y z, cycle, section, frame, time,
+                             [intensity], [extra dimensions])
+      cloud.las              the same cloud as LAS 1.4 (format 6 + WKT CRS + extra bytes;
+                             io/exports.py)
+      cloud.e57              the same cloud as E57 (xyz, timeStamp, [intensity]; io/exports.py)
+      poses.csv              the poses with their 1-sigma marginals (graph) [and extra columns],
+                             io/exports.py
       metrics.json           only with ground truth (schema: evaluate.METRICS_SCHEMA)
       pose_errors.csv        only with ground truth: per-section errors along the chainage
 
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +40,7 @@ POSES_NPZ = "poses.npz"
 POSES_TUM = "poses.tum"
 CLOUD_PLY = "cloud.ply"
 CLOUD_LAS = "cloud.las"
+CLOUD_E57 = "cloud.e57"
 POSES_CSV = "poses.csv"
 METRICS = "metrics.json"
 SOLUTION = "solution.yaml"
@@ -83,45 +89,114 @@ def read_tum(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     return a[:, 0], T
 
 
+# Binary PLY property types <-> numpy; Open3D's tensor reader (open3d.t.io) keeps only float,
+# double, int and uchar properties, so the writer uses those.
+PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 PLY_FIELDS = (
     ("x", "<f4", "float"),
     ("y", "<f4", "float"),
     ("z", "<f4", "float"),
-    ("cycle", "<u2", "ushort"),
-    ("section", "<u4", "uint"),
-    ("frame", "<u4", "uint"),
+    ("cycle", "<i4", "int"),
+    ("section", "<i4", "int"),
+    ("frame", "<i4", "int"),
     ("time", "<f8", "double"),
 )
+_PLY_FLOAT = {4: "float", 8: "double"}
 
 
 def ply_bytes(
-    points: NDArray[np.float32],
+    points: NDArray[np.floating],
     cycle: NDArray[np.integer],
     section: NDArray[np.integer],
     frame: NDArray[np.integer],
     time: NDArray[np.float64],
+    intensity: NDArray[np.integer] | None = None,
+    extra: Mapping[str, NDArray[np.floating]] | None = None,
 ) -> bytes:
-    """Binary little-endian PLY of a point cloud with per-point cycle/section/frame/time."""
+    """Binary little-endian PLY of a point cloud (N points).
+
+    Properties: x y z (m; float for float32 points, double otherwise, so projected
+    coordinates keep their millimetres), cycle, section, frame (int), time (double, s, survey
+    clock), then `intensity` (int, 0-65535) when given and the `extra` float dimensions (float
+    or double, as given). Every type is one Open3D's tensor reader keeps (it drops
+    (u)short/uint/char), as do plyfile and CloudCompare."""
+    from .exports import check_cloud_fields
+
     n = points.shape[0]
-    rec = np.empty(n, dtype=[(name, dt) for name, dt, _ in PLY_FIELDS])
+    inten, dims = check_cloud_fields(n, intensity, extra)
+    fields = list(PLY_FIELDS)
+    if points.dtype != np.float32:
+        fields[:3] = [(a, "<f8", "double") for a in "xyz"]
+    if inten is not None:
+        fields.append(("intensity", "<i4", "int"))
+    fields += [(k, f"<f{v.dtype.itemsize}", _PLY_FLOAT[v.dtype.itemsize]) for k, v in dims.items()]
+    rec = np.empty(n, dtype=[(name, dt) for name, dt, _ in fields])
     rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
     rec["cycle"], rec["section"], rec["frame"], rec["time"] = cycle, section, frame, time
-    header = ["ply", "format binary_little_endian 1.0", "comment tunnelgraph merged cloud (m)"]
-    header += [f"element vertex {n}"] + [f"property {t} {name}" for name, _, t in PLY_FIELDS]
+    if inten is not None:
+        rec["intensity"] = inten
+    for k, v in dims.items():
+        rec[k] = v
+    header = ["ply", "format binary_little_endian 1.0"]
+    header += ["comment tunnelgraph merged cloud: x y z (m), time (s, survey clock)"]
+    header += [f"element vertex {n}"] + [f"property {t} {name}" for name, _, t in fields]
     header += ["end_header"]
     return ("\n".join(header) + "\n").encode("ascii") + rec.tobytes()
 
 
 def read_ply(path: str | Path) -> np.ndarray:
-    """Read back a PLY written by `ply_bytes` (structured array)."""
+    """The vertices of a binary little-endian PLY whose first element is `vertex` with scalar
+    properties (what `ply_bytes` writes, and the ushort/uint files of earlier versions), as a
+    structured array named by the properties; SurveyFormatError otherwise."""
     data = Path(path).read_bytes()
     end = data.find(b"end_header\n")
-    if end < 0:
-        raise SurveyFormatError(f"{path}: not a PLY file (no end_header)")
-    head = data[:end].decode("ascii").splitlines()
-    n = next(int(h.split()[2]) for h in head if h.startswith("element vertex"))
-    dtype = [(name, dt) for name, dt, _ in PLY_FIELDS]
-    return np.frombuffer(data[end + len(b"end_header\n") :], dtype=dtype, count=n)
+    if not data.startswith(b"ply\n") or end < 0:
+        raise SurveyFormatError(f"{path}: not a PLY file (no ply ... end_header)")
+    head = data[:end].decode("ascii", "replace").splitlines()[1:]
+    fmt, n, dtype = None, None, []
+    for line in head:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format":
+            fmt = words[1:]
+        elif words[0] == "element":
+            if n is not None:
+                break  # only the first element (the vertices) is read
+            if words[1:2] != ["vertex"] or len(words) != 3 or not words[2].isdigit():
+                raise SurveyFormatError(f"{path}: expected 'element vertex N' first, got {line!r}")
+            n = int(words[2])
+        elif words[0] == "property" and n is not None:
+            if len(words) != 3 or words[1] not in PLY_TYPES:
+                raise SurveyFormatError(f"{path}: unsupported property {line!r}")
+            dtype.append((words[2], "<" + PLY_TYPES[words[1]]))
+    if fmt != ["binary_little_endian", "1.0"] or n is None:
+        raise SurveyFormatError(f"{path}: expected binary_little_endian 1.0 with a vertex element")
+    try:
+        dt = np.dtype(dtype)
+    except ValueError as exc:  # e.g. a property named twice
+        raise SurveyFormatError(f"{path}: bad vertex properties ({exc})") from None
+    body = data[end + len(b"end_header\n") :]
+    if len(body) < n * dt.itemsize:
+        raise SurveyFormatError(f"{path}: truncated ({n} vertices announced)")
+    return np.frombuffer(body, dtype=dt, count=n)
 
 
 def _joint_dict(j: Joint) -> dict[str, Any]:
@@ -168,12 +243,34 @@ def write_solution(
     cycle_of_frame: NDArray[np.integer] | None = None,
     section_of_frame: NDArray[np.integer] | None = None,
     las: bool = False,
+    *,
+    e57: bool = False,
+    crs: str | None = None,
+    local_crs_name: str | None = None,
+    intensity: NDArray[np.integer] | None = None,
+    extra: Mapping[str, NDArray[np.floating]] | None = None,
+    pose_extra: Mapping[str, NDArray[np.floating]] | None = None,
 ) -> Path:
     """Write config, solution.yaml, poses (NPZ, TUM, CSV) and optionally the merged cloud
-    (PLY, and LAS with `las`)."""
-    from .exports import las_bytes, poses_csv
+    (PLY, and LAS with `las`, E57 with `e57`).
+
+    cloud: (points (N, 3) m in Q_1, frame per point (N,)); `crs` / `local_crs_name`: the
+    cloud's coordinate system for LAS and E57 (`exports.crs_wkt`: an EPSG code, or by default
+    the local engineering CRS named Q_1); `intensity` (N,) uint16 per point (LAS 0, PLY and E57
+    without the field when None); `extra` float dimensions (N,) of the cloud (PLY and LAS);
+    `pose_extra` columns (K,) appended to poses.csv. Arguments are checked before any file is
+    written; a cloud file not written this time is removed (it would be stale)."""
+    from .exports import Q1_CRS_NAME, check_cloud_fields, crs_wkt, las_bytes, poses_csv, write_e57
 
     out = Path(out)
+    name = local_crs_name or Q1_CRS_NAME
+    if cloud is not None:  # refuse bad arguments before anything is written
+        if cycle_of_frame is None or section_of_frame is None:
+            raise TypeError("write_solution: a cloud needs cycle_of_frame and section_of_frame")
+        check_cloud_fields(cloud[0].shape[0], intensity, extra)
+        if las or e57:
+            crs_wkt(crs, name)
+    csv = poses_csv(sol.frames, times[sol.frames], sol.poses, sol.covariances, pose_extra)
     write_text_atomic(out / "config.resolved.yaml", config_yaml)
     arrays = {"frames": sol.frames, "poses": sol.poses, "cycle_poses": sol.cycle_poses}
     if sol.covariances is not None:
@@ -181,28 +278,26 @@ def write_solution(
         arrays["sigmas"] = np.sqrt(np.diagonal(sol.covariances, axis1=1, axis2=2))
     write_bytes_atomic(out / POSES_NPZ, npz_bytes(arrays))
     write_text_atomic(out / POSES_TUM, tum_text(times[sol.frames], sol.poses))
-    write_text_atomic(
-        out / POSES_CSV, poses_csv(sol.frames, times[sol.frames], sol.poses, sol.covariances)
-    )
+    write_text_atomic(out / POSES_CSV, csv)
     cal = sol.calibration.to_dict() if sol.calibration is not None else {}
     doc = {"method": sol.method, **info, **cal, "joints": [_joint_dict(j) for j in sol.joints]}
     write_text_atomic(out / SOLUTION, yaml.safe_dump(doc, sort_keys=False))
-    if cloud is None or not las:  # no stale cloud from an earlier run may stay beside these poses
-        (out / CLOUD_LAS).unlink(missing_ok=True)
-    if cloud is None:
-        (out / CLOUD_PLY).unlink(missing_ok=True)
+    # no stale cloud from an earlier run may stay beside these poses
+    for fname, wanted in ((CLOUD_PLY, True), (CLOUD_LAS, las), (CLOUD_E57, e57)):
+        if cloud is None or not wanted:
+            (out / fname).unlink(missing_ok=True)
     if cloud is not None:
         pts, fr = cloud
         assert cycle_of_frame is not None and section_of_frame is not None
-        write_bytes_atomic(
-            out / CLOUD_PLY,
-            ply_bytes(pts, cycle_of_frame[fr], section_of_frame[fr], fr, times[fr]),
-        )
+        cyc, sec, t = cycle_of_frame[fr], section_of_frame[fr], times[fr]
+        write_bytes_atomic(out / CLOUD_PLY, ply_bytes(pts, cyc, sec, fr, t, intensity, extra))
         if las:
-            write_bytes_atomic(
-                out / CLOUD_LAS,
-                las_bytes(pts, cycle_of_frame[fr], section_of_frame[fr], fr, times[fr]),
+            data = las_bytes(
+                pts, cyc, sec, fr, t, intensity=intensity, extra=extra, crs=crs, local_name=name
             )
+            write_bytes_atomic(out / CLOUD_LAS, data)
+        if e57:
+            write_e57(out / CLOUD_E57, pts, t, intensity, crs=crs, local_name=name)
     return out
 
 
