@@ -461,6 +461,41 @@ class Joint:
 
 
 @dataclass(frozen=True)
+class LandmarkEstimate:
+    """A solution's marker corners in Q_1 (m), for control points (`deliver/control.py`).
+
+    ids: (M,) marker ids, ascending. corners: (M, 4, 3) corner positions in Q_1, ArUco order
+    (TL, TR, BR, BL). covariances: (M, 4, 3, 3) marginal covariance of each corner (m^2, Q_1
+    axes; graph with marginals only), None otherwise. source: "graph" (the solved corner
+    variables) or "cycle_views" (the median of planar PnP over a marker's registration-camera
+    views in the earliest cycle that sees it, mapped by that cycle's frame Q_1 <- Q_c;
+    `deliver.control.landmarks_from_views`).
+    """
+
+    ids: IntArray
+    corners: Array
+    covariances: Array | None = None
+    source: str = "graph"
+
+    def __post_init__(self) -> None:
+        m = int(np.shape(self.ids)[0]) if np.ndim(self.ids) == 1 else -1
+        if m < 0 or np.shape(self.corners) != (m, 4, 3):
+            raise TunnelgraphError(
+                f"LandmarkEstimate: expected ids (M,) and corners (M, 4, 3), got "
+                f"{np.shape(self.ids)}, {np.shape(self.corners)}"
+            )
+        if self.covariances is not None and np.shape(self.covariances) != (m, 4, 3, 3):
+            raise TunnelgraphError(
+                f"LandmarkEstimate: covariances: expected ({m}, 4, 3, 3), got "
+                f"{np.shape(self.covariances)}"
+            )
+        object.__setattr__(self, "ids", readonly(self.ids, np.int64))
+        object.__setattr__(self, "corners", readonly(self.corners, np.float64))
+        if self.covariances is not None:
+            object.__setattr__(self, "covariances", readonly(self.covariances, np.float64))
+
+
+@dataclass(frozen=True)
 class Solution:
     """Poses of a back-end: every usable section in Q_1, and the cycle frames."""
 
@@ -472,6 +507,7 @@ class Solution:
     info: dict[str, object] = field(default_factory=dict)
     covariances: Array | None = None  # (K, 6, 6) marginals [rot rad, trans m], right perturb.
     calibration: Calibration | None = None  # the graph's estimated calibration
+    landmarks: LandmarkEstimate | None = None  # marker corners in Q_1 (control points)
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,8 @@
       cloud.ply              merged cloud in Q_1 (binary PLY: x y z, cycle, section, frame, time)
       cloud.las              the same cloud as LAS 1.4 (format 6 + extra bytes; io/exports.py)
       poses.csv              the poses with their 1-sigma marginals (graph), io/exports.py
+      landmarks.csv          marker corners in Q_1 (id, corner, x, y, z, 1-sigma per axis),
+                             also in poses.npz (landmark_*), when the solution has them
       metrics.json           only with ground truth (schema: evaluate.METRICS_SCHEMA)
       pose_errors.csv        only with ground truth: per-section errors along the chainage
 
@@ -28,7 +30,7 @@ import yaml
 from numpy.typing import NDArray
 
 from ..errors import SurveyFormatError, TunnelgraphError
-from ..records import Calibration, Joint, Solution
+from ..records import Calibration, Joint, LandmarkEstimate, Solution
 from .atomic import npz_bytes, write_bytes_atomic, write_text_atomic
 
 POSES_NPZ = "poses.npz"
@@ -39,6 +41,7 @@ POSES_CSV = "poses.csv"
 METRICS = "metrics.json"
 SOLUTION = "solution.yaml"
 POSE_ERRORS = "pose_errors.csv"
+LANDMARKS_CSV = "landmarks.csv"
 
 
 def rotation_to_quaternion(R: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -158,6 +161,51 @@ def _joint_from_dict(d: dict[str, Any]) -> Joint:
     )
 
 
+def landmark_arrays(lm: LandmarkEstimate) -> dict[str, np.ndarray]:
+    """poses.npz's arrays of a solution's marker corners: landmark_ids (M,), landmark_corners
+    (M, 4, 3) Q_1 m, landmark_source (a string), landmark_covariances (M, 4, 3, 3) m^2."""
+    out: dict[str, np.ndarray] = {
+        "landmark_ids": lm.ids,
+        "landmark_corners": lm.corners,
+        "landmark_source": np.array(lm.source),
+    }
+    if lm.covariances is not None:
+        out["landmark_covariances"] = lm.covariances
+    return out
+
+
+def landmarks_csv(lm: LandmarkEstimate) -> str:
+    """landmarks.csv: one row per marker corner in Q_1 (m) with its 1-sigma per axis (m;
+    empty without marginals); id and corner (0-3, ArUco order) as in a control-point file
+    (deliver/control.py)."""
+    lines = [
+        f"# tunnelgraph marker corners in Q_1 ({lm.source}); m",
+        "id,corner,x,y,z,sigma_x_m,sigma_y_m,sigma_z_m",
+    ]
+    for m, mid in enumerate(lm.ids):
+        for c in range(4):
+            p = lm.corners[m, c]
+            if not np.all(np.isfinite(p)):
+                continue
+            sig = ["", "", ""]
+            if lm.covariances is not None:
+                sig = [f"{v:.6f}" for v in np.sqrt(np.diag(lm.covariances[m, c]))]
+            lines.append(",".join([str(int(mid)), str(c), *(f"{v:.6f}" for v in p), *sig]))
+    return "\n".join(lines) + "\n"
+
+
+def _landmarks_from(z: Any, path: Path) -> LandmarkEstimate | None:
+    """The marker corners of a poses.npz, None when it has none."""
+    if "landmark_ids" not in z.files:
+        return None
+    try:
+        cov = z["landmark_covariances"] if "landmark_covariances" in z.files else None
+        src = str(z["landmark_source"].reshape(-1)[0]) if "landmark_source" in z.files else "graph"
+        return LandmarkEstimate(z["landmark_ids"], z["landmark_corners"], cov, src)
+    except (KeyError, TunnelgraphError) as exc:
+        raise SurveyFormatError(f"{path}: landmarks: malformed ({exc})") from None
+
+
 def write_solution(
     out: str | Path,
     sol: Solution,
@@ -179,7 +227,13 @@ def write_solution(
     if sol.covariances is not None:
         arrays["covariances"] = sol.covariances
         arrays["sigmas"] = np.sqrt(np.diagonal(sol.covariances, axis1=1, axis2=2))
+    if sol.landmarks is not None:
+        arrays |= landmark_arrays(sol.landmarks)
     write_bytes_atomic(out / POSES_NPZ, npz_bytes(arrays))
+    if sol.landmarks is not None:
+        write_text_atomic(out / LANDMARKS_CSV, landmarks_csv(sol.landmarks))
+    else:  # no stale markers beside these poses
+        (out / LANDMARKS_CSV).unlink(missing_ok=True)
     write_text_atomic(out / POSES_TUM, tum_text(times[sol.frames], sol.poses))
     write_text_atomic(
         out / POSES_CSV, poses_csv(sol.frames, times[sol.frames], sol.poses, sol.covariances)
@@ -214,6 +268,9 @@ def load_solution(folder: str | Path) -> Solution:
         with np.load(path, allow_pickle=False) as z:
             frames, poses, cyc = z["frames"], z["poses"], z["cycle_poses"]
             covs = z["covariances"] if "covariances" in z.files else None
+            landmarks = _landmarks_from(z, path)
+    except SurveyFormatError:
+        raise
     except FileNotFoundError:
         raise SurveyFormatError(f"{path}: no solution here (run `tunnelgraph solve`)") from None
     except KeyError as exc:
@@ -237,7 +294,9 @@ def load_solution(folder: str | Path) -> Solution:
         cal = Calibration.from_dict(doc)
     except (TunnelgraphError, TypeError, ValueError, AttributeError) as exc:
         raise SurveyFormatError(f"{folder / SOLUTION}: calibration: malformed ({exc})") from None
-    return Solution(method, frames.astype(np.int64), poses, cyc, joints, dict(doc), covs, cal)
+    return Solution(
+        method, frames.astype(np.int64), poses, cyc, joints, dict(doc), covs, cal, landmarks
+    )
 
 
 def pose_errors_csv(pe: dict[str, NDArray[Any]]) -> str:

@@ -21,7 +21,14 @@ from numpy.typing import NDArray
 from ... import geometry as geo
 from ...config import GraphConfig
 from ...errors import TunnelgraphError
-from ...records import Calibration, CycleInfo, FrontendResult, Odometry, Solution
+from ...records import (
+    Calibration,
+    CycleInfo,
+    FrontendResult,
+    LandmarkEstimate,
+    Odometry,
+    Solution,
+)
 from ..sequential import chain, compose, unadjusted_joints
 from .families import (
     CALIBRATION_FAMILIES,
@@ -262,14 +269,49 @@ def sections(b: Built) -> NDArray[np.int64]:
     return np.concatenate([b.ctx.in_cycle(c) for c in b.ctx.data.cycles])
 
 
-def marginals(b: Built, o: Optimized, frames: NDArray[np.int64]) -> Array:
+def corner_keys(values: Any) -> list[int]:
+    """The marker-corner keys `l(4m + c)` of a Values, ascending (every marker has all four)."""
+    import gtsam
+
+    return sorted(int(k) for k in values.keys() if gtsam.Symbol(k).chr() == ord("l"))
+
+
+def marginals(
+    b: Built, o: Optimized, frames: NDArray[np.int64], points: list[int] | None = None
+) -> tuple[Array, Array]:
     """Marginal covariances (K, 6, 6) of X(frames): world <- P, right perturbation; also
-    Q_1 <- P, since world = Q_1."""
+    Q_1 <- P, since world = Q_1; and (M, 3, 3) of the Point3 variables `points` (m^2, world
+    axes), from the same factorisation (16 marker corners add ~nothing to its cost)."""
     import gtsam
     from gtsam.symbol_shorthand import X as Xk
 
     marg = gtsam.Marginals(b.graph, o.result)
-    return np.stack([marg.marginalCovariance(Xk(int(i))) for i in frames])
+    poses = np.stack([marg.marginalCovariance(Xk(int(i))) for i in frames])
+    pts = [marg.marginalCovariance(k) for k in points or []]
+    return poses, np.stack(pts) if pts else np.zeros((0, 3, 3))
+
+
+def landmark_estimate(values: Any, q1_w: Array, covs: Array | None) -> LandmarkEstimate | None:
+    """The solved marker corners in Q_1 (q1_w: Q_1 <- world), with their marginals rotated into
+    Q_1 when given ((4M, 3, 3) in `corner_keys` order); None without landmark variables."""
+    import gtsam
+
+    keys = corner_keys(values)
+    if not keys:
+        return None
+    idx = np.array([gtsam.Symbol(k).index() for k in keys], np.int64)
+    w_pts = np.stack([np.asarray(values.atPoint3(k), float) for k in keys])
+    pts = geo.transform_points(q1_w, w_pts)
+    ids = np.unique(idx // 4)
+    corners = np.full((ids.size, 4, 3), np.nan)
+    row = np.searchsorted(ids, idx // 4)
+    corners[row, idx % 4] = pts
+    cov = None
+    if covs is not None:
+        R = q1_w[:3, :3]
+        cov = np.full((ids.size, 4, 3, 3), np.nan)
+        cov[row, idx % 4] = R @ covs @ R.T
+    return LandmarkEstimate(ids, corners, cov, "graph")
 
 
 def calibration_of(b: Built, o: Optimized) -> Calibration:
@@ -284,8 +326,15 @@ def calibration_of(b: Built, o: Optimized) -> Calibration:
     )
 
 
-def to_solution(b: Built, o: Optimized, covs: Array | None, seconds_marginals: float) -> Solution:
-    """The cycles' sections in Q_1 = the inverse of the gauge pose times the world poses."""
+def to_solution(
+    b: Built,
+    o: Optimized,
+    covs: Array | None,
+    seconds_marginals: float,
+    corner_covs: Array | None = None,
+) -> Solution:
+    """The cycles' sections in Q_1 = the inverse of the gauge pose times the world poses, and
+    the marker corners in Q_1 (`corner_covs`: their marginals in `corner_keys` order)."""
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
@@ -318,7 +367,10 @@ def to_solution(b: Built, o: Optimized, covs: Array | None, seconds_marginals: f
         o.seconds,
         seconds_marginals,
     )
-    return Solution("graph", sec, poses, np.stack(cyc), joints, info, covs, calibration_of(b, o))
+    landmarks = landmark_estimate(r, q1_w, corner_covs)
+    return Solution(
+        "graph", sec, poses, np.stack(cyc), joints, info, covs, calibration_of(b, o), landmarks
+    )
 
 
 def estimate_noise(
@@ -463,19 +515,20 @@ def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
     stats: dict[str, KindStats] | None = None
     if cfg.noise.estimate and not b.ctx.calibrating:
         b, o, noise, stats = estimate_noise(data, cfg, fps, b, o)
-    covs, t_marg = None, 0.0
+    covs, corner_covs, t_marg = None, None, 0.0
     if cfg.marginals:
         t2 = time.perf_counter()
+        points = corner_keys(o.result)
         try:
-            covs = marginals(b, o, sections(b))
+            covs, corner_covs = marginals(b, o, sections(b), points)
         except RuntimeError as exc:
             if b is full:
                 raise
             # GNC dropped every view of some variable: its marginal is the full graph's
             log.warning("marginals of GNC's inliers failed (%s); from every factor instead", exc)
-            covs = marginals(full, o, sections(full))
+            covs, corner_covs = marginals(full, o, sections(full), points)
         t_marg = time.perf_counter() - t2
-    sol = to_solution(b, o, covs, t_marg)
+    sol = to_solution(b, o, covs, t_marg, corner_covs)
     if o.weights is not None:
         sol = replace(sol, info={**sol.info, "gnc": gnc})
     if noise is not None:
