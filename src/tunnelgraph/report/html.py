@@ -10,14 +10,24 @@ Figures (each a pure function of arrays returning PNG bytes):
 - `fig_directions`: the travel-direction angles to their window mean (Table I), raw and
   stabilised.
 `write_report` takes the methods' result records (`method_result` after a solve, `read_method`
-for a reused result folder) and writes OUT/report/{report.html, summary.md, *.png}.
+for a reused result folder) and writes OUT/report/{report.html, summary.md, *.png}. Its page:
+1. a header naming the survey, its date and the report's, the inputs and the software;
+2. per method the sections solved, the solve time and the marginals' size;
+3. the caller's `extra_sections` (deliverables such as a lining-deviation map), in order;
+4. the merged clouds;
+5. the survey's own quality, no ground truth needed (`quality.py`): pose sigmas along the
+   distance travelled, registration success along the survey and per cycle, the travel
+   directions (Table I), the graph's model test per factor family and its calibration pulls;
+6. only with ground truth (metrics present): Table II beside the paper, checkpoints, pose
+   errors along the chainage and the marginals' coverage;
+7. the stages and the resolved config.
+summary.md holds the same sections (`sections.py` renders one record into both).
 """
 
 from __future__ import annotations
 
-import base64
+import datetime as dt
 import html
-import io
 import json
 import platform
 from pathlib import Path
@@ -30,34 +40,44 @@ from ..evaluation.tables import AXES, PAPER_II, cell, checkpoint_stats, fmt
 from ..io.atomic import write_bytes_atomic, write_text_atomic
 from ..io.results import METRICS, POSE_ERRORS, load_solution, read_ply
 from ..records import MethodResult, Solution
-
-Array = NDArray[np.float64]
-COLORS = {"none": "tab:gray", "sequential": "tab:orange", "graph": "tab:blue"}
-FIGURES = (
-    ("clouds.png", "Merged clouds: top and side views (Q₁ frame)"),
-    ("checkpoints.png", "Checkpoint error per axis (Table II)"),
-    ("pose_errors.png", "Pose error along the chainage"),
-    ("directions.png", "Travel-direction angles to the window mean (Table I)"),
-    ("coverage.png", "Calibration of the marginals: share of sections within k sigma"),
+from .inputs import (
+    MethodPoses,
+    SurveyInfo,
+    read_frame_status,
+    read_method_poses,
+    read_survey_info,
+)
+from .plotting import COLORS
+from .plotting import plt_agg as _plt
+from .plotting import png as _png
+from .sections import (
+    Section,
+    calibration_section,
+    methods_table,
+    model_test_sections,
+    registration_section,
+    render_html,
+    render_markdown,
+    sigma_section,
 )
 
+__all__ = ["COLORS", "FIGURES", "Section", "read_method", "method_result", "write_report"]
 
-def _png(fig) -> bytes:  # type: ignore[no-untyped-def]
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
-
-
-def _plt():  # type: ignore[no-untyped-def]
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+Array = NDArray[np.float64]
+# Every standard figure of a report on a survey with ground truth and the graph (file, title);
+# without ground truth the last three are left out, never drawn empty.
+FIGURES = (
+    ("clouds.png", "Merged clouds: top and side views (Q₁ frame)"),
+    ("sigmas.png", "Pose uncertainty along the survey"),
+    ("registration.png", "Registration success"),
+    ("directions.png", "Travel-direction angles to the window mean (Table I)"),
+    ("model_test.png", "Residuals per factor family (graph)"),
+    ("checkpoints.png", "Checkpoint error per axis (Table II)"),
+    ("pose_errors.png", "Pose error along the chainage"),
+    ("coverage.png", "Calibration of the marginals: share of sections within k sigma"),
+)
+TITLES = dict(FIGURES)
+ExtraSection = tuple[str, bytes | None, str]  # (title, PNG bytes or None, ready HTML)
 
 
 def fig_clouds(results: list[MethodResult]) -> bytes:
@@ -230,15 +250,6 @@ def read_method(folder: Path, name: str, max_points: int = 60_000) -> MethodResu
     return MethodResult(name, m, cloud, pe, sig, sol.calibration, _model_test(sol))
 
 
-def _img(png: bytes, alt: str) -> str:
-    b64 = base64.b64encode(png).decode("ascii")
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
-
-
-def _vec(v: list[float] | None, d: int) -> str:
-    return "—" if v is None else "[" + ", ".join(f"{x:.{d}f}" for x in v) + "]"
-
-
 def summary_rows(results: list[MethodResult]) -> list[list[str]]:
     """Table rows: method, lateral, vertical, axial (mean ± std mm), pose RMS, solve s."""
     rows = []
@@ -273,14 +284,6 @@ def uncovered_rows(results: list[MethodResult]) -> list[list[str]]:
 TABLE_HEAD = ["method", "lateral mm", "vertical mm", "axial mm", "pose RMS mm", "solve s"]
 
 
-def _html_table(head: list[str], rows: list[list[str]]) -> str:
-    th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows
-    )
-    return f"<table><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>"
-
-
 def versions() -> dict[str, str]:
     from importlib import metadata
 
@@ -293,94 +296,164 @@ def versions() -> dict[str, str]:
     return out
 
 
+def _header(
+    survey: Path | None,
+    info: SurveyInfo | None,
+    config_path: Path | None,
+    names: list[str],
+    truth: bool,
+    now: dt.datetime,
+) -> Section:
+    """The header section: survey, dates, inputs, software."""
+    rows = [
+        ["survey", info.name if info is not None else "unknown"],
+        ["survey date", f"{info.date} ({info.date_source})" if info else "unknown"],
+        ["report date", now.isoformat(timespec="seconds")],
+        ["survey folder", str(survey) if survey is not None else "not given"],
+        ["config file", str(config_path) if config_path is not None else "not given"],
+        ["methods", ", ".join(names)],
+        [
+            "ground truth",
+            "yes: errors against it are shown below"
+            if truth
+            else "none: the survey's own quality only (no errors can be computed)",
+        ],
+        ["software", ", ".join(f"{k} {v}" for k, v in versions().items())],
+    ]
+    return Section("Survey", tables=((["item", "value"], rows),))
+
+
+def _quality_sections(
+    results: list[MethodResult],
+    poses: dict[str, MethodPoses],
+    survey: Path | None,
+    fps: float | None,
+    angles: dict[str, Array],
+) -> list[Section]:
+    """The survey's own quality (no ground truth): sigmas, registration success, travel
+    directions, model test and calibration pulls."""
+    text = "From the survey and the solutions alone: the same for a survey without ground truth."
+    out = [Section("Survey quality", text), sigma_section(poses)]
+    ref = poses.get("graph") or next(iter(poses.values()), None)
+    fs = read_frame_status(survey) if survey is not None else None
+    out.append(registration_section(fs, ref, fps))
+    if any(a.size for a in angles.values()):
+        out.append(_figure("directions.png", fig_directions(angles), 3))
+    out += model_test_sections({r.name: r.model_test for r in results if r.model_test})
+    for r in results:
+        pulls = poses[r.name].info.get("calibration_pulls") if r.name in poses else None
+        if r.name == "graph" or pulls:
+            cal = calibration_section(r.name, r.calibration, pulls)
+            out += [cal] if cal is not None else []
+    return out
+
+
+def _figure(name: str, png: bytes, level: int = 2) -> Section:
+    return Section(TITLES[name], figure=name, png=png, level=level)
+
+
+def _truth_sections(results: list[MethodResult]) -> list[Section]:
+    """Table II beside the paper, uncovered checkpoints and the figures against ground truth
+    (only called when some method has metrics)."""
+    table = (TABLE_HEAD, summary_rows(results))
+    out = [Section("Checkpoint error (Table II)", tables=(table,), level=3)]
+    uncovered = uncovered_rows(results)
+    if uncovered:
+        head = ["method", "section", "chainage m", "nearest ring mm"]
+        text = "Checkpoint sections no ring covers (left out of the statistics above):"
+        out.append(Section("Uncovered checkpoints", text, ((head, uncovered),), level=3))
+    out += [
+        _figure("checkpoints.png", fig_checkpoints(results), 3),
+        _figure("pose_errors.png", fig_pose_errors(results), 3),
+        _figure("coverage.png", fig_coverage(results), 3),
+    ]
+    return out
+
+
+def _extra(extra: list[ExtraSection]) -> list[Section]:
+    out = []
+    for i, (title, png, caption) in enumerate(extra, start=1):
+        if png is not None and not png.startswith(b"\x89PNG\r\n\x1a\n"):
+            raise ValueError(f"extra section {title!r}: not PNG bytes")
+        fig = f"extra_{i}.png" if png is not None else None
+        out.append(Section(title, figure=fig, png=png, html=caption))
+    return out
+
+
+STYLE = (
+    "body{font-family:sans-serif;max-width:1100px;margin:auto;padding:0 1em}"
+    "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px}"
+    "img{max-width:100%}pre{background:#f6f6f6;padding:8px;overflow:auto}"
+)
+
+
 def write_report(
     out: Path,
     results: list[MethodResult],
     config_yaml: str,
     angles: dict[str, Array],
     stages: list[list[str]] | None = None,
+    *,
+    survey: Path | None = None,
+    config_path: Path | None = None,
+    result_dirs: dict[str, Path] | None = None,
+    extra_sections: list[ExtraSection] | None = None,
+    now: dt.datetime | None = None,
 ) -> Path:
-    """OUT/report/{report.html, summary.md, *.png} from the methods' result records."""
+    """OUT/report/{report.html, summary.md, *.png} from the methods' result records.
+
+    survey: the survey folder (name, date, registration status); when None, the folder
+    named in a result's solution.yaml `survey`. config_path: the config file, for the header.
+    result_dirs: each method's result folder (poses, marginals, model test), OUT/METHOD by
+    default. extra_sections: (title, PNG bytes or None, ready HTML: an escaped caption or a
+    small table) shown in order after the methods table. now: the report's date (tests)."""
     rep = out / "report"
-    pngs = {
-        "clouds.png": fig_clouds(results),
-        "checkpoints.png": fig_checkpoints(results),
-        "pose_errors.png": fig_pose_errors(results),
-        "directions.png": fig_directions(angles),
-        "coverage.png": fig_coverage(results),
-    }
-    for name, data in pngs.items():
-        write_bytes_atomic(rep / name, data)
-    rows = summary_rows(results)
-    calib = []
-    for r in results:
-        if r.name == "graph" and r.calibration is not None:
-            c = r.calibration.to_dict()
-            bias = c["section_bias"]
-            calib = [
-                ["section scale", f"{c['section_scale']:.5f}"],
-                ["section bias rotation (deg)", _vec(bias["rotation_deg"], 3)],
-                ["section bias translation (m)", _vec(bias["translation_m"], 4)],
-                ["odometry scales", str(c["odometry_scale"])],
-            ]
-    parts = [
-        "<!doctype html><html><head><meta charset='utf-8'><title>tunnelgraph report</title>",
-        "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}"
-        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px}"
-        "img{max-width:100%}pre{background:#f6f6f6;padding:8px;overflow:auto}</style></head><body>",
-        "<h1>tunnelgraph report</h1>",
-        "<h2>Checkpoint error (Table II)</h2>",
-        _html_table(TABLE_HEAD, rows),
+    names = [r.name for r in results]
+    dirs = {n: out / n for n in names} | dict(result_dirs or {})
+    poses: dict[str, MethodPoses] = {}
+    for n in names:
+        p = read_method_poses(Path(dirs[n]), n)
+        if p is not None:
+            poses[n] = p
+    if survey is None:  # the survey a solve recorded
+        given = [p.info.get("survey") for p in poses.values()]
+        survey = next((Path(str(s)) for s in given if s), None)
+    truth = any(r.metrics is not None for r in results)
+    info = read_survey_info(survey) if survey is not None else None
+    when = now or dt.datetime.now().astimezone()
+    title = info.name if info is not None else "unknown survey"
+    sections = [
+        _header(survey, info, config_path, names, truth, when),
+        Section("Methods", tables=(methods_table(poses, names),)),
+        *_extra(extra_sections or []),
     ]
-    uncovered = uncovered_rows(results)
-    if uncovered:
-        parts += [
-            "<p>Checkpoint sections no ring covers (left out of the statistics above):</p>",
-            _html_table(["method", "section", "chainage m", "nearest ring mm"], uncovered),
-        ]
-    if calib:
-        parts += ["<h2>Graph calibration estimates</h2>", _html_table(["", "value"], calib)]
-    tests = [r for r in results if r.model_test]
-    for r in tests:
-        head = [
-            "factor kind",
-            "factors",
-            "redundancy",
-            "variance factor",
-            "expected",
-            "passed",
-            "max normalised residual",
-            "blunder?",
-        ]
-        rows_t = [
-            [
-                k,
-                str(v["factors"]),
-                f"{v['redundancy']:.0f}",
-                f"{v['variance_factor']:.3f}",
-                "–".join(f"{x:.3f}" for x in v["interval"]),
-                "yes" if v["passed"] else "NO",
-                f"{v['max_normalised_residual']:.1f} "
-                f"(critical {v['critical_normalised_residual']:.1f})",
-                "suspected" if v["suspected_blunder"] else "",
-            ]
-            for k, v in (r.model_test or {}).items()
-            if v.get("variance_factor") is not None
-        ]
-        parts += [f"<h2>Model test ({html.escape(r.name)})</h2>", _html_table(head, rows_t)]
+    if any(len(r.cloud) for r in results):
+        sections.append(_figure("clouds.png", fig_clouds(results)))
+    sections += _quality_sections(results, poses, survey, info.fps if info else None, angles)
+    if truth:  # without it these panels are left out, not drawn empty
+        text = "The survey has ground truth (a simulation): every method's errors against it."
+        sections += [Section("Against ground truth", text), *_truth_sections(results)]
     if stages:
-        parts += ["<h2>Stages</h2>", _html_table(["stage", "status", "seconds"], stages)]
-    for name, title in FIGURES:
-        parts += [f"<h2>{html.escape(title)}</h2>", _img(pngs[name], title)]
-    ver = [[k, v] for k, v in versions().items()]
-    parts += ["<h2>Versions</h2>", _html_table(["package", "version"], ver)]
-    parts += ["<h2>Config</h2>", f"<pre>{html.escape(config_yaml)}</pre>", "</body></html>"]
-    write_text_atomic(rep / "report.html", "\n".join(parts))
-    md = ["# tunnelgraph run summary", "", "| " + " | ".join(TABLE_HEAD) + " |"]
-    md += ["|" + "---|" * len(TABLE_HEAD)] + ["| " + " | ".join(r) + " |" for r in rows]
-    if uncovered:
-        md += ["", "Checkpoint sections no ring covers (left out of the statistics):", ""]
-        md += [f"- {m}: section {i} at {c} m (nearest ring {d} mm)" for m, i, c, d in uncovered]
-    md += [""] + [f"![{t}]({n})" for n, t in FIGURES] + [""]
+        sections.append(Section("Stages", tables=((["stage", "status", "seconds"], stages),)))
+    sections.append(Section("Config", "The resolved config of this run.", code=config_yaml))
+    written = {s.figure for s in sections if s.figure and s.png is not None}
+    for s in sections:
+        if s.figure and s.png is not None:
+            write_bytes_atomic(rep / s.figure, s.png)
+    for old in rep.glob("*.png"):  # figures of an earlier report this one does not show
+        if old.name not in written and (old.name in TITLES or old.name.startswith("extra_")):
+            old.unlink()
+    page = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>tunnelgraph report: {html.escape(title)}</title>",
+        f"<style>{STYLE}</style></head><body>",
+        f"<h1>tunnelgraph report: {html.escape(title)}</h1>",
+        *(render_html(s) for s in sections),
+        "</body></html>",
+    ]
+    write_text_atomic(rep / "report.html", "\n".join(page))
+    md = [f"# tunnelgraph report: {title}", ""]
+    for s in sections:
+        md += render_markdown(s)
     write_text_atomic(rep / "summary.md", "\n".join(md))
     return rep / "report.html"
