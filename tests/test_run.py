@@ -131,7 +131,7 @@ def test_report_is_self_contained_and_every_image_decodes(ran):
     _, out = ran
     p = _Html()
     p.feed((out / "report" / "report.html").read_text())
-    assert len(FIGURES) == 5 and len(p.images) == len(FIGURES)
+    assert len(FIGURES) == 8 and len(p.images) == len(FIGURES)
     for src in p.images:
         assert src.startswith("data:image/png;base64,")
         img = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), 1)
