@@ -1,0 +1,1 @@
+"""Deliverables: what tunnel engineers take away from a solve."""
