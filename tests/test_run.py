@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from tunnelgraph.cli import main
+from tunnelgraph.io.deliverables import read_frame
 from tunnelgraph.io.results import read_ply, read_tum
 
 from conftest import ROOT
@@ -92,7 +93,18 @@ def test_csv_poses_equal_the_tum_and_carry_the_marginals(ran):
         got = np.array([[float(x) for x in v[1:5]] for v in vals])
         assert np.allclose(got[:, 0], t, atol=1e-6)
         assert np.allclose(got[:, 1:], poses[:, :3, 3], atol=1e-6)
-        sig = [v[9:] for v in vals]
+        assert head[15:] == ["chainage_m", "offset_m", "height_m"]
+        # the exports are in the tunnel frame: E <- Q_1 of poses.npz, and the chainage columns
+        # are the section coordinates of the positions in tunnel_frame.yaml's alignment
+        with np.load(out / m / "poses.npz") as z:
+            eTq, q_poses = z["eTq"], z["poses"]
+        e = q_poses[:, :3, 3] @ eTq[:3, :3].T + eTq[:3, 3]
+        assert np.allclose(poses[:, :3, 3], e, atol=1e-6)
+        tf = read_frame(out / m)
+        s, u, v = tf.to_tunnel(q_poses[:, :3, 3])
+        extra = np.array([[float(x) for x in r[15:18]] for r in vals])
+        assert np.allclose(extra, np.stack([s, u, v], axis=1), atol=1e-5)
+        sig = [v[9:15] for v in vals]
         if m == "graph":
             s = np.array(sig, float)
             z = np.load(out / m / "poses.npz")

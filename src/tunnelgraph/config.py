@@ -900,6 +900,116 @@ class EvaluationConfig(Model):
     )
 
 
+# --- deliverables -------------------------------------------------------------------------------
+
+
+class DesignConfig(Model):
+    """What the tunnel's design says (drawings a tunnel owner has)."""
+
+    profile: ProfileConfig | None = Field(
+        None,
+        description="design cross-section; null: the simulated tunnel's profile when the "
+        "config simulates (its owner's drawings), else none (no deformation analysis)",
+    )
+    radius: float | Literal["fitted", "straight"] = Field(
+        "fitted",
+        description="design horizontal radius (m, positive turning left), 'straight', or "
+        "'fitted' to the cloud",
+    )
+    grade: float | Literal["fitted"] = Field(
+        "fitted", description="design vertical grade (rise per metre) or 'fitted' to the cloud"
+    )
+    start_chainage_m: float = Field(
+        0.0, description="design chainage of the first solved section (m)"
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> DesignConfig:
+        if not isinstance(self.radius, str) and abs(self.radius) < 20.0:
+            raise ValueError("|radius| must be at least 20 m")
+        if not isinstance(self.grade, str) and abs(self.grade) > 0.2:
+            raise ValueError("|grade| must be at most 0.2")
+        return self
+
+
+class ControlConfig(Model):
+    """Surveyed marker coordinates: a Helmert transformation from Q_1 into their system."""
+
+    path: Path | None = Field(
+        None,
+        description="control-point CSV `id,corner,x,y,z,sigma_m` (corner 0-3 or c; m); "
+        "null = no georeferencing",
+    )
+    crs: str | None = Field(
+        None,
+        description="EPSG code of the control points' system (e.g. EPSG:25832, a projected "
+        "CRS in metres), written into the LAS/E57; null = a local engineering CRS",
+    )
+    fixed_scale: bool = Field(
+        False, description="6-parameter rigid fit (scale 1) instead of the 7-parameter Helmert"
+    )
+    alpha: float = Field(
+        0.001, gt=0, lt=0.5, description="significance of the data snooping of the residuals"
+    )
+
+
+class DeformationAnalysisConfig(Model):
+    """The lining against the design profile (deliver/deformation.py)."""
+
+    enabled: bool = Field(True, description="analyse when a design profile is known")
+    methods: list[Literal["none", "sequential", "graph"]] = Field(
+        ["graph"], description="methods whose cloud is analysed (each takes ~20 s per 30 m)"
+    )
+    cell_m: Pos = Field(0.1, description="developed map: cell length along the chainage (m)")
+    cell_deg: Pos = Field(1.0, description="developed map: cell width in polar angle (deg)")
+    ring_shift: bool = Field(
+        True, description="remove each ring's rigid shift (the survey's pose error) first"
+    )
+    systematic_m: NonNeg = Field(
+        20.0,
+        description="remove what persists along this chainage window at each angle (front-end "
+        "corner rounding, calibration shape errors); 0 = keep",
+    )
+    background_m: Pos = Field(
+        3.0, description="window of the smooth background removed before detection (m)"
+    )
+    threshold_mm: Pos = Field(10.0, description="detection threshold on the local map (mm)")
+    min_area_m2: Pos = Field(0.2, description="smallest detected region (m^2)")
+    fit_window_m: Pos = Field(1.5, description="half-size of a detection's Gaussian fit (m)")
+    tolerance_mm: Pos = Field(
+        50.0, description="clearance tolerance: intrusion beyond the design listed (mm)"
+    )
+    station_every_m: Pos = Field(1.0, description="convergence/ovality stations every (m)")
+    station_half_width_m: Pos = Field(0.05, description="half-width of a station's slab (m)")
+    chords_deg: list[tuple[float, float]] = Field(
+        [(0.0, 180.0), (45.0, 135.0), (-90.0, 90.0)],
+        description="convergence chords between polar angles about the profile centre (deg)",
+    )
+
+
+class SectionsConfig(Model):
+    """Cross-sections `run` writes (also `tunnelgraph sections`)."""
+
+    at: list[float] = Field(default_factory=list, description="chainages (m)")
+    every_m: Pos | None = Field(None, description="or one every this many metres")
+    half_width_m: Pos = Field(0.05, description="slab half-width along the chainage (m)")
+
+
+class DeliverConfig(Model):
+    """What tunnel engineers take away: frames, exports, control, deformation, sections."""
+
+    frame: Literal["tunnel", "q1"] = Field(
+        "tunnel",
+        description="exports' coordinates: 'tunnel' (chainage frame, z up; or the control "
+        "points' system) or 'q1' (the solver's frame, the first registration camera)",
+    )
+    e57: bool = Field(True, description="also write the merged cloud as E57")
+    design: DesignConfig = Field(default_factory=DesignConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    deformation: DeformationAnalysisConfig = Field(default_factory=DeformationAnalysisConfig)
+    sections: SectionsConfig = Field(default_factory=SectionsConfig)
+
+
 class Config(Model):
     """A tunnelgraph config file. Later stages add their sections here."""
 
@@ -907,6 +1017,9 @@ class Config(Model):
     solve: SolveConfig = Field(default_factory=SolveConfig, description="back-ends")
     evaluation: EvaluationConfig = Field(
         default_factory=EvaluationConfig, description="evaluation against ground truth"
+    )
+    deliver: DeliverConfig = Field(
+        default_factory=DeliverConfig, description="deliverables of every solve"
     )
 
     simulation: SimulationConfig = Field(

@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +18,8 @@ from .backend.graph import calibrated_sections, gravity_in_camera
 from .backend.sequential import SequentialSettings
 from .backend.solve import solve
 from .config import Config, config_to_yaml
+from .deliver.deformation import DeformationSettings, analyse
+from .deliver.frame import TunnelFrame, down_in_q1, tunnel_frame
 from .errors import SurveyFormatError, TunnelgraphError
 from .evaluation.metrics import EvaluationSettings, evaluate, merged_cloud
 from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
@@ -33,8 +35,10 @@ from .records import (
     Survey,
     Truth,
 )
+from .tunnel import Profile, design_profile
 
 if TYPE_CHECKING:
+    from .deliver.control import ControlFit
     from .records import Measurements
     from .sim.simulate import SimulatedSurvey
 
@@ -315,6 +319,10 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
     cyc, sec = frame_labels(survey)
     if cfg.solve.output.cloud:
         cloud = merged_cloud(sections, sol.frames, sol.poses, cfg.solve.output.cloud_every)
+    if sol.landmarks is None and data.landmarks is not None:  # none / sequential: from views
+        from .deliver.control import landmarks_from_views
+
+        sol = replace(sol, landmarks=landmarks_from_views(sol, data.landmarks, survey.cycles))
     info = {
         "variant": variant,
         "survey": str(Path(survey.root)),
@@ -322,6 +330,7 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
         "solve_seconds": round(seconds, 4),
         **sol.info,
     }
+    d = deliver_frames(cfg, inputs, sol, cloud, method)
     write_solution(
         out,
         sol,
@@ -332,7 +341,14 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
         cyc,
         sec,
         las=cfg.solve.output.las,
+        e57=cfg.deliver.e57,
+        crs=d.crs,
+        local_crs_name=d.crs_name,
+        extra=d.cloud_extra,
+        pose_extra=d.pose_extra,
+        eTq=d.export_T,
     )
+    write_deliverables(cfg, d, cloud, method, Path(out))
     metrics: dict[str, Any] | None = None
     pe: dict[str, np.ndarray] | None = None
     if inputs.truth is not None:
@@ -379,3 +395,266 @@ def evaluate_folder(cfg: Config, root: str | Path, result: str | Path) -> dict[s
     )
     write_metrics(result, metrics, pe)
     return metrics
+
+
+# --- deliverables (issue 19) ----------------------------------------------------------------------
+
+EXTRA_NAMES = ("chainage_m", "offset_m", "height_m")
+TUNNEL_CRS_NAME = "tunnelgraph tunnel frame: x along the tunnel at chainage 0, y left, z up (m)"
+
+
+@dataclass(frozen=True)
+class Delivered:
+    """The frames a solve's exports are written in (`deliver_frames`)."""
+
+    frame: TunnelFrame | None  # the tunnel frame (chainage, offset, height), None: not found
+    control: ControlFit | None  # the Helmert fit onto control points
+    export_T: np.ndarray | None  # (4, 4) exports' frame <- Q_1 (None: exports in Q_1)
+    crs: str | None  # EPSG code of the exports' frame
+    crs_name: str | None  # name of the local engineering CRS otherwise
+    cloud_extra: dict[str, np.ndarray] | None  # chainage_m, offset_m, height_m per point
+    pose_extra: dict[str, np.ndarray] | None  # the same per section
+    profile: Profile | None  # the design cross-section
+
+
+def design_of(cfg: Config) -> Profile | None:
+    """The design cross-section: `deliver.design.profile`, or the simulated tunnel's profile
+    when the config simulates (its owner's drawings), else None."""
+    p = cfg.deliver.design.profile
+    if p is None and cfg.survey is None:
+        p = cfg.simulation.tunnel.profile
+    if p is None:
+        return None
+    return design_profile(p.kind, p.width, p.height, p.diameter, p.path, p.samples)
+
+
+def registration_down(data: SolveInput, survey: Survey, sol: Solution) -> np.ndarray | None:
+    """Gravity (down) in Q_1 from the registration UAV's roll/pitch through the cycle poses
+    (deliver.frame.down_in_q1); None without telemetry."""
+    g = data.gravity.get("registration")
+    if g is None:
+        return None
+    cyc = np.full(survey.frames.n, -1)
+    for k, c in enumerate(survey.cycles):
+        cyc[c.first_frame : c.last_frame + 1] = k
+    ok = g.valid & (cyc >= 0)
+    if not ok.any():
+        return None
+    return down_in_q1(sol.cycle_poses[cyc[ok]], g.down_c[ok], np.ones(int(ok.sum()), bool))
+
+
+def deliver_frames(
+    cfg: Config,
+    inputs: SurveyInputs,
+    sol: Solution,
+    cloud: tuple[np.ndarray, np.ndarray] | None,
+    method: str,
+) -> Delivered:
+    """The tunnel frame, the control-point fit and the exports' frame of a solution.
+
+    The tunnel frame needs the cloud; a failure to find it (a solve too poor to show a tunnel)
+    is a warning and the exports stay in Q_1. With control points the exports are in their
+    system (the Helmert fit) and up is that system's z."""
+    dc = cfg.deliver
+    profile = design_of(cfg)
+    control = None
+    if dc.control.path is not None:
+        from .deliver.control import fit_control_points, read_control_points
+
+        if sol.landmarks is None:
+            raise TunnelgraphError(
+                f"{dc.control.path}: {method} has no marker estimates to fit the control "
+                "points to (no landmark was seen)"
+            )
+        control = fit_control_points(
+            read_control_points(dc.control.path),
+            sol.landmarks,
+            fixed_scale=dc.control.fixed_scale,
+            alpha=dc.control.alpha,
+            method=method,
+        )
+        if not control.fit.passed:
+            log.warning(
+                "%s: control points: variance factor %.2f outside its interval [%.2f, %.2f]; "
+                "%d point(s) flagged (control.yaml)",
+                method,
+                control.fit.variance_factor,
+                *control.fit.interval,
+                int(control.fit.flagged.sum()),
+            )
+    none = Delivered(None, control, None, None, None, None, None, profile)
+    if dc.frame == "q1":
+        return none
+    if cloud is None or len(sol.frames) < 2:
+        log.warning("%s: no cloud: the exports stay in Q_1", method)
+        return none
+    down: np.ndarray | None
+    if control is not None:
+        cT = control.fit.transform.matrix
+        down = np.linalg.solve(cT[:3, :3], np.array([0.0, 0.0, -1.0]))
+        down = down / np.linalg.norm(down)
+    else:
+        down = registration_down(inputs.data, inputs.survey, sol)
+    design = dc.design
+    radius = (
+        None
+        if design.radius == "fitted"
+        else (float("inf") if design.radius == "straight" else float(design.radius))
+    )
+    grade = None if design.grade == "fitted" else float(design.grade)
+    try:
+        tf = tunnel_frame(
+            sol.poses,
+            np.asarray(cloud[0], float),
+            down,
+            profile,
+            radius,
+            grade,
+            start_chainage_m=design.start_chainage_m,
+        )
+    except TunnelgraphError as exc:
+        log.warning("%s: %s; the exports stay in Q_1", method, exc)
+        return none
+    pts = np.asarray(cloud[0], float)
+    s, u, v = tf.to_tunnel(pts)
+    ps, pu, pv = tf.to_tunnel(sol.poses[:, :3, 3])
+    f32 = np.float32
+    cloud_extra = {
+        "chainage_m": s.astype(f32),
+        "offset_m": u.astype(f32),
+        "height_m": v.astype(f32),
+    }
+    pose_extra = dict(zip(EXTRA_NAMES, (ps, pu, pv), strict=True))
+    if control is not None:
+        return Delivered(
+            tf,
+            control,
+            control.fit.transform.matrix,
+            dc.control.crs,
+            None,
+            cloud_extra,
+            pose_extra,
+            profile,
+        )
+    return Delivered(tf, None, tf.eTq, None, TUNNEL_CRS_NAME, cloud_extra, pose_extra, profile)
+
+
+def deformation_settings(cfg: Config) -> DeformationSettings:
+    d = cfg.deliver.deformation
+    return DeformationSettings(
+        cell_m=d.cell_m,
+        cell_deg=d.cell_deg,
+        background_m=d.background_m,
+        threshold_m=d.threshold_mm * 1e-3,
+        min_area_m2=d.min_area_m2,
+        fit_window_m=d.fit_window_m,
+        tolerance_m=d.tolerance_mm * 1e-3,
+        ring_shift=d.ring_shift,
+        systematic_m=d.systematic_m,
+        station_every_m=d.station_every_m,
+        station_half_width_m=d.station_half_width_m,
+        chords_deg=tuple((float(a), float(b)) for a, b in d.chords_deg),
+    )
+
+
+def write_deliverables(
+    cfg: Config,
+    d: Delivered,
+    cloud: tuple[np.ndarray, np.ndarray] | None,
+    method: str,
+    out: Path,
+) -> None:
+    """tunnel_frame.yaml, control.yaml, deformation/ and the configured cross-sections of a
+    result folder; files of an earlier run that this one does not write are removed."""
+    from .deliver.plots import developed_map_png, stations_png
+    from .io.deliverables import (
+        DESIGN_PROFILE,
+        TUNNEL_FRAME,
+        remove_deformation,
+        write_deformation,
+        write_frame,
+    )
+
+    if d.control is not None:
+        from .deliver.control import write_control
+
+        write_control(out, d.control)
+    else:
+        (out / "control.yaml").unlink(missing_ok=True)
+    if d.frame is None:
+        for name in (TUNNEL_FRAME, DESIGN_PROFILE):
+            (out / name).unlink(missing_ok=True)
+        remove_deformation(out)
+        remove_sections(out)
+        return
+    export = "control" if d.control is not None else "tunnel"
+    write_frame(out, d.frame, export, d.crs, d.profile)
+    dc = cfg.deliver.deformation
+    assert cloud is not None
+    s, u, v = d.frame.to_tunnel(np.asarray(cloud[0], float))
+    if d.profile is not None and dc.enabled and method in dc.methods:
+        t0 = time.perf_counter()
+        res = analyse(s, u, v, d.profile, deformation_settings(cfg))
+        pngs = {
+            "deviation_map.png": developed_map_png(res, f"{method}: lining against the design"),
+            "stations.png": stations_png(res),
+        }
+        write_deformation(out, res, method, pngs)
+        log.info(
+            "%s: deformation: %d local deformation(s) beyond %.0f mm, %d clearance violation(s) "
+            "beyond %.0f mm, deviation RMS %.1f mm (%.1f s)",
+            method,
+            len(res.anomalies),
+            dc.threshold_mm,
+            len(res.violations),
+            dc.tolerance_mm,
+            res.deviation_rms_m * 1e3,
+            time.perf_counter() - t0,
+        )
+    else:
+        remove_deformation(out)
+    sc = cfg.deliver.sections
+    if sc.at or sc.every_m is not None:
+        write_sections(out, s, u, v, d.profile, sc.at, sc.every_m, sc.half_width_m)
+    else:
+        remove_sections(out)
+
+
+SECTION_FILES = ("sections.csv", "sections_summary.csv", "sections.dxf")
+
+
+def remove_sections(out: Path) -> None:
+    for name in SECTION_FILES:
+        (out / name).unlink(missing_ok=True)
+
+
+def write_sections(
+    out: Path,
+    s: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    profile: Profile | None,
+    at: list[float],
+    every_m: float | None,
+    half_width: float,
+    dxf_points: int = 0,
+) -> list[Path]:
+    """sections.csv, sections_summary.csv and sections.dxf at chainages `at` or every
+    `every_m` metres of the surveyed range."""
+    from .deliver.sections import (
+        chainages_every,
+        cross_sections,
+        sections_csv,
+        sections_dxf,
+        sections_summary_csv,
+    )
+    from .io.atomic import write_bytes_atomic, write_text_atomic
+
+    where = (
+        np.asarray(at, float) if at else chainages_every(float(every_m or 1.0), s.min(), s.max())
+    )
+    secs = cross_sections(s, u, v, where, half_width=half_width, profile=profile)
+    write_text_atomic(out / "sections.csv", sections_csv(secs))
+    write_text_atomic(out / "sections_summary.csv", sections_summary_csv(secs))
+    write_bytes_atomic(out / "sections.dxf", sections_dxf(secs, profile, points=dxf_points))
+    return [out / n for n in SECTION_FILES]

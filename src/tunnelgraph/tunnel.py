@@ -190,6 +190,32 @@ def read_profile_file(path: str | Path) -> Array:
     return pts
 
 
+def design_profile(
+    kind: str,
+    width: float = 8.8,
+    height: float = 6.4,
+    diameter: float = 8.0,
+    path: str | Path | None = None,
+    samples: int = 7200,
+) -> Profile:
+    """A design cross-section: "horseshoe" (width x height, m), "circular" (diameter, m) or
+    "polyline" (read from `path`, `read_profile_file`), as a `samples`-point polar Profile."""
+    if kind == "horseshoe":
+        return profile_from_polyline(
+            horseshoe_points(width, height, samples),
+            samples,
+            center=(0.0, height - width / 2),
+            name="horseshoe",
+        )
+    if kind == "circular":
+        return profile_from_polyline(
+            circle_points(diameter, samples), samples, center=(0.0, diameter / 2), name="circular"
+        )
+    if kind != "polyline" or path is None:
+        raise TunnelgraphError(f"profile: unknown kind {kind!r} (or a polyline without a path)")
+    return profile_from_polyline(read_profile_file(path), samples, name=Path(path).name)
+
+
 @dataclass(frozen=True)
 class Alignment:
     """Horizontal alignment (straight or circular arc) plus a constant vertical grade.

@@ -34,9 +34,11 @@ def test_bumps_found_with_their_amplitude_and_place():
         assert a.chainage_m == pytest.approx(b.chainage, abs=0.05)
         assert a.angle_deg == pytest.approx(np.degrees(b.angle), abs=1.5)
         assert a.sigma_axial_m == pytest.approx(b.sigma_axial, rel=0.15)
-    # the map's noise is that of a cell median: 1.2533 * 3 mm / sqrt(points in a cell)
-    expected = 1.2533 * 0.003 / np.sqrt(np.median(d.map.count[d.map.count > 0]))
-    assert d.noise_m == pytest.approx(expected, rel=0.1)
+    # the map's noise is that of a cell median, 1.2533 * sigma / sqrt(points in a cell), with
+    # sigma the noise along the design's normal: at most the 3 mm radial noise, and 2.8 mm
+    # over this profile (the radius meets the walls and invert obliquely)
+    per_cell = 1.2533 / np.sqrt(np.median(d.map.count[d.map.count > 0]))
+    assert 0.0026 * per_cell < d.noise_m < 0.003 * per_cell * 1.05
 
 
 def test_undeformed_lining_has_no_anomaly_and_no_violation():

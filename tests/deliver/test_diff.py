@@ -239,7 +239,9 @@ def _solved_world_cloud(root, overrides):
     inputs = load_inputs(survey)
     solve_survey(cfg, inputs, "graph", root / "graph")
     ply = read_ply(root / "graph" / "cloud.ply")
-    q_p = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
+    e_p = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
+    with np.load(root / "graph" / "poses.npz") as z:  # the cloud is in the tunnel frame E
+        q_p = geo.transform_points(np.linalg.inv(z["eTq"]), e_p)
     t = load_truth(survey)
     return geo.transform_points(t.wTq[inputs.survey.cycles[0].first_frame], q_p), t
 

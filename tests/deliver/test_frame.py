@@ -6,9 +6,13 @@ import numpy as np
 import pytest
 
 from tunnelgraph import geometry as geo
-from tunnelgraph.deliver.frame import fit_alignment, tunnel_frame
+from tunnelgraph.deliver.frame import down_in_q1, fit_alignment, tunnel_frame
 
 from synthetic import horseshoe, lining
+
+
+def _down(qTp, down):
+    return down_in_q1(qTp, down, np.ones(len(down), bool))
 
 
 def _errors(tf, tunnel, wTq, q):
@@ -23,7 +27,7 @@ def _errors(tf, tunnel, wTq, q):
 def test_design_fit_recovers_the_tunnel_frame(radius):
     rng = np.random.default_rng(1)
     tunnel, wTq, q, _, qTp, down = lining(rng, radius=radius, grade=0.01)
-    tf = tunnel_frame(qTp, q, down, np.ones(len(down), bool), profile=horseshoe())
+    tf = tunnel_frame(qTp, q, _down(qTp, down), profile=horseshoe())
     assert tf.fit == "design" and tf.up_source == "telemetry"
     ds, du, dv = _errors(tf, tunnel, wTq, q)
     # 3 mm noise on 480k points: the fit's placement is good to well under a millimetre;
@@ -40,7 +44,7 @@ def test_design_fit_recovers_the_tunnel_frame(radius):
 def test_axis_fit_without_design_is_centred_at_the_invert():
     rng = np.random.default_rng(2)
     tunnel, wTq, q, _, qTp, down = lining(rng, radius=300.0)
-    tf = tunnel_frame(qTp, q, down, np.ones(len(down), bool))
+    tf = tunnel_frame(qTp, q, _down(qTp, down))
     assert tf.fit == "axis"
     ds, du, dv = _errors(tf, tunnel, wTq, q)
     # the axis is the middle of the width and the lowest lining point per metre: its noise is

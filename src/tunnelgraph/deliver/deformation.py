@@ -90,8 +90,10 @@ class Deformation:
     """Everything `analyse` measures; `noise_m`: robust σ (1.4826 MAD) of the map after its
     background is removed, the level a detection must stand out of."""
 
-    map: DevelopedMap
-    background: Array  # (S, A) smooth part of the map (m)
+    map: DevelopedMap  # the deviation along the design's normal (m, + inward)
+    local: Array  # (S, A) the map with each ring's rigid shift removed (m)
+    ring_shift_m: Array  # (S, 2) that shift (u, v) per chainage row (m)
+    background: Array  # (S, A) smooth part of `local` (m)
     anomalies: tuple[Anomaly, ...]
     stations: tuple[Station, ...]
     violations: tuple[Violation, ...]
@@ -116,6 +118,49 @@ def radial_deviation(s: Array, u: Array, v: Array, profile: Profile) -> tuple[Ar
     return th, profile.radius(th) - r
 
 
+def design_scene(profile: Profile, half_length: float = 5.0):  # type: ignore[no-untyped-def]
+    """An Open3D `RaycastingScene` of the design profile swept straight along x (a closed
+    prism of +-`half_length` m; points are queried at x = 0, and short triangles keep float32
+    exact): in section coordinates (s, u, v) the design surface does not
+    depend on the chainage, so distances to it are 2D distances to the profile."""
+    import open3d as o3d
+
+    poly = profile.polyline()
+    n = len(poly)
+    c = [profile.center_u, profile.center_v]
+    verts = np.vstack(
+        [
+            np.c_[np.full(n, -half_length), poly],
+            np.c_[np.full(n, half_length), poly],
+            [[-half_length, *c], [half_length, *c]],
+        ]
+    ).astype(np.float32)
+    i = np.arange(n)
+    j = (i + 1) % n
+    tri = np.r_[
+        np.c_[i, j, n + i],
+        np.c_[j, n + j, n + i],
+        np.c_[np.full(n, 2 * n), j, i],
+        np.c_[np.full(n, 2 * n + 1), n + i, n + j],
+    ].astype(np.uint32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(tri))  # type: ignore[call-overload]
+    return scene
+
+
+def normal_deviation(u: Array, v: Array, profile: Profile) -> Array:
+    """Distance (m) of section points to the design profile along its normal (the closest
+    point of the profile, by Open3D's ray-casting scene), + where the point lies inside the
+    design (intrusion). Unlike the radial deviation it does not grow where the lining meets
+    the radius at a grazing angle (a horseshoe's invert corners)."""
+    import open3d as o3d
+
+    q = np.c_[np.zeros(len(u)), u, v].astype(np.float32)
+    d = design_scene(profile).compute_distance(o3d.core.Tensor(q)).numpy().astype(float)  # type: ignore[call-overload]
+    th, r = polar(u, u, v, profile)
+    return np.where(r < profile.radius(th), d, -d)
+
+
 def developed_map(s: Array, theta: Array, dev: Array, ds: float, dangle: float) -> DevelopedMap:
     """The deviation's median per cell of `ds` m chainage x `dangle` rad of polar angle."""
     if ds <= 0 or dangle <= 0:
@@ -138,6 +183,45 @@ def developed_map(s: Array, theta: Array, dev: Array, ds: float, dangle: float) 
         med[cs[a]] = np.median(dv[a:b])
         cnt[cs[a]] = b - a
     return DevelopedMap(s_edges, a_edges, med.reshape(ns, na), cnt.reshape(ns, na))
+
+
+def inward_normals(profile: Profile, theta: Array) -> Array:
+    """(A, 2) unit normals of the design profile pointing into the tunnel at polar angles
+    `theta` (central differences of the polar curve)."""
+    eps = 2 * np.pi / profile.n
+
+    def pt(a: Array) -> Array:
+        r = profile.radius(a)
+        return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
+
+    tan = pt(theta + eps) - pt(theta - eps)
+    n = np.stack([-tan[:, 1], tan[:, 0]], axis=-1)  # left of a counter-clockwise tangent
+    return np.asarray(n / np.linalg.norm(n, axis=1, keepdims=True))
+
+
+def ring_shifts(m: DevelopedMap, profile: Profile, iterations: int = 5) -> Array:
+    """(S, 2) rigid (u, v) shift of each chainage row of the map that best explains its
+    deviations (robust least squares, Huber weights at 1.5 robust sigma): a ring displaced by
+    d reads n(theta) . d more intrusion. A local deformation covers a small part of the ring
+    and hardly moves it; a pose error of the survey moves the whole ring."""
+    n = inward_normals(profile, m.angle_centres)
+    out = np.zeros((m.median.shape[0], 2))
+    for i, row in enumerate(m.median):
+        ok = np.isfinite(row)
+        if ok.sum() < 20:
+            continue
+        A, y = n[ok], row[ok]
+        w = np.ones(len(y))
+        d = np.zeros(2)
+        for _ in range(iterations):
+            sw = np.sqrt(w)
+            d = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+            e = y - A @ d
+            sig = 1.4826 * np.median(np.abs(e)) + 1e-6
+            k = 1.5 * sig
+            w = np.where(np.abs(e) <= k, 1.0, k / np.abs(e))
+        out[i] = d
+    return out
 
 
 def nan_median_filter(grid: Array, size: tuple[int, int]) -> Array:
@@ -343,6 +427,8 @@ class DeformationSettings:
     min_area_m2: float = 0.05
     fit_window_m: float = 1.5
     tolerance_m: float = 0.05
+    ring_shift: bool = True
+    systematic_m: float = 20.0
     station_every_m: float = 1.0
     station_half_width_m: float = 0.05
     chords_deg: tuple[tuple[float, float], ...] = ((0.0, 180.0), (45.0, 135.0), (-90.0, 90.0))
@@ -357,27 +443,40 @@ def analyse(
     if len(s) < 100:
         raise TunnelgraphError("deformation: fewer than 100 cloud points")
     theta, r = polar(s, u, v, profile)
-    dev = profile.radius(theta) - r
-    m = developed_map(s, theta, dev, settings.cell_m, np.radians(settings.cell_deg))
-    # the background window: `background_m` of chainage and of arc length at the mean radius
+    dev = profile.radius(theta) - r  # radial: the chords' ends
+    normal = normal_deviation(u, v, profile)
+    m = developed_map(s, theta, normal, settings.cell_m, np.radians(settings.cell_deg))
+    # the detection works on the map with each ring's rigid shift removed (the survey's pose
+    # errors, largest at the cycles' hand-offs) and then its smooth background: a median
+    # over `background_m` of chainage and of arc length at the mean radius
+    shift = ring_shifts(m, profile) if settings.ring_shift else np.zeros((m.median.shape[0], 2))
+    local = m.median - shift @ inward_normals(profile, m.angle_centres).T
+    # what persists along the tunnel at a given angle (the front-end's rounding of the
+    # invert corners, a calibration's shape error): a running median over `systematic_m`
+    if settings.systematic_m > 0:
+        k = max(3, int(round(settings.systematic_m / settings.cell_m)) | 1)
+        local = local - nan_median_filter(local, (k, 1))
+    lm = DevelopedMap(m.s_edges, m.angle_edges, local, m.count)
     rho = float(np.mean(profile.rho))
     ks = max(3, int(round(settings.background_m / settings.cell_m)) | 1)
     ka = max(3, int(round(np.degrees(settings.background_m / rho) / settings.cell_deg)) | 1)
-    bg = nan_median_filter(m.median, (ks, ka))
-    hp = m.median - bg
+    bg = nan_median_filter(local, (ks, ka))
+    hp = local - bg
     fin = np.isfinite(hp)
     noise = float(1.4826 * np.median(np.abs(hp[fin] - np.median(hp[fin])))) if fin.any() else 0.0
     anomalies = find_anomalies(
-        m, bg, profile, settings.threshold_m, settings.min_area_m2, settings.fit_window_m
+        lm, bg, profile, settings.threshold_m, settings.min_area_m2, settings.fit_window_m
     )
     s0, s1 = float(s.min()), float(s.max())
     # stations whose whole slab lies within the survey
     hw = settings.station_half_width_m
     at = np.arange(np.ceil(s0 + hw), s1 - hw + 1e-9, settings.station_every_m)
     st = stations(s, theta, dev, profile, at, settings.chords_deg, settings.station_half_width_m)
-    fd = dev[np.isfinite(dev)]
+    fd = normal[np.isfinite(normal)]
     return Deformation(
         m,
+        local,
+        shift,
         bg,
         anomalies,
         st,

@@ -7,9 +7,13 @@ section coordinates (s, u, v) = chainage, offset to the left, height above the i
 `Alignment.world_to_section` gives once the alignment is known in E.
 
 The frame is built in three steps, each from what a surveyor has:
-1. *Up* from gravity: the autopilot's roll/pitch of the measurement UAV, rotated into Q_1 by each
-   section's solved pose and averaged (`down_in_q1`); without telemetry, the registration
-   camera's y axis is taken as down and the frame says so.
+1. *Up* from gravity: the registration UAV's autopilot roll/pitch, rotated into Q_1 by each
+   frame's cycle pose Q_1 <- Q_c and averaged (`down_in_q1`). The measurement UAV's gravity
+   rotated by the section poses would carry the sections' rotation errors (measured on the
+   paper survey, seed 7: 0.67 deg off through the graph's section poses against 0.24 deg
+   through its cycle poses; 0.16 / 0.21 deg through the true poses, the autopilots' own
+   roll/pitch bias). Without telemetry the registration camera's y axis is taken as down, and
+   the frame says so.
 2. *The alignment* (horizontal curve of constant radius, or straight, and a constant grade,
    as `tunnel.Alignment`): fitted to the cloud's own axis — per metre of chainage the middle of
    the lining's width and its lowest point — or, with a design profile, fitted so that the
@@ -53,6 +57,8 @@ class TunnelFrame:
     (assumed: the registration camera's y axis points down).
     fit: "axis" (fitted to the cloud's own axis) or "design" (fitted to the design profile).
     rms_m: with a design profile, the RMS radial misfit of the fit's inliers (m); else NaN.
+    start_chainage_m: the design chainage of E's origin (the first section), added to every
+    chainage `to_tunnel` returns.
     """
 
     eTq: Array
@@ -60,6 +66,7 @@ class TunnelFrame:
     up_source: str
     fit: str
     rms_m: float = float("nan")
+    start_chainage_m: float = 0.0
 
     def to_engineering(self, q_points: ArrayLike) -> Array:
         """Points (N, 3) in Q_1 -> E (m)."""
@@ -67,21 +74,22 @@ class TunnelFrame:
 
     def to_tunnel(self, q_points: ArrayLike) -> tuple[Array, Array, Array]:
         """(s, u, v) chainage, offset (left +) and height above the invert (m) of Q_1 points."""
-        return self.alignment.world_to_section(self.to_engineering(q_points))
+        s, u, v = self.alignment.world_to_section(self.to_engineering(q_points))
+        return s + self.start_chainage_m, u, v
 
     def poses(self, qTp: Array) -> Array:
         """Poses (K, 4, 4) Q_1 <- P as E <- P."""
         return np.einsum("ij,kjl->kil", self.eTq, qTp)
 
 
-def down_in_q1(qTp: Array, down_p: Array, valid: NDArray[np.bool_]) -> Array | None:
-    """Mean gravity direction (down, unit (3,)) in Q_1 from the measurement camera's gravity
-    `down_p` (F, 3) at each section and the sections' poses `qTp` (F, 4, 4); None if no valid
-    sample."""
-    ok = np.asarray(valid, bool) & np.all(np.isfinite(down_p), axis=1)
+def down_in_q1(qTc: Array, down_c: Array, valid: NDArray[np.bool_]) -> Array | None:
+    """Mean gravity direction (down, unit (3,)) in Q_1 from a camera's gravity `down_c` (F, 3)
+    at F frames and that camera's poses `qTc` (F, 4, 4) in Q_1 (for the registration camera,
+    each frame's cycle pose); None if no valid sample."""
+    ok = np.asarray(valid, bool) & np.all(np.isfinite(down_c), axis=1)
     if not ok.any():
         return None
-    d = np.einsum("kij,kj->ki", qTp[ok, :3, :3], down_p[ok])
+    d = np.einsum("kij,kj->ki", qTc[ok, :3, :3], down_c[ok])
     m = d.mean(axis=0)
     return np.asarray(m / np.linalg.norm(m))
 
@@ -192,24 +200,22 @@ def _design_misfit(
 def tunnel_frame(
     qTp: Array,
     q_cloud: Array,
-    down_p: Array | None = None,
-    down_valid: NDArray[np.bool_] | None = None,
+    down_q: Array | None = None,
     profile: Profile | None = None,
     radius: float | None = None,
     grade: float | None = None,
     fit_curve: bool = True,
+    start_chainage_m: float = 0.0,
 ) -> TunnelFrame:
     """The tunnel frame of a solve from its section poses `qTp` (K, 4, 4) Q_1 <- P (in travel
-    order), its merged cloud `q_cloud` (N, 3) in Q_1, the measurement camera's gravity
-    `down_p` (K, 3) with `down_valid` (K,) when telemetry has roll/pitch, and optionally the
-    design `profile` and a design `radius` (None = fitted, inf = straight) and `grade`."""
+    order), its merged cloud `q_cloud` (N, 3) in Q_1, gravity (down) in Q_1 `down_q` when
+    telemetry has roll/pitch (`down_in_q1`), and optionally the design `profile` and a design
+    `radius` (None = fitted, inf = straight) and `grade`."""
     from scipy.optimize import least_squares
 
     if len(qTp) < 2 or len(q_cloud) < 100:
         raise TunnelgraphError("tunnel frame: need at least 2 sections and 100 cloud points")
-    down = None
-    if down_p is not None and down_valid is not None:
-        down = down_in_q1(qTp, down_p, down_valid)
+    down = None if down_q is None else np.asarray(down_q, float)
     up_source = "telemetry" if down is not None else "camera-y"
     if down is None:
         log.warning("tunnel frame: no roll/pitch telemetry; taking the camera's y axis as down")
@@ -263,4 +269,4 @@ def tunnel_frame(
         )
         fit = "design"
     eTq = eTl @ lTq
-    return TunnelFrame(eTq, al, up_source, fit, rms)
+    return TunnelFrame(eTq, al, up_source, fit, rms, start_chainage_m)

@@ -298,6 +298,7 @@ def write_solution(
     intensity: NDArray[np.integer] | None = None,
     extra: Mapping[str, NDArray[np.floating]] | None = None,
     pose_extra: Mapping[str, NDArray[np.floating]] | None = None,
+    eTq: NDArray[np.float64] | None = None,
 ) -> Path:
     """Write config, solution.yaml, poses (NPZ, TUM, CSV) and optionally the merged cloud
     (PLY, and LAS with `las`, E57 with `e57`).
@@ -306,8 +307,10 @@ def write_solution(
     cloud's coordinate system for LAS and E57 (`exports.crs_wkt`: an EPSG code, or by default
     the local engineering CRS named Q_1); `intensity` (N,) uint16 per point (LAS 0, PLY and E57
     without the field when None); `extra` float dimensions (N,) of the cloud (PLY and LAS);
-    `pose_extra` columns (K,) appended to poses.csv. Arguments are checked before any file is
-    written; a cloud file not written this time is removed (it would be stale)."""
+    `pose_extra` columns (K,) appended to poses.csv. `eTq` (4, 4): the exports' frame E <- Q_1
+    (rigid, or a similarity from control points): poses.tum, poses.csv and the cloud files are
+    written in E, poses.npz stays in Q_1 and records `eTq`. Arguments are checked before any
+    file is written; a cloud file not written this time is removed (it would be stale)."""
     from .exports import Q1_CRS_NAME, check_cloud_fields, crs_wkt, las_bytes, poses_csv, write_e57
 
     out = Path(out)
@@ -318,9 +321,12 @@ def write_solution(
         check_cloud_fields(cloud[0].shape[0], intensity, extra)
         if las or e57:
             crs_wkt(crs, name)
-    csv = poses_csv(sol.frames, times[sol.frames], sol.poses, sol.covariances, pose_extra)
+    out_poses = sol.poses if eTq is None else poses_in(eTq, sol.poses)
+    csv = poses_csv(sol.frames, times[sol.frames], out_poses, sol.covariances, pose_extra)
     write_text_atomic(out / "config.resolved.yaml", config_yaml)
     arrays = {"frames": sol.frames, "poses": sol.poses, "cycle_poses": sol.cycle_poses}
+    if eTq is not None:
+        arrays["eTq"] = np.asarray(eTq, np.float64)
     if sol.covariances is not None:
         arrays["covariances"] = sol.covariances
         arrays["sigmas"] = np.sqrt(np.diagonal(sol.covariances, axis1=1, axis2=2))
@@ -331,7 +337,7 @@ def write_solution(
         write_text_atomic(out / LANDMARKS_CSV, landmarks_csv(sol.landmarks))
     else:  # no stale markers beside these poses
         (out / LANDMARKS_CSV).unlink(missing_ok=True)
-    write_text_atomic(out / POSES_TUM, tum_text(times[sol.frames], sol.poses))
+    write_text_atomic(out / POSES_TUM, tum_text(times[sol.frames], out_poses))
     write_text_atomic(out / POSES_CSV, csv)
     cal = sol.calibration.to_dict() if sol.calibration is not None else {}
     doc = {"method": sol.method, **info, **cal, "joints": [_joint_dict(j) for j in sol.joints]}
@@ -341,7 +347,12 @@ def write_solution(
         if cloud is None or not wanted:
             (out / fname).unlink(missing_ok=True)
     if cloud is not None:
-        pts, fr = cloud
+        q_pts, fr = cloud
+        pts: NDArray[np.floating] = q_pts
+        if eTq is not None:  # in E; float64 keeps millimetres in projected coordinates
+            pts = np.asarray(q_pts, np.float64) @ eTq[:3, :3].T + eTq[:3, 3]
+            if len(pts) and np.abs(pts).max() < 1e4:  # float32: spacing < 1 mm below 8 km
+                pts = pts.astype(np.float32)
         assert cycle_of_frame is not None and section_of_frame is not None
         cyc, sec, t = cycle_of_frame[fr], section_of_frame[fr], times[fr]
         write_bytes_atomic(out / CLOUD_PLY, ply_bytes(pts, cyc, sec, fr, t, intensity, extra))
@@ -352,6 +363,17 @@ def write_solution(
             write_bytes_atomic(out / CLOUD_LAS, data)
         if e57:
             write_e57(out / CLOUD_E57, pts, t, intensity, crs=crs, local_name=name)
+    return out
+
+
+def poses_in(eTq: NDArray[np.float64], qTp: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Poses (K, 4, 4) Q_1 <- P as E <- P for a rigid or similarity `eTq`: the rotation stays
+    a rotation (the scale moves only the positions)."""
+    s = float(np.cbrt(np.linalg.det(eTq[:3, :3])))
+    R = eTq[:3, :3] / s
+    out = np.array(qTp, np.float64, copy=True)
+    out[:, :3, :3] = R @ qTp[:, :3, :3]
+    out[:, :3, 3] = qTp[:, :3, 3] @ eTq[:3, :3].T + eTq[:3, 3]
     return out
 
 

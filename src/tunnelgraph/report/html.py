@@ -241,6 +241,10 @@ def read_method(folder: Path, name: str, max_points: int = 60_000) -> MethodResu
     if ply.exists():
         rec = read_ply(ply)
         cloud = _subsample(np.stack([rec["x"], rec["y"], rec["z"]], axis=1), max_points)
+        with np.load(folder / "poses.npz") as z:  # exports in a tunnel frame: back to Q_1
+            if "eTq" in z.files:
+                qTe = np.linalg.inv(z["eTq"])
+                cloud = cloud @ qTe[:3, :3].T + qTe[:3, 3]
     pe = None
     if (folder / POSE_ERRORS).exists():
         a = np.genfromtxt(folder / POSE_ERRORS, delimiter=",", names=True)

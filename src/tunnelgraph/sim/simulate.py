@@ -36,11 +36,8 @@ from ..tunnel import (
     Bump,
     Tunnel,
     cast_rays,
-    circle_points,
-    horseshoe_points,
+    design_profile,
     line_of_sight_clear,
-    profile_from_polyline,
-    read_profile_file,
 )
 
 log = logging.getLogger(__name__)
@@ -67,23 +64,7 @@ def world_R_ned(heading: float) -> Array:
 def build_tunnel(cfg: SimulationConfig) -> Tunnel:
     """The true lining from the config."""
     p = cfg.tunnel.profile
-    if p.kind == "horseshoe":
-        prof = profile_from_polyline(
-            horseshoe_points(p.width, p.height, p.samples),
-            p.samples,
-            center=(0.0, p.height - p.width / 2),
-            name="horseshoe",
-        )
-    elif p.kind == "circular":
-        prof = profile_from_polyline(
-            circle_points(p.diameter, p.samples),
-            p.samples,
-            center=(0.0, p.diameter / 2),
-            name="circular",
-        )
-    else:
-        assert p.path is not None
-        prof = profile_from_polyline(read_profile_file(p.path), p.samples, name=p.path.name)
+    prof = design_profile(p.kind, p.width, p.height, p.diameter, p.path, p.samples)
     bumps = tuple(
         Bump(d.chainage, np.deg2rad(d.angle_deg), d.amplitude, d.sigma_axial, d.sigma_arc)
         for d in cfg.tunnel.deformations
