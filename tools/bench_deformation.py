@@ -32,6 +32,8 @@ import copy
 import json
 import subprocess
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +106,139 @@ def simulate(work: Path, cases: list[tuple[int, bool]]) -> None:
         subprocess.run(cmd, check=False)
 
 
+MATCH_M = 0.5  # a detection matches a bump within 0.5 m of chainage and 0.5 m of arc
+
+
+@dataclass
+class CaseResult:
+    seed: int
+    deformed: bool
+    bumps: list[dict[str, Any]]  # per true bump: amplitude_mm, detected, errors
+    false_alarms: int
+    length_m: float
+    noise_mm: float
+    rms_mm: float
+    seconds: float
+
+
+def analyse_case(work: Path, seed: int, deformed: bool, overrides: dict[str, Any]) -> CaseResult:
+    """The deformation analysis of one solved case against its true bumps."""
+    from tunnelgraph import geometry as geo
+    from tunnelgraph.config import parse_config
+    from tunnelgraph.deliver.deformation import analyse
+    from tunnelgraph.evaluation.metrics import tunnel_from_truth
+    from tunnelgraph.io.results import load_solution, read_ply
+    from tunnelgraph.stages import (
+        deformation_settings,
+        deliver_frames,
+        design_of,
+        load_inputs,
+    )
+
+    d = case_dir(work, seed, deformed)
+    raw = case_config(seed, deformed)
+    raw["deliver"] = {"deformation": overrides}
+    cfg = parse_config(raw)
+    inputs = load_inputs(d / "run" / "survey")
+    sol = load_solution(d / "run" / "graph")
+    ply = read_ply(d / "run" / "graph" / "cloud.ply")
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
+    with np.load(d / "run" / "graph" / "poses.npz") as z:
+        if "eTq" in z.files:  # exports in the tunnel frame: back to Q_1
+            pts = geo.transform_points(np.linalg.inv(z["eTq"]), pts)
+    t0 = time.perf_counter()
+    dl = deliver_frames(cfg, inputs, sol, (pts, ply["frame"].astype(np.int64)), "graph")
+    assert dl.frame is not None
+    profile = design_of(cfg)
+    assert profile is not None
+    s, u, v = dl.frame.to_tunnel(pts)
+    res = analyse(s, u, v, profile, deformation_settings(cfg))
+    seconds = time.perf_counter() - t0
+    truth = inputs.truth
+    assert truth is not None
+    tunnel = tunnel_from_truth(truth)
+    qTw = geo.invert_pose(truth.wTq[inputs.survey.cycles[0].first_frame])
+    used: set[int] = set()
+    rows = []
+    for b in tunnel.bumps:
+        w = tunnel.surface_point(b.chainage, b.angle)
+        bs, bu, bv = dl.frame.to_tunnel(geo.transform_points(qTw, w[None])[0][None])
+        th = float(np.arctan2(bv[0] - profile.center_v, bu[0] - profile.center_u))
+        rho = float(profile.radius(th))
+        best, dist = None, np.inf
+        for k, a in enumerate(res.anomalies):
+            ds = a.chainage_m - float(bs[0])
+            da = float(np.angle(np.exp(1j * (np.radians(a.angle_deg) - th)))) * rho
+            if abs(ds) <= MATCH_M and abs(da) <= MATCH_M and np.hypot(ds, da) < dist:
+                best, dist = k, float(np.hypot(ds, da))
+        row: dict[str, Any] = {"amplitude_mm": b.amplitude * 1e3, "detected": best is not None}
+        if best is not None:
+            a = res.anomalies[best]
+            used.add(best)
+            row["amplitude_error_mm"] = (a.amplitude_m - b.amplitude) * 1e3
+            row["chainage_error_m"] = a.chainage_m - float(bs[0])
+            row["arc_error_m"] = float(np.angle(np.exp(1j * (np.radians(a.angle_deg) - th)))) * rho
+        rows.append(row)
+    length = float(s.max() - s.min())
+    return CaseResult(
+        seed,
+        deformed,
+        rows,
+        len(res.anomalies) - len(used),
+        length,
+        res.noise_m * 1e3,
+        res.deviation_rms_m * 1e3,
+        seconds,
+    )
+
+
+def table(results: list[CaseResult], label: str, overrides: dict[str, Any]) -> str:
+    """The markdown table of a set of cases."""
+    bumps = [b for r in results for b in r.bumps if abs(b["amplitude_mm"]) >= 20.0]
+    found = [b for b in bumps if b["detected"]]
+    lines = [
+        f"# Deformation benchmark ({label})",
+        "",
+        "`.venv/bin/python tools/bench_deformation.py report "
+        + ("--tuning" if "tuning" in label else "")
+        + "` on the paper config (30 m, 30 fps), graph's cloud; settings: "
+        + (", ".join(f"{k}={v}" for k, v in overrides.items()) or "defaults"),
+        "",
+        "| case | bumps >= 20 mm | detected | max abs amplitude error mm | max chainage error m | "
+        "max arc error m | false alarms | map noise mm | deviation RMS mm | analysis s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        bb = [b for b in r.bumps if abs(b["amplitude_mm"]) >= 20.0]
+        ff = [b for b in bb if b["detected"]]
+
+        def mx(key: str, ff: list[dict[str, Any]] = ff) -> str:
+            return f"{max(abs(b[key]) for b in ff):.3g}" if ff else "-"
+
+        name = f"{'deformed' if r.deformed else 'undeformed'} seed {r.seed}"
+        lines.append(
+            f"| {name} | {len(bb)} | {len(ff)} | {mx('amplitude_error_mm')} | "
+            f"{mx('chainage_error_m')} | {mx('arc_error_m')} | {r.false_alarms} | "
+            f"{r.noise_mm:.2f} | {r.rms_mm:.1f} | {r.seconds:.0f} |"
+        )
+    total_len = sum(r.length_m for r in results)
+    fa = sum(r.false_alarms for r in results)
+    amp = [abs(b["amplitude_error_mm"]) for b in found]
+    pos = [max(abs(b["chainage_error_m"]), abs(b["arc_error_m"])) for b in found]
+    lines += [
+        "",
+        f"All: {len(found)} of {len(bumps)} bumps >= 20 mm detected; amplitude error "
+        + (f"mean {np.mean(amp):.1f}, max {np.max(amp):.1f} mm" if amp else "-")
+        + f" (target 5 mm, {sum(a <= 5 for a in amp)} within);"
+        + " position error (larger of chainage and arc) "
+        + (f"mean {np.mean(pos):.2f}, max {np.max(pos):.2f} m" if pos else "-")
+        + f" (target 0.2 m, {sum(p <= 0.2 for p in pos)} within); false alarms {fa} in "
+        f"{total_len:.0f} m ({100 * fa / max(total_len, 1e-9):.1f} per 100 m).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("step", choices=["simulate", "report"])
@@ -112,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--undeformed", default="401-402")
     ap.add_argument("--tuning", action="store_true")
     ap.add_argument("--out", type=Path)
+    ap.add_argument(
+        "--set", action="append", default=[], help="deliver.deformation KEY=VALUE (tuning)"
+    )
     a = ap.parse_args(argv)
     if a.tuning:
         deformed, plain = list(TUNING), list(TUNING)
@@ -123,7 +261,23 @@ def main(argv: list[str] | None = None) -> int:
     if a.step == "simulate":
         simulate(a.work, cases)
         return 0
-    raise SystemExit("report: not yet")
+    overrides: dict[str, Any] = {}
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        overrides[k] = yaml.safe_load(v)
+    results = [analyse_case(a.work, s, dfm, overrides) for s, dfm in cases]
+    label = "tuning set, seeds 7-9: in-sample" if a.tuning else "fresh seeds"
+    text = table(results, label, overrides)
+    print(text)
+    if a.out is not None:
+        from tunnelgraph.io.atomic import write_text_atomic
+
+        write_text_atomic(a.out, text)
+        write_text_atomic(
+            a.out.with_suffix(".json"),
+            json.dumps([r.__dict__ for r in results], indent=1, default=float) + "\n",
+        )
+    return 0
 
 
 if __name__ == "__main__":

@@ -216,7 +216,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return advance
 
     try:
-        result = run(cfg, Path(args.config).stem, args.out, args.force, progress)
+        result = run(
+            cfg, Path(args.config).stem, args.out, args.force, progress, Path(args.config).resolve()
+        )
     finally:
         for b in bars:
             b.close()
@@ -237,6 +239,50 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     with folder_lock(out, "--out"):
         _, md = compare(cfg, root, out, ablation=args.ablation)
     sys.stdout.write(md)
+    return 0
+
+
+def _chainages(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise TunnelgraphError(f"--at: {text!r}: expected chainages like 5,10,15 (m)") from None
+
+
+def _cmd_sections(args: argparse.Namespace) -> int:
+    from .stages import sections_of_result
+
+    result = Path(args.result)
+    if not result.is_dir():
+        raise TunnelgraphError(f"{result}: RESULT: no such result folder")
+    at = _chainages(args.at) if args.at else []
+    if not at and args.every is None:
+        raise TunnelgraphError("sections: give --at CHAINAGES or --every METRES")
+    if args.every is not None and not args.every > 0:
+        raise TunnelgraphError(f"--every: {args.every}: must be a positive distance (m)")
+    if not args.half_width > 0:
+        raise TunnelgraphError(f"--half-width: {args.half_width}: must be positive (m)")
+    out = Path(args.out) if args.out else result
+    check_output_dir(out, "--out")
+    with folder_lock(out, "--out"):
+        paths = sections_of_result(result, out, at, args.every, args.half_width, args.dxf_points)
+    log.info("sections: %s", ", ".join(str(p) for p in paths))
+    return 0
+
+
+def _cmd_diff(args: argparse.Namespace) -> int:
+    from .stages import diff_results
+
+    a, b = Path(args.a), Path(args.b)
+    for p, key in ((a, "RESULT_A"), (b, "RESULT_B")):
+        if not p.is_dir():
+            raise TunnelgraphError(f"{p}: {key}: no such result folder")
+    if not args.threshold_mm > 0:
+        raise TunnelgraphError(f"--threshold-mm: {args.threshold_mm}: must be positive")
+    out = Path(args.out)
+    check_output_dir(out, "--out")
+    with folder_lock(out, "--out"):
+        diff_results(a, b, out, args.threshold_mm)
     return 0
 
 
@@ -363,6 +409,38 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--survey", help="survey folder (default: the config's `survey`)")
     ev.add_argument("--result", required=True, help="result folder written by `solve`")
     ev.set_defaults(func=_cmd_evaluate)
+
+    sc = sub.add_parser(
+        "sections",
+        parents=[common],
+        help="cross-sections of a result at chosen chainages (CSV, DXF)",
+        description="Cut the result's cloud (in its tunnel frame) at the chainages of --at "
+        "or every --every metres: sections.csv (per 1 deg bin: offset, height, the design's, "
+        "the deviation), sections_summary.csv and sections.dxf (measured outline, design "
+        "profile, labels; metres) into --out (default: the result folder).",
+    )
+    sc.add_argument("result", help="result folder written by `solve` or `run`")
+    sc.add_argument("--at", help="chainages (m), comma-separated, e.g. 5,10,15")
+    sc.add_argument("--every", type=float, help="or one section every this many metres")
+    sc.add_argument("--half-width", type=float, default=0.05, help="slab half-width (m)")
+    sc.add_argument("--dxf-points", type=int, default=0, help="raw points per section in DXF")
+    sc.add_argument("--out", help="folder to write (default: the result folder)")
+    sc.set_defaults(func=_cmd_sections)
+
+    df = sub.add_parser(
+        "diff",
+        parents=[common],
+        help="change of the lining between two surveys of the same tunnel",
+        description="Align epoch B's cloud onto epoch A's (through their tunnel coordinates "
+        "or control points, refined by ICP on the lining) and map B's change along A's "
+        "surface normal over chainage x angle: OUT/diff.yaml, regions.csv, change_map.png, "
+        "change.ply.",
+    )
+    df.add_argument("a", metavar="RESULT_A", help="the earlier epoch's result folder")
+    df.add_argument("b", metavar="RESULT_B", help="the later epoch's result folder")
+    df.add_argument("--out", required=True, help="folder to write")
+    df.add_argument("--threshold-mm", type=float, default=10.0, help="change regions beyond")
+    df.set_defaults(func=_cmd_diff)
 
     return p
 

@@ -211,6 +211,7 @@ def run(
     out: str | Path,
     force: bool = False,
     progress: Progress = _no_progress,
+    config_path: Path | None = None,
 ) -> RunResult:
     """Config to report: survey, front-end, solve every method, report (module doc)."""
     out = Path(out)
@@ -226,7 +227,7 @@ def run(
         root = _survey_stage(cfg, name, out, cache, result, progress)
         _frontend_stage(cfg, root, cache, result, progress, force, given)
         results = _solve_stage(cfg, root, out, cache, result, progress, given)
-        _report_stage(cfg, root, out, results, result)
+        _report_stage(cfg, root, out, results, result, config_path)
     return result
 
 
@@ -338,8 +339,61 @@ def _solve_stage(
     return results
 
 
+def deliverable_sections(out: Path, methods: list[str]) -> list[tuple[str, bytes | None, str]]:
+    """The report's deliverables: per method, the tunnel frame found and, where analysed, the
+    developed map of the lining against its design with its local deformations and
+    clearance violations (read from OUT/METHOD/)."""
+    import html as _html
+
+    import yaml
+
+    out_sections: list[tuple[str, bytes | None, str]] = []
+    for m in methods:
+        folder = out / m
+        tfp = folder / "tunnel_frame.yaml"
+        if not tfp.exists():
+            continue
+        tf = yaml.safe_load(tfp.read_text())
+        al = tf["alignment"]
+        radius = "straight" if al["radius_m"] is None else f"{al['radius_m']:.0f} m"
+        text = (
+            f"Exports in the {_html.escape(str(tf['exports']))} frame; alignment fitted to the "
+            f"{_html.escape(str(tf['fit']))}: radius {radius}, grade {100 * al['grade']:.2f} %"
+            f"; up from {_html.escape(str(tf['up_source']))}"
+        )
+        if tf.get("design_fit_rms_m") is not None:
+            text += f"; design fit RMS {1e3 * tf['design_fit_rms_m']:.1f} mm"
+        dfm = folder / "deformation"
+        png = None
+        if (dfm / "deviation_map.png").exists():
+            png = (dfm / "deviation_map.png").read_bytes()
+            doc = yaml.safe_load((dfm / "deformation.yaml").read_text())
+            text += (
+                f". Deviation from the design: RMS {doc['deviation_rms_mm']:.1f} mm, 95 % "
+                f"within {doc['deviation_p95_mm']:.1f} mm; local map noise "
+                f"{doc['noise_mm']:.1f} mm; {doc['anomalies']} local deformation(s) beyond "
+                f"{doc['threshold_mm']:.0f} mm, {doc['violations']} clearance violation(s) "
+                f"beyond {doc['tolerance_mm']:.0f} mm."
+            )
+            rows = (dfm / "anomalies.csv").read_text().strip().splitlines()
+            if len(rows) > 1:
+                head = "".join(f"<th>{_html.escape(h)}</th>" for h in rows[0].split(","))
+                body = "".join(
+                    "<tr>" + "".join(f"<td>{_html.escape(c)}</td>" for c in r.split(",")) + "</tr>"
+                    for r in rows[1:21]
+                )
+                text += f"<table><tr>{head}</tr>{body}</table>"
+        out_sections.append((f"{m}: the tunnel frame and the lining", png, text))
+    return out_sections
+
+
 def _report_stage(
-    cfg: Config, root: Path, out: Path, results: list[MethodResult], result: RunResult
+    cfg: Config,
+    root: Path,
+    out: Path,
+    results: list[MethodResult],
+    result: RunResult,
+    config_path: Path | None = None,
 ) -> None:
     """4. The report (always rewritten: a few seconds)."""
     from .io.measurements import load_direction_windows
@@ -353,7 +407,16 @@ def _report_stage(
     if not (root / TRUTH_NPZ).exists():
         log.info("report: no ground truth, so no errors to show; poses and clouds only")
     result.stages.append(["report", "ran", ""])
-    result.report = write_report(out, results, config_to_yaml(cfg), angles, result.stages)
+    result.report = write_report(
+        out,
+        results,
+        config_to_yaml(cfg),
+        angles,
+        result.stages,
+        survey=root,
+        config_path=config_path,
+        extra_sections=deliverable_sections(out, [r.name for r in results]),
+    )
     result.stages[-1][2] = f"{time.perf_counter() - t0:.1f}"
 
 

@@ -658,3 +658,104 @@ def write_sections(
     write_text_atomic(out / "sections_summary.csv", sections_summary_csv(secs))
     write_bytes_atomic(out / "sections.dxf", sections_dxf(secs, profile, points=dxf_points))
     return [out / n for n in SECTION_FILES]
+
+
+def sections_of_result(
+    result: Path,
+    out: Path,
+    at: list[float],
+    every_m: float | None,
+    half_width: float,
+    dxf_points: int = 0,
+) -> list[Path]:
+    """`tunnelgraph sections`: cross-sections of a result folder's cloud (its tunnel
+    coordinates and design profile) into OUT."""
+    from .io.deliverables import read_design_profile, read_tunnel_cloud
+
+    profile = read_design_profile(result)
+    _, suv = read_tunnel_cloud(result)
+    s, u, v = suv.T
+    return write_sections(out, s, u, v, profile, at, every_m, half_width, dxf_points)
+
+
+def diff_results(a_dir: Path, b_dir: Path, out: Path, threshold_mm: float) -> Path:
+    """`tunnelgraph diff`: the change of epoch B's lining relative to epoch A's.
+
+    Both result folders carry tunnel coordinates. Without control points B's points start in
+    A's frame through their section coordinates (the same chainage, offset and height,
+    `deliver.design.start_chainage_m` making the chainages agree), with control points in
+    their common system; ICP on the lining refines (deliver/diff.py: along the tunnel's axis
+    the lining alone does not constrain it and the start is kept). Writes OUT/diff.yaml,
+    regions.csv, change_map.png and change.ply (B's points in A's frame with `change_m`)."""
+    import yaml
+
+    from .deliver.diff import DiffSettings, diff_epochs, render_change_map
+    from .io.atomic import write_bytes_atomic, write_text_atomic
+    from .io.deliverables import read_design_profile, read_frame, read_tunnel_cloud
+    from .io.results import ply_bytes
+
+    fa = read_frame(a_dir)
+    read_frame(b_dir)  # B must have one too
+    pa, _ = read_tunnel_cloud(a_dir)
+    pb, suv_b = read_tunnel_cloud(b_dir)
+    profile = read_design_profile(a_dir)
+    exports = [
+        yaml.safe_load((d / "tunnel_frame.yaml").read_text())["exports"] for d in (a_dir, b_dir)
+    ]
+    if exports == ["control", "control"]:
+        b_in_a = pb  # both in the control points' system
+        start = "control points (a common system)"
+    else:
+        sb = suv_b[:, 0] - fa.start_chainage_m
+        b_in_a = fa.alignment.section_to_world(sb, suv_b[:, 1], suv_b[:, 2])
+        start = "section coordinates (same chainage, offset, height)"
+    al = fa.alignment
+    cu = profile.center_u if profile is not None else 0.0
+    cv = profile.center_v if profile is not None else float(np.median(suv_b[:, 2]))
+
+    def polar(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s, u, v = al.world_to_section(p)
+        return s + fa.start_chainage_m, np.arctan2(v - cv, u - cu), np.hypot(u - cu, v - cv)
+
+    settings = DiffSettings(threshold=threshold_mm * 1e-3)
+    d = diff_epochs(pa, b_in_a, polar, None, settings)
+    e = d.alignment
+    doc = {
+        "a": str(a_dir),
+        "b": str(b_dir),
+        "start": start,
+        "aTb": [[float(x) for x in row] for row in e.aTb],
+        "fitness": float(e.fitness),
+        "inlier_rmse_m": float(e.inlier_rmse),
+        "axial_degenerate": bool(e.axial_degenerate),
+        "threshold_mm": threshold_mm,
+        "regions": len(d.regions),
+    }
+    write_text_atomic(out / "diff.yaml", yaml.safe_dump(doc, sort_keys=False))
+    lines = ["sign,chainage_m,angle_deg,peak_mm,area_m2,chainage_from_m,chainage_to_m"]
+    for r in d.regions:
+        lines.append(
+            f"{r.sign},{r.centre_chainage:.3f},{np.degrees(r.centre_angle):.2f},"
+            f"{r.peak_mm:.2f},{r.area_m2:.4f},{r.chainage_range[0]:.3f},{r.chainage_range[1]:.3f}"
+        )
+    write_text_atomic(out / "regions.csv", "\n".join(lines) + "\n")
+    png = render_change_map(d.map, d.regions, title=f"{b_dir.name} relative to {a_dir.name}")
+    write_bytes_atomic(out / "change_map.png", png)
+    n = len(d.b_aligned)
+    z = np.zeros(n, np.int64)
+    write_bytes_atomic(
+        out / "change.ply",
+        ply_bytes(
+            d.b_aligned, z, z, z, np.zeros(n), extra={"change_m": d.change.astype(np.float32)}
+        ),
+    )
+    log.info(
+        "diff: %d change region(s) beyond %.0f mm -> %s (ICP fitness %.2f, rmse %.1f mm%s)",
+        len(d.regions),
+        threshold_mm,
+        out,
+        e.fitness,
+        e.inlier_rmse * 1e3,
+        ", axial translation not observable: kept from the start" if e.axial_degenerate else "",
+    )
+    return out

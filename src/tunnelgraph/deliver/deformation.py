@@ -416,6 +416,53 @@ def violations(m: DevelopedMap, tolerance: float) -> tuple[Violation, ...]:
     return tuple(sorted(out, key=lambda x: (x.chainage_from_m, x.angle_from_deg)))
 
 
+def _local_map(
+    m: DevelopedMap,
+    profile: Profile,
+    settings: DeformationSettings,
+    mask: NDArray[np.bool_] | None,
+) -> tuple[Array, Array, Array]:
+    """(local, ring shifts (S, 2), background): the map minus each ring's rigid shift and what
+    persists along the tunnel (`systematic_m`), and that map's smooth background; the cells of
+    `mask` take no part in estimating them."""
+    est = m.median if mask is None else np.where(mask, np.nan, m.median)
+    n = inward_normals(profile, m.angle_centres)
+    if settings.ring_shift:
+        shift = ring_shifts(DevelopedMap(m.s_edges, m.angle_edges, est, m.count), profile)
+    else:
+        shift = np.zeros((m.median.shape[0], 2))
+    local = m.median - shift @ n.T
+    est = est - shift @ n.T
+    if settings.systematic_m > 0:
+        k = max(3, int(round(settings.systematic_m / settings.cell_m)) | 1)
+        sysm = nan_median_filter(est, (k, 1))
+        local, est = local - sysm, est - sysm
+    rho = float(np.mean(profile.rho))
+    ks = max(3, int(round(settings.background_m / settings.cell_m)) | 1)
+    ka = max(3, int(round(np.degrees(settings.background_m / rho) / settings.cell_deg)) | 1)
+    bg = nan_median_filter(est, (ks, ka))
+    if mask is not None:  # where a whole window is masked: no background (0)
+        bg = np.where(np.isfinite(bg), bg, 0.0)
+    return local, shift, bg
+
+
+def detected_cells(
+    hp: Array, m: DevelopedMap, profile: Profile, threshold: float, min_area_m2: float
+) -> NDArray[np.bool_]:
+    """The cells of every region of |hp| > threshold of at least `min_area_m2`."""
+    cell_area = np.diff(m.s_edges)[:, None] * (
+        np.diff(m.angle_edges)[None, :] * profile.radius(m.angle_centres)[None, :]
+    )
+    out = np.zeros(hp.shape, bool)
+    for sign in (1.0, -1.0):
+        lab = label_ring(np.nan_to_num(sign * hp, nan=0.0) > threshold)
+        for k in np.unique(lab[lab > 0]):
+            reg = lab == k
+            if float(cell_area[reg].sum()) >= min_area_m2:
+                out |= reg
+    return out
+
+
 @dataclass(frozen=True)
 class DeformationSettings:
     """How `analyse` measures (see `config.DeformationAnalysisConfig` for each field)."""
@@ -447,22 +494,21 @@ def analyse(
     normal = normal_deviation(u, v, profile)
     m = developed_map(s, theta, normal, settings.cell_m, np.radians(settings.cell_deg))
     # the detection works on the map with each ring's rigid shift removed (the survey's pose
-    # errors, largest at the cycles' hand-offs) and then its smooth background: a median
-    # over `background_m` of chainage and of arc length at the mean radius
-    shift = ring_shifts(m, profile) if settings.ring_shift else np.zeros((m.median.shape[0], 2))
-    local = m.median - shift @ inward_normals(profile, m.angle_centres).T
-    # what persists along the tunnel at a given angle (the front-end's rounding of the
-    # invert corners, a calibration's shape error): a running median over `systematic_m`
-    if settings.systematic_m > 0:
-        k = max(3, int(round(settings.systematic_m / settings.cell_m)) | 1)
-        local = local - nan_median_filter(local, (k, 1))
+    # errors, largest at the cycles' hand-offs), then what persists along the tunnel at each
+    # angle and a smooth background; twice: the second time without the cells the first
+    # detection found, so that a deformation does not pull these estimates (measured on the
+    # tuning seeds: they took 5-15 % off the amplitudes)
+    local, shift, bg = _local_map(m, profile, settings, None)
+    cells = detected_cells(local - bg, m, profile, settings.threshold_m, settings.min_area_m2)
+    if cells.any():
+        from scipy.ndimage import binary_dilation
+
+        grow = max(1, int(round(0.5 * settings.fit_window_m / settings.cell_m)))
+        cells = binary_dilation(cells, np.ones((2 * grow + 1, 2 * grow + 1), bool))
+        local, shift, bg = _local_map(m, profile, settings, cells)
     lm = DevelopedMap(m.s_edges, m.angle_edges, local, m.count)
-    rho = float(np.mean(profile.rho))
-    ks = max(3, int(round(settings.background_m / settings.cell_m)) | 1)
-    ka = max(3, int(round(np.degrees(settings.background_m / rho) / settings.cell_deg)) | 1)
-    bg = nan_median_filter(local, (ks, ka))
     hp = local - bg
-    fin = np.isfinite(hp)
+    fin = np.isfinite(hp) & ~cells
     noise = float(1.4826 * np.median(np.abs(hp[fin] - np.median(hp[fin])))) if fin.any() else 0.0
     anomalies = find_anomalies(
         lm, bg, profile, settings.threshold_m, settings.min_area_m2, settings.fit_window_m

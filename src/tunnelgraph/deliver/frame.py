@@ -152,16 +152,24 @@ def fit_alignment(
     x0 = np.array([0.0, psi0 + np.arctan(c1), 2.0 * c2])
     if not (fit_curve and radius is None):
         x0 = x0[:2]
-    sol = least_squares(resid, x0, x_scale=np.r_[1.0, 0.01, 1e-3][: len(x0)], diff_step=1e-6)
+    # robust (a partial ring at either end of the cloud can put an axis point metres off)
+    sol = least_squares(
+        resid,
+        x0,
+        x_scale=np.r_[1.0, 0.01, 1e-3][: len(x0)],
+        diff_step=1e-6,
+        loss="soft_l1",
+        f_scale=0.05,
+    )
     eTl, al = placement(sol.x)
     s, _, z = al.world_to_section(geo.transform_points(eTl, p))
     z = z - at[1]
     if grade is None:
-        A = np.stack([np.ones_like(s), s], axis=1)
-        z0, g = np.linalg.lstsq(A, z, rcond=None)[0]
+        vz = least_squares(lambda x: x[0] + x[1] * s - z, np.zeros(2), loss="soft_l1", f_scale=0.05)
+        z0, g = float(vz.x[0]), float(vz.x[1])
     else:
         g = float(grade)
-        z0 = float(np.mean(z - g * s))
+        z0 = float(np.median(z - g * s))
     eTl[2, 3] -= z0
     return eTl, Alignment(al.radius, float(g))
 
@@ -169,12 +177,15 @@ def fit_alignment(
 def cloud_axis(s: Array, u: Array, v: Array, bin_m: float = AXIS_BIN_M) -> Array:
     """The cloud's own axis in section coordinates: per chainage bin of `bin_m` the middle of
     the lining's width (0.5/99.5 percentiles of the offset) and its invert (0.5 percentile of
-    the height); (M, 3) rows (s, u, v) of bins with at least 50 points."""
+    the height); (M, 3) rows (s, u, v) of bins with at least 50 points and a quarter of the
+    median bin's."""
     k = np.floor((s - s.min()) / bin_m).astype(np.int64)
+    counts = np.bincount(k)
+    enough = max(50.0, 0.25 * float(np.median(counts[counts > 0])))
     rows = []
     for b in np.unique(k):
         m = k == b
-        if m.sum() < 50:
+        if m.sum() < enough:  # a partial bin at either end of the cloud
             continue
         lo, hi = np.percentile(u[m], [0.5, 99.5])
         rows.append((float(np.median(s[m])), 0.5 * (lo + hi), float(np.percentile(v[m], 0.5))))

@@ -45,8 +45,17 @@ def developed_map_png(d: Deformation, title: str = "") -> bytes:
         axes[1].annotate(
             f"{a.amplitude_m * 1e3:+.0f}", (a.chainage_m, a.angle_deg + 9), ha="center"
         )
-    for v in d.violations:
-        axes[0].axvspan(v.chainage_from_m, v.chainage_to_m, color="k", alpha=0.08)
+    from matplotlib.patches import Rectangle
+
+    for v in d.violations:  # outlined; a range across 180 deg drawn in two parts
+        spans = (
+            [(v.angle_from_deg, v.angle_to_deg)]
+            if v.angle_from_deg <= v.angle_to_deg
+            else [(v.angle_from_deg, 180.0), (-180.0, v.angle_to_deg)]
+        )
+        for a0, a1 in spans:
+            w = v.chainage_to_m - v.chainage_from_m
+            axes[0].add_patch(Rectangle((v.chainage_from_m, a0), w, a1 - a0, fill=False, lw=0.8))
     axes[1].set_xlabel("chainage (m)")
     if title:
         axes[0].set_title(title)

@@ -32,6 +32,7 @@ from ..errors import SurveyFormatError
 from ..tunnel import Alignment, Profile
 from .atomic import npz_bytes, write_bytes_atomic, write_text_atomic
 
+Array3 = np.ndarray
 TUNNEL_FRAME = "tunnel_frame.yaml"
 DESIGN_PROFILE = "design_profile.txt"
 DEFORMATION = "deformation"
@@ -64,10 +65,61 @@ def write_frame(
     if profile is not None:
         pts = profile.polyline()
         head = f"# design profile {profile.name}: u (left +) v (above the invert), m\n"
+        head += f"# centre {profile.center_u:.9f} {profile.center_v:.9f}\n"
         body = "".join(f"{u:.6f} {v:.6f}\n" for u, v in pts)
         write_text_atomic(out / DESIGN_PROFILE, head + body)
     else:
         (out / DESIGN_PROFILE).unlink(missing_ok=True)
+
+
+def read_design_profile(folder: Path) -> Profile | None:
+    """The design profile a result folder was delivered with (design_profile.txt), None when
+    it has none; SurveyFormatError naming the file and line."""
+    from ..tunnel import profile_from_polyline
+
+    path = Path(folder) / DESIGN_PROFILE
+    if not path.exists():
+        return None
+    centre = None
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if line.startswith("# centre"):
+            try:
+                centre = tuple(float(x) for x in line.split()[2:4])
+            except ValueError:
+                raise SurveyFormatError(f"{path}: line {n}: centre: not two numbers") from None
+            continue
+        if not line.strip() or line.startswith("#"):
+            continue
+        try:
+            u, v = (float(x) for x in line.split())
+        except ValueError:
+            raise SurveyFormatError(f"{path}: line {n}: expected two numbers 'u v'") from None
+        rows.append((u, v))
+    if len(rows) < 3 or centre is None or len(centre) != 2:
+        raise SurveyFormatError(f"{path}: needs a '# centre u v' line and at least 3 points")
+    pts = np.array(rows, float)
+    return profile_from_polyline(pts, len(pts), center=(centre[0], centre[1]), name=path.name)
+
+
+def read_tunnel_cloud(folder: Path) -> tuple[Array3, Array3]:
+    """(points (N, 3) in the exports' frame, (N, 3) chainage, offset, height) of a result
+    folder's cloud.ply; SurveyFormatError when it has no tunnel coordinates."""
+    from .results import read_ply
+
+    path = Path(folder) / "cloud.ply"
+    if not path.exists():
+        raise SurveyFormatError(f"{path}: missing (solve with solve.output.cloud: true)")
+    rec = read_ply(path)
+    names = rec.dtype.names or ()
+    missing = [k for k in ("chainage_m", "offset_m", "height_m") if k not in names]
+    if missing:
+        raise SurveyFormatError(
+            f"{path}: {missing[0]}: no tunnel coordinates (solve with deliver.frame: tunnel)"
+        )
+    xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(float)
+    suv = np.stack([rec["chainage_m"], rec["offset_m"], rec["height_m"]], axis=1).astype(float)
+    return xyz, suv
 
 
 def read_frame(folder: Path) -> TunnelFrame:
