@@ -167,9 +167,10 @@ def _summary_line(m: dict) -> str:  # type: ignore[type-arg]
 
 def _cmd_solve(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .stages import load_inputs, solve_survey
+    from .stages import check_deliver_inputs, load_inputs, solve_survey
 
     cfg = load_config(args.config)
+    check_deliver_inputs(cfg)
     root = _survey_root(args, cfg.survey)
     out = Path(args.out)
     if (out / "poses.npz").exists() and not args.force:
@@ -230,7 +231,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from .config import load_config
     from .evaluation.compare import compare
 
+    from .stages import check_deliver_inputs
+
     cfg = load_config(args.config)
+    check_deliver_inputs(cfg)
     root = _survey_root(args, cfg.survey)
     out = Path(args.out)
     if (out / "comparison.json").exists() and not args.force:

@@ -417,6 +417,29 @@ class Delivered:
     profile: Profile | None  # the design cross-section
 
 
+def check_deliver_inputs(cfg: Config) -> None:
+    """The deliverables' own inputs, read before any expensive work: the design profile, the
+    control points and their CRS (TunnelgraphError naming the file or key)."""
+    design_of(cfg)
+    c = cfg.deliver.control
+    if c.path is not None:
+        from .deliver.control import read_control_points
+
+        read_control_points(c.path)
+    if c.crs is not None:
+        from .io.exports import crs_wkt
+
+        try:
+            crs_wkt(c.crs)
+        except TunnelgraphError as exc:
+            raise TunnelgraphError(f"deliver.control.crs: {exc}") from None
+        if c.path is None:
+            raise TunnelgraphError(
+                f"deliver.control.crs: {c.crs} needs control points (deliver.control.path) to "
+                "put the survey into that system"
+            )
+
+
 def design_of(cfg: Config) -> Profile | None:
     """The design cross-section: `deliver.design.profile`, or the simulated tunnel's profile
     when the config simulates (its owner's drawings), else None."""

@@ -619,6 +619,91 @@ for _name, _how in (("truncated", "truncate"), ("random", "random")):
         CASES.append(Case(f"truth:{_verb}:{_name}", _b))
 
 
+# --- deliverables (issue 19): control points, CRS, design profile; sections and diff ----------
+
+CONTROL_ROWS = {
+    "header": ("id,x,y,z\n1,0,0,0\n", "header"),
+    "not-a-number": ("id,corner,x,y,z,sigma_m\n1,0,a,0,0,0.002\n", "line 2"),
+    "bad-corner": ("id,corner,x,y,z,sigma_m\n1,7,0,0,0,0.002\n", "line 2"),
+    "negative-sigma": ("id,corner,x,y,z,sigma_m\n1,0,0,0,0,-1\n", "line 2"),
+    "nan": ("id,corner,x,y,z,sigma_m\n1,0,nan,0,0,0.002\n", "line 2"),
+    "duplicate": ("id,corner,x,y,z,sigma_m\n1,0,0,0,0,0.002\n1,0,1,1,1,0.002\n", "line 3"),
+}
+for _name, (_text, _key) in CONTROL_ROWS.items():
+
+    def _b(tmp, fx, text=_text, key=_key):
+        cp = write(tmp / "control.csv", text)
+        cfg = good_config(tmp, f"deliver: {{control: {{path: {cp}}}}}\n")
+        return ["run", str(cfg), "--out", str(tmp / "out")], [str(cp), key]
+
+    CASES.append(Case(f"deliver:control:{_name}", _b))
+
+
+@case("deliver:control:missing-file")
+def _(tmp, fx):
+    cfg = good_config(tmp, f"deliver: {{control: {{path: {tmp / 'none.csv'}}}}}\n")
+    argv = ["solve", str(cfg), "--survey", str(survey_copy(tmp, fx)), "--method", "none"]
+    return [*argv, "--out", str(tmp / "o")], ["none.csv"]
+
+
+@case("deliver:crs:unknown")
+def _(tmp, fx):
+    cp = write(tmp / "control.csv", "id,corner,x,y,z,sigma_m\n1,0,0,0,0,0.002\n")
+    cfg = good_config(tmp, f"deliver: {{control: {{path: {cp}, crs: 'EPSG:999999'}}}}\n")
+    return ["run", str(cfg), "--out", str(tmp / "out")], ["deliver.control.crs", "999999"]
+
+
+@case("deliver:crs:without-control-points")
+def _(tmp, fx):
+    cfg = good_config(tmp, "deliver: {control: {crs: 'EPSG:25832'}}\n")
+    return ["run", str(cfg), "--out", str(tmp / "out")], ["deliver.control.path"]
+
+
+@case("deliver:design:profile-missing")
+def _(tmp, fx):
+    cfg = good_config(
+        tmp, f"deliver: {{design: {{profile: {{kind: polyline, path: {tmp / 'p.txt'}}}}}}}\n"
+    )
+    return ["run", str(cfg), "--out", str(tmp / "out")], [str(tmp / "p.txt")]
+
+
+@case("deliver:design:radius-too-small")
+def _(tmp, fx):
+    cfg = good_config(tmp, "deliver: {design: {radius: 5}}\n")
+    return ["run", str(cfg), "--out", str(tmp / "out")], ["deliver.design"]
+
+
+@case("deliver:sections:no-cloud")
+def _(tmp, fx):
+    res = Path(shutil.copytree(fx.solved, tmp / "res"))
+    (res / "cloud.ply").unlink()
+    return ["sections", str(res), "--at", "1"], ["cloud.ply"]
+
+
+@case("deliver:sections:outside-the-survey")
+def _(tmp, fx):
+    res = Path(shutil.copytree(fx.solved, tmp / "res"))
+    return ["sections", str(res), "--at", "1,500"], ["500"]
+
+
+@case("deliver:sections:bad-chainages")
+def _(tmp, fx):
+    res = Path(shutil.copytree(fx.solved, tmp / "res"))
+    return ["sections", str(res), "--at", "1,x"], ["--at"]
+
+
+@case("deliver:sections:no-where")
+def _(tmp, fx):
+    res = Path(shutil.copytree(fx.solved, tmp / "res"))
+    return ["sections", str(res)], ["--every"]
+
+
+@case("deliver:diff:missing-result")
+def _(tmp, fx):
+    res = Path(shutil.copytree(fx.solved, tmp / "res"))
+    return ["diff", str(res), str(tmp / "gone"), "--out", str(tmp / "o")], ["RESULT_B"]
+
+
 # --- the test ---------------------------------------------------------------------------------
 
 
@@ -649,7 +734,17 @@ def fixtures(sample_measured, tmp_path_factory):
 def test_the_corpus_is_large_and_covers_every_kind_of_input():
     kinds = {c.id.split(":")[0] for c in CASES}
     assert len(CASES) >= 150
-    assert {"config", "yaml", "fs", "survey", "frames", "tlog", "measurements", "result"} <= kinds
+    assert {
+        "config",
+        "yaml",
+        "fs",
+        "survey",
+        "frames",
+        "tlog",
+        "measurements",
+        "result",
+        "deliver",
+    } <= kinds
     assert len({c.id for c in CASES}) == len(CASES)  # unique ids
 
 
