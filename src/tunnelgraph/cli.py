@@ -230,7 +230,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     from .config import load_config
     from .evaluation.compare import compare
-
     from .stages import check_deliver_inputs
 
     cfg = load_config(args.config)
