@@ -143,7 +143,8 @@ def test_report_is_self_contained_and_every_image_decodes(ran):
     _, out = ran
     p = _Html()
     p.feed((out / "report" / "report.html").read_text())
-    assert len(FIGURES) == 8 and len(p.images) == len(FIGURES)
+    # the report's figures and the graph's lining-deviation map (deliver.deformation.methods)
+    assert len(FIGURES) == 8 and len(p.images) == len(FIGURES) + 1
     for src in p.images:
         assert src.startswith("data:image/png;base64,")
         img = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), 1)
@@ -152,7 +153,7 @@ def test_report_is_self_contained_and_every_image_decodes(ran):
     md = (out / "report" / "summary.md").read_text()
     assert "| graph |" in md
     links = re.findall(r"\]\(([^)]+)\)$", md, flags=re.M)
-    assert len(links) == len(FIGURES)
+    assert len(links) == len(FIGURES) + 1  # + the deviation map (extra_N.png)
     for name in links:
         assert (out / "report" / name).exists(), name
 

@@ -17,6 +17,11 @@ Protocol
   (`deliver.deformation`: threshold, background window, minimum area) may be chosen on these
   only; `--tuning` runs exactly them and labels the table as in-sample.
 - Report set: fresh seeds, by default 401-404 deformed and 401-402 undeformed.
+- Truth: the simulator moves the lining along the radius about the profile centre (a
+  `tunnel.Bump`); the analysis measures along the design's normal, so a bump's true amplitude
+  is its radial amplitude times the cosine between the radius and the normal at its centre
+  (1 on the arch and the walls, 0.69-0.74 on the invert of the 8.8 m x 6.4 m horseshoe).
+  Bumps count as >= 20 mm by that normal amplitude.
 - Matching: a detection matches a true bump when its chainage is within 0.5 m and its arc
   distance along the lining within 0.5 m; each bump takes its nearest detection. Per bump of
   |amplitude| >= 20 mm: detected, amplitude error (mm), chainage error (m), arc position
@@ -125,7 +130,7 @@ def analyse_case(work: Path, seed: int, deformed: bool, overrides: dict[str, Any
     """The deformation analysis of one solved case against its true bumps."""
     from tunnelgraph import geometry as geo
     from tunnelgraph.config import parse_config
-    from tunnelgraph.deliver.deformation import analyse
+    from tunnelgraph.deliver.deformation import analyse, inward_normals
     from tunnelgraph.evaluation.metrics import tunnel_from_truth
     from tunnelgraph.io.results import load_solution, read_ply
     from tunnelgraph.stages import (
@@ -171,11 +176,21 @@ def analyse_case(work: Path, seed: int, deformed: bool, overrides: dict[str, Any
             da = float(np.angle(np.exp(1j * (np.radians(a.angle_deg) - th)))) * rho
             if abs(ds) <= MATCH_M and abs(da) <= MATCH_M and np.hypot(ds, da) < dist:
                 best, dist = k, float(np.hypot(ds, da))
-        row: dict[str, Any] = {"amplitude_mm": b.amplitude * 1e3, "detected": best is not None}
+        # the simulated bump moves the lining along the radius about the profile centre; the
+        # analysis measures along the design's normal: the truth it must find is the radial
+        # amplitude's normal component (cos 42-46 deg on the invert, 1 on the arch and walls)
+        n_in = inward_normals(profile, np.array([b.angle]))[0]
+        r_in = -np.array([np.cos(b.angle), np.sin(b.angle)])
+        amp = b.amplitude * float(n_in @ r_in)
+        row: dict[str, Any] = {
+            "amplitude_mm": amp * 1e3,
+            "radial_amplitude_mm": b.amplitude * 1e3,
+            "detected": best is not None,
+        }
         if best is not None:
             a = res.anomalies[best]
             used.add(best)
-            row["amplitude_error_mm"] = (a.amplitude_m - b.amplitude) * 1e3
+            row["amplitude_error_mm"] = (a.amplitude_m - amp) * 1e3
             row["chainage_error_m"] = a.chainage_m - float(bs[0])
             row["arc_error_m"] = float(np.angle(np.exp(1j * (np.radians(a.angle_deg) - th)))) * rho
         rows.append(row)

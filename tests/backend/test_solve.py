@@ -73,7 +73,10 @@ def test_tum_equals_the_npz_poses_and_the_survey_clock(solved):
     sol = load_solution(out / "none")
     t, T = read_tum(out / "none" / "poses.tum")
     assert np.allclose(t, load_survey(root).frames.time[sol.frames], atol=1e-6)
-    assert np.allclose(T, sol.poses, atol=1e-8)
+    # the TUM poses are in the exports' tunnel frame: E <- Q_1 (poses.npz `eTq`) of the NPZ's
+    with np.load(out / "none" / "poses.npz") as z:
+        eTq = z["eTq"]
+    assert np.allclose(T, np.einsum("ij,kjl->kil", eTq, sol.poses), atol=1e-8)
 
 
 def test_ply_cloud_reads_back_with_open3d(solved):

@@ -125,3 +125,44 @@ def test_frame_matches_the_truth_up_to_the_survey_error(ran):
     # the tiny graph's checkpoint errors are ~20-40 mm: allow 0.1 m
     assert np.allclose(u, [4.4, -4.4, 0.0], atol=0.1)
     assert np.allclose(v, [2.0, 2.0, 0.0], atol=0.1)
+
+
+def test_control_points_put_the_exports_in_the_surveyors_system(ran, tmp_path):
+    """Control points: the true marker corners in a projected system (UTM zone 32N-sized
+    coordinates, the true world turned by 37 deg and shifted) with 2 mm noise; the solve's
+    exports land in that system, the LAS says EPSG:25832, control.yaml passes or flags."""
+    import laspy
+    from pyproj import CRS
+
+    truth = load_truth(ran / "survey")
+    rng = np.random.default_rng(5)
+    R = geo.rot_z(np.radians(37.0))
+    t = np.array([500_000.0, 5_400_000.0, 300.0])
+    lines = ["id,corner,x,y,z,sigma_m"]
+    for m, mid in enumerate(truth.landmark_ids):
+        for c in range(4):
+            p = R @ truth.landmark_corners[m, c] + t + rng.normal(0.0, 0.002, 3)
+            lines.append(f"{int(mid)},{c},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},0.002")
+    cp = tmp_path / "control.csv"
+    cp.write_text("\n".join(lines) + "\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(TINY + f"deliver: {{control: {{path: {cp}, crs: 'EPSG:25832'}}}}\n")
+    out = tmp_path / "graph"
+    argv = ["solve", str(cfg), "--survey", str(ran / "survey"), "--method", "graph"]
+    assert main([*argv, "--out", str(out), "-q"]) == 0
+    doc = yaml.safe_load((out / "control.yaml").read_text())
+    assert doc["adjustment"]["points"] == 4 * len(truth.landmark_ids)
+    las = laspy.read(out / "cloud.las")
+    wkt = next(r for r in las.header.vlrs if r.record_id == 2112).string
+    assert CRS.from_wkt(wkt).to_epsg() == 25832
+    # the sections' positions in the system against the truth mapped the same way: the tiny
+    # graph's marker corners are ~10-30 mm off, so the transformation is good to a few cm
+    with np.load(out / "poses.npz") as z:
+        frames, q_poses, eTq = z["frames"], z["poses"], z["eTq"]
+    est = q_poses[:, :3, 3] @ eTq[:3, :3].T + eTq[:3, 3]
+    true = truth.wTp[frames, :3, 3] @ R.T + t
+    assert np.percentile(np.linalg.norm(est - true, axis=1), 95) < 0.1
+    tf = read_frame(out)
+    assert yaml.safe_load((out / "tunnel_frame.yaml").read_text())["exports"] == "control"
+    s, _, _ = tf.to_tunnel(q_poses[:, :3, 3])
+    assert np.all(np.diff(s) > -0.05)  # chainage runs along the survey

@@ -66,6 +66,33 @@ solve:
     marginals: true
   output: {cloud: true, cloud_every: 1, las: true}
 evaluation: {relative_length_m: 6.0, max_checkpoint_distance_m: 0.05, cloud_points: 200000}
+deliver:
+  frame: tunnel
+  e57: true
+  design: {profile: null, radius: fitted, grade: fitted, start_chainage_m: 0.0}
+  control: {path: null, crs: null, fixed_scale: false, alpha: 0.001}
+  deformation:
+    enabled: true
+    methods: [graph]
+    cell_m: 0.1
+    cell_deg: 1.0
+    ring_shift: true
+    systematic_m: 20.0
+    background_m: 3.0
+    threshold_mm: 10.0
+    min_area_m2: 0.2
+    fit_window_m: 1.5
+    tolerance_mm: 50.0
+    station_every_m: 1.0
+    station_half_width_m: 0.05
+    chords_deg:
+    - [0.0, 180.0]
+    - [45.0, 135.0]
+    - [-90.0, 90.0]
+  sections:
+    at: []
+    every_m: null
+    half_width_m: 0.05
 simulation:
   seed: 3
   tunnel:

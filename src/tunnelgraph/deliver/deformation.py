@@ -224,18 +224,27 @@ def ring_shifts(m: DevelopedMap, profile: Profile, iterations: int = 5) -> Array
     return out
 
 
-def nan_median_filter(grid: Array, size: tuple[int, int]) -> Array:
-    """Median over a (size_s, size_a) window ignoring NaN; angle wraps around the ring."""
-    from scipy.ndimage import generic_filter
+def nan_median_filter(grid: Array, size: tuple[int, int], chunk: int = 64) -> Array:
+    """Median over a (size_s, size_a) window ignoring NaN; the angle axis wraps around the
+    ring, the chainage axis ends at the survey's ends (windows shrink there). Vectorised over
+    sliding windows, `chunk` rows at a time (memory ~ chunk x A x window)."""
+    import warnings
 
-    def med(x: Array) -> float:
-        x = x[np.isfinite(x)]
-        return float(np.median(x)) if len(x) else np.nan
+    from numpy.lib.stride_tricks import sliding_window_view
 
-    pad = size[1] // 2
-    wrapped = np.concatenate([grid[:, -pad:], grid, grid[:, :pad]], axis=1) if pad else grid
-    out = generic_filter(wrapped, med, size=size, mode="nearest")
-    return np.asarray(out[:, pad : pad + grid.shape[1]] if pad else out)
+    ks, ka = size
+    ps, pa = ks // 2, ka // 2
+    ns, na = grid.shape
+    wrapped = np.concatenate([grid[:, na - pa :], grid, grid[:, :pa]], axis=1) if pa else grid
+    padded = np.pad(wrapped, ((ps, ps), (0, 0)), constant_values=np.nan)
+    out = np.empty_like(grid)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows give NaN
+        for i0 in range(0, ns, chunk):
+            i1 = min(ns, i0 + chunk)
+            win = sliding_window_view(padded[i0 : i1 + 2 * ps], (ks, ka))
+            out[i0:i1] = np.nanmedian(win.reshape(i1 - i0, na, -1), axis=2)
+    return out
 
 
 def _fit_bump(
