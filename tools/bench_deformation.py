@@ -112,6 +112,7 @@ def simulate(work: Path, cases: list[tuple[int, bool]]) -> None:
 
 
 MATCH_M = 0.5  # a detection matches a bump within 0.5 m of chainage and 0.5 m of arc
+ENDS_M = 1.0  # a diagnostic column: false alarms this close to the cloud's ends
 
 
 @dataclass
@@ -120,6 +121,7 @@ class CaseResult:
     deformed: bool
     bumps: list[dict[str, Any]]  # per true bump: amplitude_mm, detected, errors
     false_alarms: int
+    false_alarms_at_ends: int  # of which within ENDS_M of the cloud's first or last chainage
     length_m: float
     noise_mm: float
     rms_mm: float
@@ -195,11 +197,18 @@ def analyse_case(work: Path, seed: int, deformed: bool, overrides: dict[str, Any
             row["arc_error_m"] = float(np.angle(np.exp(1j * (np.radians(a.angle_deg) - th)))) * rho
         rows.append(row)
     length = float(s.max() - s.min())
+    lo, hi = float(s.min()), float(s.max())
+    at_ends = sum(
+        1
+        for k, a in enumerate(res.anomalies)
+        if k not in used and min(a.chainage_m - lo, hi - a.chainage_m) <= ENDS_M
+    )
     return CaseResult(
         seed,
         deformed,
         rows,
         len(res.anomalies) - len(used),
+        at_ends,
         length,
         res.noise_m * 1e3,
         res.deviation_rms_m * 1e3,
@@ -220,7 +229,8 @@ def table(results: list[CaseResult], label: str, overrides: dict[str, Any]) -> s
         + (", ".join(f"{k}={v}" for k, v in overrides.items()) or "defaults"),
         "",
         "| case | bumps >= 20 mm | detected | max abs amplitude error mm | max chainage error m | "
-        "max arc error m | false alarms | map noise mm | deviation RMS mm | analysis s |",
+        "max arc error m | false alarms (within 1 m of the ends) | map noise mm | "
+        "deviation RMS mm | analysis s |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
@@ -233,11 +243,13 @@ def table(results: list[CaseResult], label: str, overrides: dict[str, Any]) -> s
         name = f"{'deformed' if r.deformed else 'undeformed'} seed {r.seed}"
         lines.append(
             f"| {name} | {len(bb)} | {len(ff)} | {mx('amplitude_error_mm')} | "
-            f"{mx('chainage_error_m')} | {mx('arc_error_m')} | {r.false_alarms} | "
+            f"{mx('chainage_error_m')} | {mx('arc_error_m')} | {r.false_alarms} "
+            f"({r.false_alarms_at_ends}) | "
             f"{r.noise_mm:.2f} | {r.rms_mm:.1f} | {r.seconds:.0f} |"
         )
     total_len = sum(r.length_m for r in results)
     fa = sum(r.false_alarms for r in results)
+    fa_ends = sum(r.false_alarms_at_ends for r in results)
     amp = [abs(b["amplitude_error_mm"]) for b in found]
     pos = [max(abs(b["chainage_error_m"]), abs(b["arc_error_m"])) for b in found]
     lines += [
@@ -248,7 +260,8 @@ def table(results: list[CaseResult], label: str, overrides: dict[str, Any]) -> s
         + " position error (larger of chainage and arc) "
         + (f"mean {np.mean(pos):.2f}, max {np.max(pos):.2f} m" if pos else "-")
         + f" (target 0.2 m, {sum(p <= 0.2 for p in pos)} within); false alarms {fa} in "
-        f"{total_len:.0f} m ({100 * fa / max(total_len, 1e-9):.1f} per 100 m).",
+        f"{total_len:.0f} m ({100 * fa / max(total_len, 1e-9):.1f} per 100 m), {fa_ends} of them "
+        f"within {ENDS_M:g} m of a cloud's first or last chainage.",
         "",
     ]
     return "\n".join(lines)

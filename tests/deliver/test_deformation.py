@@ -76,3 +76,10 @@ def test_clearance_violation_and_convergence_at_a_squeezed_ring():
     assert conv == pytest.approx(-0.16, abs=0.005)  # both walls 80 mm in
     far = min(d.stations, key=lambda x: abs(x.chainage_m - 3.0))
     assert far.chord_measured_m[k] - far.chord_design_m[k] == pytest.approx(0.0, abs=0.003)
+
+
+def test_the_config_defaults_are_the_analysis_defaults():
+    from tunnelgraph.config import Config
+    from tunnelgraph.stages import deformation_settings
+
+    assert deformation_settings(Config()) == DeformationSettings()

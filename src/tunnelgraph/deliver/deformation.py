@@ -161,8 +161,15 @@ def normal_deviation(u: Array, v: Array, profile: Profile) -> Array:
     return np.where(r < profile.radius(th), d, -d)
 
 
-def developed_map(s: Array, theta: Array, dev: Array, ds: float, dangle: float) -> DevelopedMap:
-    """The deviation's median per cell of `ds` m chainage x `dangle` rad of polar angle."""
+MIN_CELL_POINTS = 5  # fewer: no median (1 % of a ring's pixels are spurious; occlusion edges)
+MIN_VIOLATION_CELLS = 2  # a single cell at an occlusion's edge can read 100+ mm (paper, seed 7)
+
+
+def developed_map(
+    s: Array, theta: Array, dev: Array, ds: float, dangle: float, min_points: int = MIN_CELL_POINTS
+) -> DevelopedMap:
+    """The deviation's median per cell of `ds` m chainage x `dangle` rad of polar angle (NaN
+    where a cell has fewer than `min_points` points; `count` keeps them all)."""
     if ds <= 0 or dangle <= 0:
         raise TunnelgraphError("developed map: cell sizes must be positive")
     s0, s1 = float(np.min(s)), float(np.max(s))
@@ -180,8 +187,9 @@ def developed_map(s: Array, theta: Array, dev: Array, ds: float, dangle: float) 
     med = np.full(ns * na, np.nan)
     cnt = np.zeros(ns * na, np.int64)
     for a, b in zip(starts, ends, strict=True):
-        med[cs[a]] = np.median(dv[a:b])
         cnt[cs[a]] = b - a
+        if b - a >= min_points:
+            med[cs[a]] = np.median(dv[a:b])
     return DevelopedMap(s_edges, a_edges, med.reshape(ns, na), cnt.reshape(ns, na))
 
 
@@ -405,13 +413,16 @@ def stations(
 
 
 def violations(m: DevelopedMap, tolerance: float) -> tuple[Violation, ...]:
-    """Connected regions of the map intruding beyond `tolerance` (m), by chainage; angles of
-    a region from its first to its last cell counter-clockwise (the region may cross 180)."""
+    """Connected regions of the map intruding beyond `tolerance` (m) of at least
+    `MIN_VIOLATION_CELLS` cells, by chainage; angles of a region from its first to its last
+    cell counter-clockwise (the region may cross 180)."""
     lab = label_ring(np.nan_to_num(m.median, nan=-np.inf) > tolerance)
     da = np.diff(m.angle_edges)[0]
     out = []
     for k in np.unique(lab[lab > 0]):
         i, j = np.nonzero(lab == k)
+        if len(i) < MIN_VIOLATION_CELLS:
+            continue
         lo, hi = angle_range(m.angle_centres[j])
         out.append(
             Violation(
@@ -480,7 +491,7 @@ class DeformationSettings:
     cell_deg: float = 1.0
     background_m: float = 3.0
     threshold_m: float = 0.01
-    min_area_m2: float = 0.05
+    min_area_m2: float = 0.2
     fit_window_m: float = 1.5
     tolerance_m: float = 0.05
     ring_shift: bool = True
