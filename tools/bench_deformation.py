@@ -223,8 +223,8 @@ def table(results: list[CaseResult], label: str, overrides: dict[str, Any]) -> s
     lines = [
         f"# Deformation benchmark ({label})",
         "",
-        "`.venv/bin/python tools/bench_deformation.py report "
-        + ("--tuning" if "tuning" in label else "")
+        "`.venv/bin/python tools/bench_deformation.py report"
+        + (" --tuning" if "tuning" in label else "")
         + "` on the paper config (30 m, 30 fps), graph's cloud; settings: "
         + (", ".join(f"{k}={v}" for k, v in overrides.items()) or "defaults"),
         "",
