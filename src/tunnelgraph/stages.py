@@ -509,7 +509,8 @@ def deliver_frames(
     if dc.frame == "q1":
         return none
     if cloud is None or len(sol.frames) < 2:
-        log.warning("%s: no cloud: the exports stay in Q_1", method)
+        # no tunnel frame without a cloud (solve.output.cloud: false, e.g. the ablation runs)
+        log.info("%s: no cloud, so no tunnel frame: the exports stay in Q_1", method)
         return none
     down: np.ndarray | None
     if control is not None:
