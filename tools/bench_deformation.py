@@ -138,7 +138,6 @@ def analyse_case(work: Path, seed: int, deformed: bool, overrides: dict[str, Any
     from tunnelgraph.stages import (
         deformation_settings,
         deliver_frames,
-        design_of,
         load_inputs,
     )
 
@@ -155,10 +154,9 @@ def analyse_case(work: Path, seed: int, deformed: bool, overrides: dict[str, Any
             pts = geo.transform_points(np.linalg.inv(z["eTq"]), pts)
     t0 = time.perf_counter()
     dl = deliver_frames(cfg, inputs, sol, (pts, ply["frame"].astype(np.int64)), "graph")
-    assert dl.frame is not None
-    profile = design_of(cfg)
-    assert profile is not None
-    s, u, v = dl.frame.to_tunnel(pts)
+    assert dl.frame is not None and dl.suv is not None and dl.profile is not None
+    profile = dl.profile
+    s, u, v = dl.suv.T
     res = analyse(s, u, v, profile, deformation_settings(cfg))
     seconds = time.perf_counter() - t0
     truth = inputs.truth

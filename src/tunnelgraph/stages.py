@@ -348,7 +348,7 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
         pose_extra=d.pose_extra,
         eTq=d.export_T,
     )
-    write_deliverables(cfg, d, cloud, method, Path(out))
+    write_deliverables(cfg, d, method, Path(out))
     metrics: dict[str, Any] | None = None
     pe: dict[str, np.ndarray] | None = None
     if inputs.truth is not None:
@@ -412,9 +412,23 @@ class Delivered:
     export_T: np.ndarray | None  # (4, 4) exports' frame <- Q_1 (None: exports in Q_1)
     crs: str | None  # EPSG code of the exports' frame
     crs_name: str | None  # name of the local engineering CRS otherwise
-    cloud_extra: dict[str, np.ndarray] | None  # chainage_m, offset_m, height_m per point
-    pose_extra: dict[str, np.ndarray] | None  # the same per section
+    suv: np.ndarray | None  # (N, 3) chainage, offset, height of the cloud's points (m)
+    pose_suv: np.ndarray | None  # (K, 3) the same of the sections
     profile: Profile | None  # the design cross-section
+
+    @property
+    def cloud_extra(self) -> dict[str, np.ndarray] | None:
+        """The cloud files' extra float32 fields chainage_m, offset_m, height_m."""
+        if self.suv is None:
+            return None
+        return {k: self.suv[:, i].astype(np.float32) for i, k in enumerate(EXTRA_NAMES)}
+
+    @property
+    def pose_extra(self) -> dict[str, np.ndarray] | None:
+        """poses.csv's extra columns (the same per section)."""
+        if self.pose_suv is None:
+            return None
+        return {k: self.pose_suv[:, i] for i, k in enumerate(EXTRA_NAMES)}
 
 
 def check_deliver_inputs(cfg: Config) -> None:
@@ -526,41 +540,21 @@ def deliver_frames(
         else (float("inf") if design.radius == "straight" else float(design.radius))
     )
     grade = None if design.grade == "fitted" else float(design.grade)
+    pts = np.asarray(cloud[0], float)
     try:
         tf = tunnel_frame(
-            sol.poses,
-            np.asarray(cloud[0], float),
-            down,
-            profile,
-            radius,
-            grade,
-            start_chainage_m=design.start_chainage_m,
+            sol.poses, pts, down, profile, radius, grade, start_chainage_m=design.start_chainage_m
         )
     except TunnelgraphError as exc:
         log.warning("%s: %s; the exports stay in Q_1", method, exc)
         return none
-    pts = np.asarray(cloud[0], float)
-    s, u, v = tf.to_tunnel(pts)
-    ps, pu, pv = tf.to_tunnel(sol.poses[:, :3, 3])
-    f32 = np.float32
-    cloud_extra = {
-        "chainage_m": s.astype(f32),
-        "offset_m": u.astype(f32),
-        "height_m": v.astype(f32),
-    }
-    pose_extra = dict(zip(EXTRA_NAMES, (ps, pu, pv), strict=True))
+    suv = np.stack(tf.to_tunnel(pts), axis=1)
+    pose_suv = np.stack(tf.to_tunnel(sol.poses[:, :3, 3]), axis=1)
     if control is not None:
-        return Delivered(
-            tf,
-            control,
-            control.fit.transform.matrix,
-            dc.control.crs,
-            None,
-            cloud_extra,
-            pose_extra,
-            profile,
-        )
-    return Delivered(tf, None, tf.eTq, None, TUNNEL_CRS_NAME, cloud_extra, pose_extra, profile)
+        T, crs, name = control.fit.transform.matrix, dc.control.crs, None
+    else:
+        T, crs, name = tf.eTq, None, TUNNEL_CRS_NAME
+    return Delivered(tf, control, T, crs, name, suv, pose_suv, profile)
 
 
 def deformation_settings(cfg: Config) -> DeformationSettings:
@@ -581,13 +575,7 @@ def deformation_settings(cfg: Config) -> DeformationSettings:
     )
 
 
-def write_deliverables(
-    cfg: Config,
-    d: Delivered,
-    cloud: tuple[np.ndarray, np.ndarray] | None,
-    method: str,
-    out: Path,
-) -> None:
+def write_deliverables(cfg: Config, d: Delivered, method: str, out: Path) -> None:
     """tunnel_frame.yaml, control.yaml, deformation/ and the configured cross-sections of a
     result folder; files of an earlier run that this one does not write are removed."""
     from .deliver.plots import developed_map_png, stations_png
@@ -614,8 +602,8 @@ def write_deliverables(
     export = "control" if d.control is not None else "tunnel"
     write_frame(out, d.frame, export, d.crs, d.profile)
     dc = cfg.deliver.deformation
-    assert cloud is not None
-    s, u, v = d.frame.to_tunnel(np.asarray(cloud[0], float))
+    assert d.suv is not None
+    s, u, v = d.suv.T
     if d.profile is not None and dc.enabled and method in dc.methods:
         t0 = time.perf_counter()
         res = analyse(s, u, v, d.profile, deformation_settings(cfg))

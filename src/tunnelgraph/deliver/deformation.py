@@ -21,6 +21,7 @@ into the tunnel), in metres.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -315,6 +316,23 @@ def angle_range(angles: Array) -> tuple[float, float]:
     return float(np.angle(np.exp(1j * lo))), float(np.angle(np.exp(1j * hi)))
 
 
+def regions(
+    hp: Array, m: DevelopedMap, profile: Profile, threshold: float, min_area_m2: float
+) -> Iterator[tuple[float, NDArray[np.bool_], float]]:
+    """(sign, cells, area m^2) of every connected region of sign * hp > threshold (m), inward
+    (+1) then outward (-1), of at least `min_area_m2` on the lining."""
+    cell_area = np.diff(m.s_edges)[:, None] * (
+        np.diff(m.angle_edges)[None, :] * profile.radius(m.angle_centres)[None, :]
+    )
+    for sign in (1.0, -1.0):
+        lab = label_ring(np.nan_to_num(sign * hp, nan=0.0) > threshold)
+        for k in np.unique(lab[lab > 0]):
+            reg = lab == k
+            area = float(cell_area[reg].sum())
+            if area >= min_area_m2:
+                yield sign, reg, area
+
+
 def find_anomalies(
     m: DevelopedMap,
     background: Array,
@@ -323,30 +341,18 @@ def find_anomalies(
     min_area_m2: float,
     window_m: float,
 ) -> tuple[Anomaly, ...]:
-    """Connected regions of |map - background| > threshold (m) of at least `min_area_m2`,
-    each measured by `_fit_bump`."""
+    """The `regions` of |map - background| > threshold (m), each measured by `_fit_bump`."""
     hp = m.median - background
-    cell_area = np.diff(m.s_edges)[:, None] * (
-        np.diff(m.angle_edges)[None, :] * profile.radius(m.angle_centres)[None, :]
-    )
     out = []
-    for sign in (1.0, -1.0):
-        lab = label_ring(np.nan_to_num(sign * hp, nan=0.0) > threshold)
-        for k in np.unique(lab[lab > 0]):
-            reg = lab == k
-            area = float(cell_area[reg].sum())
-            if area < min_area_m2:
-                continue
-            vals = np.where(reg, sign * np.nan_to_num(hp, nan=0.0), -np.inf)
-            i, j = np.unravel_index(int(np.argmax(vals)), vals.shape)
-            fit = _fit_bump(m, hp, profile, int(i), int(j), window_m)
-            peak = float(hp[i, j])
-            if fit is None:
-                fit = (peak, float(m.s_centres[i]), float(m.angle_centres[j]), np.nan, np.nan)
-            a, s0, th, ss, sa = fit
-            out.append(
-                Anomaly(s0, float(np.degrees(np.angle(np.exp(1j * th)))), a, ss, sa, area, peak)
-            )
+    for sign, reg, area in regions(hp, m, profile, threshold, min_area_m2):
+        vals = np.where(reg, sign * np.nan_to_num(hp, nan=0.0), -np.inf)
+        i, j = np.unravel_index(int(np.argmax(vals)), vals.shape)
+        fit = _fit_bump(m, hp, profile, int(i), int(j), window_m)
+        peak = float(hp[i, j])
+        if fit is None:
+            fit = (peak, float(m.s_centres[i]), float(m.angle_centres[j]), np.nan, np.nan)
+        a, s0, th, ss, sa = fit
+        out.append(Anomaly(s0, float(np.degrees(np.angle(np.exp(1j * th)))), a, ss, sa, area, peak))
     return tuple(sorted(out, key=lambda x: x.chainage_m))
 
 
@@ -470,16 +476,9 @@ def detected_cells(
     hp: Array, m: DevelopedMap, profile: Profile, threshold: float, min_area_m2: float
 ) -> NDArray[np.bool_]:
     """The cells of every region of |hp| > threshold of at least `min_area_m2`."""
-    cell_area = np.diff(m.s_edges)[:, None] * (
-        np.diff(m.angle_edges)[None, :] * profile.radius(m.angle_centres)[None, :]
-    )
     out = np.zeros(hp.shape, bool)
-    for sign in (1.0, -1.0):
-        lab = label_ring(np.nan_to_num(sign * hp, nan=0.0) > threshold)
-        for k in np.unique(lab[lab > 0]):
-            reg = lab == k
-            if float(cell_area[reg].sum()) >= min_area_m2:
-                out |= reg
+    for _, reg, _ in regions(hp, m, profile, threshold, min_area_m2):
+        out |= reg
     return out
 
 

@@ -77,10 +77,6 @@ class TunnelFrame:
         s, u, v = self.alignment.world_to_section(self.to_engineering(q_points))
         return s + self.start_chainage_m, u, v
 
-    def poses(self, qTp: Array) -> Array:
-        """Poses (K, 4, 4) Q_1 <- P as E <- P."""
-        return np.einsum("ij,kjl->kil", self.eTq, qTp)
-
 
 def down_in_q1(qTc: Array, down_c: Array, valid: NDArray[np.bool_]) -> Array | None:
     """Mean gravity direction (down, unit (3,)) in Q_1 from a camera's gravity `down_c` (F, 3)

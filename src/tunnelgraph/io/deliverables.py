@@ -166,50 +166,36 @@ def _csv(header: list[str], rows: list[list[Any]]) -> str:
     return buf.getvalue()
 
 
+def _records_csv(records: tuple[Any, ...], columns: tuple[tuple[str, str, float], ...]) -> str:
+    """CSV of dataclass records: per column (header, attribute, factor)."""
+    head = [c[0] for c in columns]
+    return _csv(head, [[float(getattr(r, attr)) * k for _, attr, k in columns] for r in records])
+
+
+ANOMALY_COLUMNS = (
+    ("chainage_m", "chainage_m", 1.0),
+    ("angle_deg", "angle_deg", 1.0),
+    ("amplitude_mm", "amplitude_m", 1e3),
+    ("sigma_axial_m", "sigma_axial_m", 1.0),
+    ("sigma_arc_m", "sigma_arc_m", 1.0),
+    ("area_m2", "area_m2", 1.0),
+    ("peak_mm", "peak_m", 1e3),
+)
+VIOLATION_COLUMNS = (
+    ("chainage_from_m", "chainage_from_m", 1.0),
+    ("chainage_to_m", "chainage_to_m", 1.0),
+    ("angle_from_deg", "angle_from_deg", 1.0),
+    ("angle_to_deg", "angle_to_deg", 1.0),
+    ("max_intrusion_mm", "max_intrusion_m", 1e3),
+)
+
+
 def anomalies_csv(d: Deformation) -> str:
-    head = [
-        "chainage_m",
-        "angle_deg",
-        "amplitude_mm",
-        "sigma_axial_m",
-        "sigma_arc_m",
-        "area_m2",
-        "peak_mm",
-    ]
-    rows = [
-        [
-            a.chainage_m,
-            a.angle_deg,
-            a.amplitude_m * 1e3,
-            a.sigma_axial_m,
-            a.sigma_arc_m,
-            a.area_m2,
-            a.peak_m * 1e3,
-        ]
-        for a in d.anomalies
-    ]
-    return _csv(head, rows)
+    return _records_csv(d.anomalies, ANOMALY_COLUMNS)
 
 
 def violations_csv(d: Deformation) -> str:
-    head = [
-        "chainage_from_m",
-        "chainage_to_m",
-        "angle_from_deg",
-        "angle_to_deg",
-        "max_intrusion_mm",
-    ]
-    rows = [
-        [
-            v.chainage_from_m,
-            v.chainage_to_m,
-            v.angle_from_deg,
-            v.angle_to_deg,
-            v.max_intrusion_m * 1e3,
-        ]
-        for v in d.violations
-    ]
-    return _csv(head, rows)
+    return _records_csv(d.violations, VIOLATION_COLUMNS)
 
 
 def stations_csv(d: Deformation) -> str:
