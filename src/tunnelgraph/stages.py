@@ -662,9 +662,12 @@ def write_sections(
     )
     from .io.atomic import write_bytes_atomic, write_text_atomic
 
-    where = (
-        np.asarray(at, float) if at else chainages_every(float(every_m or 1.0), s.min(), s.max())
-    )
+    if at:
+        where = np.asarray(at, float)
+    elif every_m is not None:
+        where = chainages_every(float(every_m), s.min(), s.max())
+    else:
+        raise TunnelgraphError("sections: give chainages (at) or a spacing (every_m)")
     secs = cross_sections(s, u, v, where, half_width=half_width, profile=profile)
     write_text_atomic(out / "sections.csv", sections_csv(secs))
     write_text_atomic(out / "sections_summary.csv", sections_summary_csv(secs))
