@@ -9,7 +9,7 @@ from tunnelgraph import geometry as geo
 from tunnelgraph.cli import main
 from tunnelgraph.evaluation.metrics import METRICS_SCHEMA
 from tunnelgraph.io.results import load_solution, read_ply, read_tum
-from tunnelgraph.io.survey import load_survey, load_truth
+from tunnelgraph.io.survey import load_survey
 
 # Every test here uses `solved`: the sample survey's front-end (sample_measured, ~20 s) and
 # three `tunnelgraph solve` runs: all slow.
@@ -92,19 +92,51 @@ def test_ply_cloud_reads_back_with_open3d(solved):
     assert set(np.unique(ours["cycle"])) == {1, 2}
 
 
-def test_none_result_is_near_the_truth_on_the_sample(solved):
-    """Sanity on the committed sample (0.3 px noise, 0.1 % focal error, hover drift)."""
+def test_none_errors_are_its_registrations_and_the_joint(solved):
+    """Chaining (eq. 1, 3) on the committed sample (0.3 px noise, 0.1 % focal error, hover
+    drift) adds nothing to the errors of its registrations but the joint's.
+
+    delta_f = (true Q_c <- P_f)^-1 (registered Q_c <- P_f), Q_c the registration camera at the
+    cycle's first frame (so delta_f holds the registration error and the hover drift since).
+    The evaluation maps through the true Q_1, so a cycle-1 section errs by |t_delta_f|
+    exactly. The joint's sections a, b are taken as one pose; with H = P_b <- P_a (the true
+    hold, not exactly still) Q_1 <- Q_2 errs by Delta = H delta_a delta_b^-1 seen from P_b, so
+    the joint's rotation error is Delta's, and a cycle-2 section at y_f (in P_b) errs by at
+    most |t_delta_f| + 2 sin(|Delta| / 2) |y_f| + |t_Delta| (triangle inequality)."""
+    from tunnelgraph.stages import load_inputs
+
     root, out = solved
+    inputs = load_inputs(root)
+    t, data = inputs.truth, inputs.data
     m = json.loads((out / "none" / "metrics.json").read_text())
-    assert m["pose_error_mm"]["rms"] < 150
-    assert m["cloud_to_surface_mm"]["p95"] < 150
-    # the evaluation maps through the true Q_1 pose: section 1 of cycle 1 is nearly exact
-    sol = load_solution(out / "none")
-    t = load_truth(root)
-    q1 = load_survey(root).cycles[0].first_frame
-    first = t.wTq[q1] @ sol.poses[0]
-    d = geo.invert_pose(t.wTp[sol.frames[0]]) @ first
-    assert np.linalg.norm(d[:3, 3]) < 0.15
+    ref = np.zeros(t.wTp.shape[0], np.int64)
+    for c in data.cycles:
+        ref[c.first_frame : c.last_frame + 1] = c.first_frame
+    delta = geo.invert_pose(geo.invert_pose(t.wTq[ref]) @ t.wTp) @ data.raw.qTp
+    a, b = m["joints"][0]["frames"]
+    Delta = geo.invert_pose(t.wTp[b]) @ t.wTp[a] @ delta[a] @ geo.invert_pose(delta[b])
+    theta = geo.rotation_angle(Delta[:3, :3])
+    assert m["joints"][0]["joint_rotation_error_deg"] == pytest.approx(np.degrees(theta), abs=1e-9)
+    pe = np.genfromtxt(out / "none" / "pose_errors.csv", delimiter=",", names=True)
+    frames = pe["frame"].astype(np.int64)
+    own = np.linalg.norm(delta[frames, :3, 3], axis=1) * 1e3
+    in2 = frames >= b
+    # CSV values have 6 decimals (mm, deg)
+    np.testing.assert_allclose(pe["translation_mm"][~in2], own[~in2], atol=1e-5)
+    rot1 = [np.degrees(geo.rotation_angle(d[:3, :3])) for d in delta[frames[~in2]]]
+    np.testing.assert_allclose(pe["rotation_deg"][~in2], rot1, atol=1e-5)
+    y = (geo.invert_pose(t.wTp[b]) @ t.wTp[frames[in2]])[:, :3, 3]
+    joint = 2 * np.sin(theta / 2) * np.linalg.norm(y, axis=1) + np.linalg.norm(Delta[:3, 3])
+    assert np.all(pe["translation_mm"][in2] <= own[in2] + joint * 1e3 + 1e-5)
+
+
+def test_graph_is_closer_to_the_truth_than_chaining_on_the_sample(solved):
+    """The joint graph's purpose (README, "The joint graph"): on the sample its poses and its
+    merged cloud are closer to the truth than chaining's."""
+    _, out = solved
+    none, graph = (json.loads((out / k / "metrics.json").read_text()) for k in ("none", "graph"))
+    assert graph["pose_error_mm"]["rms"] < none["pose_error_mm"]["rms"]
+    assert graph["cloud_to_surface_mm"]["p95"] < none["cloud_to_surface_mm"]["p95"]
 
 
 def test_evaluate_verb_reproduces_the_solve_metrics(solved, tmp_path):

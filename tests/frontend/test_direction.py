@@ -96,6 +96,26 @@ def wavy_ring(n: int, phase: float = 0.0) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), 0.2 * np.sin(2.0 * phi)])
 
 
+def perimeter(points: np.ndarray) -> float:
+    """Length (m) of the closed polygon through ring points (n, 3) given in ring order."""
+    return float(np.sum(np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1)))
+
+
+def gmm_resolution(ring_length: float, n_centroids: int, m_data: int, noise=0.0, axes=3):
+    """Resolution (m) of a translation fitted by a GMM of n centroids evenly spread on a ring of
+    length ring_length (m) to m data points on the same curve.
+
+    Each data point lies within +-h/2 of its nearest centroid along the ring (h = length / n): a
+    uniform offset of variance h^2 / 12, i.e. h^2 / 36 per axis of CPD's isotropic variance,
+    plus the point noise^2 (m^2, per axis). A translation estimated from m residuals of that
+    spread is determined to sigma / sqrt(m) per axis; returned for the norm over `axes` axes.
+    The sampling bias of a sparse GMM is a deterministic residue of where the centroids sit;
+    it is not derived here, but a fit no worse than this resolution is what the sampling allows.
+    """
+    h = ring_length / n_centroids
+    return float(np.sqrt(axes * (h * h / 36.0 + noise**2) / m_data))
+
+
 def naive_cpd(X, Y, t0, w, iters):
     """Loop-by-loop transcription of translation-only CPD (Myronenko & Song, R = I, s = 1)."""
     M, N = len(X), len(Y)
@@ -158,8 +178,14 @@ def test_cpd_noise_and_outliers_bounded(seed):
     plain = cpd_translation(X, Y, w=0.0)
     err_robust = np.linalg.norm(robust.t - t_true)
     assert robust.converged
-    assert err_robust < 3e-3  # measured 0.5-1.4 mm over seeds 0-4
-    assert np.linalg.norm(plain.t - t_true) > 3 * err_robust  # w = 0: 6-33 mm
+    # the GMM's own spread is the sampling's, h / 6 with h = ring length / N, and the noise
+    # (gmm_resolution; 10 %: the uniform-offset model ignores the ring's curvature)
+    length = perimeter(wavy_ring(10000))
+    assert np.sqrt(robust.sigma2) == pytest.approx(np.hypot(length / 100 / 6, 0.005), rel=0.1)
+    # no worse than the resolution of the 950 inliers' residuals (GMM spread and 5 mm noise)
+    assert err_robust <= gmm_resolution(length, 100, 950, noise=0.005)
+    # the outlier term is what makes it robust: without it the fit is worse
+    assert np.linalg.norm(plain.t - t_true) > err_robust
 
 
 def test_cpd_axis_holds_component():
@@ -293,7 +319,12 @@ def test_straight_tunnel_paper_settings_bias_is_constant():
     assert cd.converged.all()
     lateral = cd.t[:, :2]
     np.testing.assert_allclose(lateral, np.tile(lateral[0], (cd.n, 1)), atol=1e-9)
-    assert 1e-4 < np.linalg.norm(lateral[0]) < 1e-3  # measured 0.68 mm on this ring
+    # the GMM's spread is set by the centroid spacing h = ring length / N: sigma = h / 6
+    # (gmm_resolution; 10 %: the uniform-offset model ignores the ring's corners and curvature)
+    length = perimeter(horseshoe(1000))
+    assert np.sqrt(cd.sigma2) == pytest.approx(np.full(cd.n, length / 100 / 6), rel=0.1)
+    # the bias (there may be none) is no worse than the resolution of M residuals of that spread
+    assert np.linalg.norm(lateral[0]) <= gmm_resolution(length, 100, 1000, axes=2)
 
 
 @pytest.mark.parametrize(
@@ -375,17 +406,44 @@ def test_joint_directions_recover_known_rotation():
 
 
 def test_joint_directions_paper_settings_bias_cancels():
-    """With M = 1000, N = 100 each mean is tilted by the sampling bias, the same in both frames."""
+    """With M = 1000, N = 100 each d may carry a sampling bias e of the sparse GMM. The rings
+    are the same lining points seen at the same attitude on both sides of the joint, so e is
+    one vector of W for every pair (test_straight_tunnel_paper_settings_bias_is_constant): each
+    d is (a_i z + e) / |a_i z + e| with a_i the pair's axial placement, and the two means can
+    differ only through their pairs' a_i. Predicted exactly from that model, both means must
+    match it to the CPD's step tolerance, and e must stay within the sampling's resolution."""
     p_prev, qTp_prev, p_next, qTp_next, wTq = _two_cycles(n_pts=1000)
     keep_prev = np.arange(len(p_prev)) >= len(p_prev) - 52  # only the windows matter
     keep_next = np.arange(len(p_next)) < 52
-    jd = joint_directions(
-        p_prev, qTp_prev, keep_prev, p_next, qTp_next, keep_next, DirectionSettings()
-    )
-    assert jd.ok_end and jd.ok_begin
-    assert angles_to_mean(jd.mean_end[None], Z)[0] > np.radians(0.2)
+    cfg = DirectionSettings()
+    jd = joint_directions(p_prev, qTp_prev, keep_prev, p_next, qTp_next, keep_next, cfg)
+    assert jd.ok_end and jd.ok_begin and jd.inlier_end.all() and jd.inlier_begin.all()
+    # e, in W, from one pair of the same rings
+    cd = cycle_directions(p_prev[:6], qTp_prev[:6], None, cfg)
+    n = qTp_prev[0, :3, 2]  # laser-plane normal, W (constant attitude)
+
+    def axial(wTp, pairs):  # axial distance of the two placed (oblique) ring planes, m
+        o = wTp[:, :3, 3]
+        return (o[pairs[:, 1]] - o[pairs[:, 0]]) @ n / n[2]
+
+    e = cd.t[0] - axial(qTp_prev, cd.pairs[:1])[0] * Z
+    assert np.linalg.norm(e[:2]) <= gmm_resolution(perimeter(horseshoe(1000)), 100, 1000, axes=2)
+
+    def predicted(wTp, pairs):  # the mean of the modelled unit d, W
+        d = axial(wTp, pairs)[:, None] * Z + e
+        return mean_direction(d)
+
+    pred_end = predicted(qTp_prev, jd.pairs_end)
+    pred_begin = predicted(wTq @ qTp_next, jd.pairs_begin)
+    # rad: CPD stops at a step <= tol_m; converging at a rate <= 0.9 per iteration it is then
+    # within 9 tol_m of its fixed point, on a d of length ~ell
+    tol = 10 * cfg.tol_m / cfg.ell_m
+    assert angles_to_mean(jd.mean_end[None], pred_end)[0] < tol
     mapped = wTq[:3, :3] @ jd.mean_begin
-    assert angles_to_mean(mapped[None], jd.mean_end)[0] < np.radians(0.005)  # measured 0.001
+    assert angles_to_mean(mapped[None], pred_begin)[0] < tol
+    # hence the joint angle is the model's: the bias cancels but for the a_i of the two windows
+    got = angles_to_mean(mapped[None], jd.mean_end)[0]
+    assert got == pytest.approx(angles_to_mean(pred_begin[None], pred_end)[0], abs=2 * tol)
 
 
 def test_joint_window_too_few_pairs_is_flagged(caplog):

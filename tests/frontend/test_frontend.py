@@ -33,18 +33,53 @@ def test_outputs_exist_and_load(measured):
 
 @pytest.mark.slow  # the sample survey's front-end (sample_measured, ~20 s)
 def test_registrations_are_mostly_good_and_near_the_truth(measured):
+    """The registrations' errors on the sample are those its calibration error implies.
+
+    The sample is simulated with a fisheye focal error eps (its resolved config; the default
+    `FisheyeErrorConfig.focal_rel` is 0.1 %) and a laser-plane offset error. A ring point at
+    radius rho in the laser plane z = z0 of P lies at theta = atan(rho / z0) off the optical
+    axis; reading its pixel with focal f (1 + eps) gives theta (1 - eps), i.e. rho shrinks by
+    2 eps theta / sin(2 theta) (1.3 % on the walls: the grazing ray magnifies it). A ring
+    scaled by s registers with P at s times its true position in Q (a projection is invariant
+    to scaling about Q's origin), so the error along the line of sight is (s - 1) |t|, s the
+    ring's rho^2-weighted scale; the plane-offset error scales the ring by up to
+    offset_err / z0 either way.
+    """
+    import yaml
+
     raw, _ = load_results(measured)
     s, t = load_survey(measured), load_truth(measured)
     lit = s.frames.laser_on
     assert raw.ok[lit].mean() > 0.85
     assert np.all(~raw.ok[~lit])  # no pose without laser light
-    ok = raw.ok
-    true = geo.invert_pose(t.wTq[ok]) @ t.wTp[ok]
-    d = geo.invert_pose(true) @ raw.qTp[ok]
-    rot = np.degrees(geo.rotation_angle(d[:, :3, :3]))
-    # tiny: half-resolution images, 240 points per ring, 0.2 % focal error
-    assert np.median(rot) < 2.0
-    assert np.median(np.linalg.norm(d[:, :3, 3], axis=1)) < 0.15
+    ok = np.flatnonzero(raw.ok)
+    true = geo.invert_pose(t.wTq[ok]) @ t.wTp[ok]  # Q <- P at each frame
+    sim = yaml.safe_load((measured / "ground_truth" / "config.resolved.yaml").read_text())
+    err = sim["simulation"]["calibration_error"]
+    eps, off = err["measurement"]["focal_rel"], err["laser"]["offset_m"]
+    z0 = t.laser.offset
+    scale = []
+    for f in ok:  # rho^2-weighted relative scale of each measured ring
+        p = raw.section(f).astype(np.float64)
+        rho = np.hypot(p[:, 0], p[:, 1])
+        th = np.arctan2(rho, p[:, 2])
+        scale.append(np.sum(-2 * eps * th / np.sin(2 * th) * rho**2) / np.sum(rho**2))
+    scale = np.asarray(scale)
+    rng = np.linalg.norm(true[:, :3, 3], axis=1)
+    los = true[:, :3, 3] / rng[:, None]
+    along = np.einsum("ki,ki->k", raw.qTp[ok][:, :3, 3] - true[:, :3, 3], los) / rng
+    # the noise: the registrations' own sigma along the line of sight, over sqrt(frames)
+    sig = np.sqrt(np.einsum("ki,kij,kj->k", los, raw.qTp_cov[ok][:, 3:, 3:], los)) / rng
+    noise = 3 * np.median(sig) / np.sqrt(ok.size)
+    lo, hi = np.median(scale) - off / z0 - noise, np.median(scale) + off / z0 + noise
+    assert lo <= np.median(along) <= hi
+    # the rotation: a ring 7-13 m away fixes its roll about the line of sight to first order
+    # (the image turns), a tilt across it only through perspective, so roll errors are smaller
+    d = geo.invert_pose(true) @ raw.qTp[ok]  # P_true <- P_est
+    w = np.einsum("kij,kj->ki", true[:, :3, :3], geo.log_so3(d[:, :3, :3]))  # in Q, rad
+    comp = np.einsum("ki,ki->k", w, los)
+    roll, tilt = np.abs(comp), np.linalg.norm(w - comp[:, None] * los, axis=1)
+    assert np.median(roll) < np.median(tilt)
 
 
 @pytest.mark.slow  # sample_measured (~20 s) and a second front-end run

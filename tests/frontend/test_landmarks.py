@@ -399,7 +399,7 @@ def test_diagonal_intersection_degenerate_rows_are_nan():
         marker_rays(np.zeros((3, 2)), CAM0)
 
 
-def test_marker_rays_tiny_sim_close_to_truth(tiny_sim):
+def test_marker_rays_tiny_sim_close_to_truth(tiny_sim, tiny_config):
     f = tiny_sim.survey.frames
     truth = tiny_sim.truth
     obs = observations_from_survey(f.lm_frame, f.lm_id, f.lm_corners, f.time)
@@ -411,10 +411,31 @@ def test_marker_rays_tiny_sim_close_to_truth(tiny_sim):
     qTw = geo.invert_pose(truth.wTq[obs.frame])
     q_centre = np.einsum("kij,kj->ki", qTw[:, :3, :3], w_centre) + qTw[:, :3, 3]
     expected = q_centre[:, :2] / q_centre[:, 2:]
-    err = np.linalg.norm(rays - expected, axis=1)
     assert np.all(np.isfinite(rays))
-    assert err.max() < 0.01
-    assert np.median(err) < 0.002  # 0.3 px corner noise / f = 405 px -> ~7e-4 measured
+    # the simulator adds Gaussian noise of sigma_c px to each corner coordinate; propagated to
+    # the ray, the squared Mahalanobis error of each ray is chi^2 with 2 dof: P(m > x) = e^-x/2
+    sigma_c = tiny_config.simulation.landmarks.corner_noise_px
+    cov = ray_covariances(obs.corners, tiny_sim.survey.registration_camera, sigma_c)
+    e = rays - expected
+    m = np.einsum("ki,kij,kj->k", e, np.linalg.inv(cov), e)
+    n = m.size
+    assert m.max() <= 2 * np.log(n / 1e-4)  # the largest of n: exceeded with p = 1e-4
+    # median 2 ln 2, to 4 sigma of the sample median: 1 / (2 pdf(median) sqrt(n)) = 2 / sqrt(n)
+    assert np.median(m) == pytest.approx(2 * np.log(2), abs=4 * 2 / np.sqrt(n))
+
+
+def ray_covariances(corners: np.ndarray, cam: PinholeCamera, sigma_px: float) -> np.ndarray:
+    """(K, 2, 2) covariance of marker_rays (z = 1 plane) from independent corner noise of
+    sigma_px per pixel coordinate: first-order propagation through the undistortion and the
+    diagonal intersection, Jacobian by central differences (step 1e-3 px)."""
+    c = np.asarray(corners, dtype=np.float64)
+    J = np.zeros((c.shape[0], 2, 8))
+    for k in range(8):
+        dc = np.zeros(8)
+        dc[k] = 1e-3
+        dc = dc.reshape(4, 2)
+        J[:, :, k] = (marker_rays(c + dc, cam) - marker_rays(c - dc, cam)) / 2e-3
+    return sigma_px**2 * np.einsum("kij,klj->kil", J, J)
 
 
 # --- eq. 5-7 ----------------------------------------------------------------------------------
@@ -640,7 +661,10 @@ def test_stabilize_cycle_without_pair_flags_everything():
         stabilize_cycle([np.zeros((3, 3))], obs, None, CAM0, first_frame=0)
 
 
-def test_stabilize_cycle_tiny_sim(tiny_sim):
+def test_stabilize_cycle_tiny_sim(tiny_sim, tiny_config):
+    """Eq. 6-7 against the truth: the simulator's registration camera drifts (known wTq per
+    frame), so the true s_r and t_r follow from projecting the true marker centres; the
+    detected corners carry Gaussian noise of sigma_c px, which bounds the difference."""
     s = tiny_sim.survey
     f = s.frames
     cam = s.registration_camera
@@ -648,32 +672,62 @@ def test_stabilize_cycle_tiny_sim(tiny_sim):
     cyc = s.cycles[0]
     pair = choose_landmark_pair(obs, cyc.first_frame, cyc.last_frame)
     assert pair is not None
+    truth = tiny_sim.truth
+
+    def true_rays(frames: np.ndarray, marker: int) -> np.ndarray:  # true centres, z = 1 of Q
+        j = int(np.searchsorted(truth.landmark_ids, marker))
+        centre = truth.landmark_corners[j].mean(axis=0)
+        qTw = geo.invert_pose(truth.wTq[frames])
+        q = np.einsum("kij,j->ki", qTw[:, :3, :3], centre) + qTw[:, :3, 3]
+        return q[:, :2] / q[:, 2:]
+
     frames = range(cyc.first_frame, cyc.last_frame + 1)
+    seen = [
+        obs.unique_corners(i, pair.id1) is not None and obs.unique_corners(i, pair.id2) is not None
+        for i in frames
+    ]
+    both = np.array([i for i, v in zip(frames, seen, strict=True) if v], dtype=np.int64)
+    assert pair.ref_frame in both
+    l1, l2 = true_rays(both, pair.id1), true_rays(both, pair.id2)
+    ref = int(np.searchsorted(both, pair.ref_frame))
+    dist = np.linalg.norm(l1 - l2, axis=1)
+    s_true = dist / dist[ref]  # eq. 6 on the true rays
+    t_true = l1 - l1[ref]  # eq. 7 on the true rays
+    # the simulator adds Gaussian noise of sigma_c px to each corner coordinate; propagated to
+    # first order: t_r differences two rays, s_r divides two distances |L1 - L2|
+    sigma_c = tiny_config.simulation.landmarks.corner_noise_px
+    assert sigma_c > 0
+    c1 = ray_covariances(np.stack([obs.unique_corners(i, pair.id1) for i in both]), cam, sigma_c)
+    c2 = ray_covariances(np.stack([obs.unique_corners(i, pair.id2) for i in both]), cam, sigma_c)
+    u = (l1 - l2) / dist[:, None]
+    var_d = np.einsum("ki,kij,kj->k", u, c1 + c2, u)  # of |L1 - L2|
+    sigma_s = s_true * np.sqrt(var_d / dist**2 + var_d[ref] / dist[ref] ** 2)
+    sigma_t = np.sqrt(np.diagonal(c1 + c1[ref], axis1=1, axis2=2))
+    sigma_t[ref] = 0.0  # the reference itself: t_r = 0, s_r = 1 exactly
+    sigma_s[ref] = 0.0
     laser = [
         cam.normalized(f.q_pixels(i)) if len(f.q_pixels(i)) else np.zeros((0, 2)) for i in frames
     ]
     for about in ("origin", "landmark"):
         res = stabilize_cycle(laser, obs, pair, cam, cyc.first_frame, about=about)
-        seen = [
-            obs.unique_corners(i, pair.id1) is not None
-            and obs.unique_corners(i, pair.id2) is not None
-            for i in frames
-        ]
         assert res.stabilized.tolist() == seen
         assert res.stabilized.sum() == pair.covisible_frames
         ok = res.stabilized
-        # The hovering UAV drifts only a little: scale near 1, translation a few pixels / f.
-        assert np.all(np.abs(res.s_r[ok] - 1) < 0.05)
-        assert np.all(np.abs(res.t_r[ok]) < 0.05)
+        np.testing.assert_array_equal(res.frames[ok], both)
+        # 5 sigma: exceeded with p ~ 6e-7 per value (a few hundred values here)
+        assert np.all(np.abs(res.s_r[ok] - s_true) <= 5 * sigma_s + 1e-12)
+        assert np.all(np.abs(res.t_r[ok] - t_true) <= 5 * sigma_t + 1e-12)
         for i in np.flatnonzero(~ok):
             np.testing.assert_array_equal(res.rays[i], laser[i])
         # The L1 ray is mapped onto its reference ray exactly by the landmark variant.
         if about == "landmark":
-            l1_ref = marker_rays(obs.unique_corners(pair.ref_frame, pair.id1)[None], cam)[0]
+            l1_obs_ref = marker_rays(obs.unique_corners(pair.ref_frame, pair.id1)[None], cam)[0]
             for i in np.flatnonzero(ok)[:10]:
-                l1 = marker_rays(obs.unique_corners(int(res.frames[i]), pair.id1)[None], cam)
-                x = stabilize_rays(l1, res.s_r[i], res.t_r[i], about="landmark", x_L1_ref=l1_ref)
-                np.testing.assert_allclose(x[0], l1_ref, atol=1e-12)
+                l1_obs = marker_rays(obs.unique_corners(int(res.frames[i]), pair.id1)[None], cam)
+                x = stabilize_rays(
+                    l1_obs, res.s_r[i], res.t_r[i], about="landmark", x_L1_ref=l1_obs_ref
+                )
+                np.testing.assert_allclose(x[0], l1_obs_ref, atol=1e-12)
 
 
 def test_edge_refinement_on_real_photographs_keeps_every_marker():
