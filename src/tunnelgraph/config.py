@@ -497,8 +497,11 @@ class TrackingConfig(Model):
 
 class StabilizationConfig(Model):
     enabled: bool = Field(True, description="also register on landmark-stabilised rays")
-    about: Literal["origin", "landmark"] = Field(
-        "origin", description="eq. 5 scaling centre: origin (as the paper writes) or landmark 1"
+    about: Literal["origin", "landmark", "centroid"] = Field(
+        "origin",
+        description="eq. 5 scale centre on the image plane: origin (the paper as written), "
+        "landmark (L1's reference ray) or centroid (the two landmarks' reference centroid; "
+        "with landmark, the exact inverse of an image shift plus scale)",
     )
     max_ref_delay: int = Field(
         0, ge=0, description="frames the landmark reference may lag section 1 (paper: 0)"

@@ -16,8 +16,9 @@ Stages:
 3. `marker_rays`: one ray per detection, the undistorted intersection of the corner diagonals
    (the exact image of the marker centre under perspective, unlike the corner mean).
 4. `choose_landmark_pair`, `stabilization_params` (eq. 6, 7), `stabilize_rays` (eq. 5) and
-   `stabilize_cycle`: the sequential baseline's drift stabilization, exactly as the paper
-   writes it (translation first, then scaling about the image-plane origin).
+   `stabilize_cycle`: the sequential baseline's drift stabilization, by default exactly as the
+   paper writes it (translation first, then scaling about the image-plane origin); two other
+   readings of eq. 5's scale centre (L1's reference ray, the landmarks' centroid) on request.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ F32 = NDArray[np.float32]
 B = NDArray[np.bool_]
 
 RefineMethod = Literal["subpix", "contour", "none", "edges"]
-StabilizeAbout = Literal["origin", "landmark"]
+StabilizeAbout = Literal["origin", "landmark", "centroid"]
+STABILIZE_ABOUT: tuple[str, ...] = ("origin", "landmark", "centroid")
 
 # Relative tolerance below which two diagonals count as parallel (degenerate quadrilateral).
 _PARALLEL_TOL = 1e-12
@@ -551,21 +553,47 @@ def stabilization_params(
     return s_r, t_r
 
 
+def _vec2(name: str, v: ArrayLike | None, about: str) -> Array:
+    """`v` as a finite 2-vector; TunnelgraphError naming `name` when missing or malformed."""
+    if v is None:
+        raise TunnelgraphError(f"stabilize_rays: about={about!r} needs {name}")
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise TunnelgraphError(f"stabilize_rays: {name} must be a finite 2-vector, got {v!r}")
+    return a
+
+
 def stabilize_rays(
     rays: ArrayLike,
     s_r: float,
     t_r: ArrayLike,
     about: StabilizeAbout = "origin",
     x_L1_ref: ArrayLike | None = None,
+    x_L2_ref: ArrayLike | None = None,
+    x_L2_s: ArrayLike | None = None,
 ) -> Array:
     """Stabilized rays (N, 2) on z = 1 from rays (N, 2) of section s (eq. 5).
 
-    about="origin" (default, the paper): x_hat = A_r (x - t_r), A_r scaling by 1/s_r, i.e. the
-    translation first, then the scaling about the image-plane origin, exactly as the paper's
-    text. It maps L1 back to its reference ray only when s_r = 1 or x_L1(ref) = 0.
-    about="landmark" (a better-founded variant, not the paper's): scale about the reference
-    landmark, x_hat = x_L1(ref) + (x - t_r - x_L1(ref)) / s_r, which maps L1 exactly back and
-    removes a pure along-axis move for landmarks anywhere in the image; needs `x_L1_ref`.
+    s_r, t_r: eq. 6 and 7 (`stabilization_params`; t_r is L1's shift). Every reading is
+        x_hat = c + (x - t - c) / s_r
+    with a scale centre c (a ray of the reference frame) and the shift t of that centre:
+
+    - about="origin" (default, the paper as written): c = 0, t = t_r, i.e. x_hat = A_r (x - t_r)
+      with A_r scaling by 1/s_r: the translation first, then the scaling about the image-plane
+      origin. For an image drift that is a pure shift and scale, x(s) = k x(ref) + b, it leaves
+      every ray off by the same -(1 - 1/s_r) x_L1(ref): exact only when s_r = 1 or L1 lies on
+      the optical axis (`tests/frontend/test_stabilization_about.py`).
+    - about="landmark": c = x_L1(ref), t = t_r (needs `x_L1_ref`): L1 maps exactly onto its
+      reference ray.
+    - about="centroid": c = (x_L1(ref) + x_L2(ref)) / 2, t = (x_L1(s) + x_L2(s)) / 2 - c, the
+      shift of the landmarks' centroid, = t_r + ((x_L2(s) - x_L1(s)) - (x_L2(ref) - x_L1(ref))) / 2
+      with t_r on L1 (needs `x_L1_ref`, `x_L2_ref`, `x_L2_s`; x_L1(s) = x_L1(ref) + t_r).
+
+    For a pure shift and scale the last two are the same map, its exact inverse: both landmarks
+    and every other ray return onto their reference rays. They differ only when the landmarks'
+    baseline x_L2 - x_L1 also turns or stretches unevenly (a 3D move of landmarks at different
+    depths, an image rotation, detection noise): "landmark" then puts the whole residual on L2,
+    "centroid" splits it equally between the two (and averages the two detections' noise).
     """
     x = np.asarray(rays, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 2:
@@ -579,14 +607,20 @@ def stabilize_rays(
         # eq. 5 as written: translate by -t_r, then scale by 1/s_r about the origin of z = 1.
         return (x - t) / s_r
     if about == "landmark":
-        if x_L1_ref is None:
-            raise TunnelgraphError("stabilize_rays: about='landmark' needs x_L1_ref")
-        c = np.asarray(x_L1_ref, dtype=np.float64)
-        if c.shape != (2,) or not np.all(np.isfinite(c)):
-            raise TunnelgraphError(f"stabilize_rays: x_L1_ref must be a finite 2-vector, got {c!r}")
-        # Variant: translate by -t_r (L1 onto its reference ray), then scale about that ray.
+        c = _vec2("x_L1_ref", x_L1_ref, about)
+        # Translate by -t_r (L1 onto its reference ray), then scale about that ray.
         return c + (x - t - c) / s_r
-    raise TunnelgraphError(f"stabilize_rays: about must be 'origin' or 'landmark', got {about!r}")
+    if about == "centroid":
+        l1_ref = _vec2("x_L1_ref", x_L1_ref, about)
+        l2_ref = _vec2("x_L2_ref", x_L2_ref, about)
+        l2_s = _vec2("x_L2_s", x_L2_s, about)
+        c = 0.5 * (l1_ref + l2_ref)  # centroid in the reference frame
+        t_c = 0.5 * ((l1_ref + t) + l2_s) - c  # shift of the centroid (L1 at s = L1(ref) + t_r)
+        # Translate the centroid onto its reference ray, then scale about it.
+        return c + (x - t_c - c) / s_r
+    raise TunnelgraphError(
+        f"stabilize_rays: about must be one of {', '.join(STABILIZE_ABOUT)}, got {about!r}"
+    )
 
 
 @dataclass(frozen=True)
@@ -642,10 +676,12 @@ def stabilize_cycle(
     turn marker corners into rays. Frames where one of the pair is not detected keep their raw
     rays and are flagged `stabilized = False`, never silently altered. pair None (see
     `choose_landmark_pair`) flags every frame. The reference frame's landmarks must be visible.
+    about: eq. 5's scale centre, "origin" (the paper as written), "landmark" (L1's reference
+    ray) or "centroid" (the pair's centroid); see `stabilize_rays`.
     """
-    if about not in ("origin", "landmark"):
+    if about not in STABILIZE_ABOUT:
         raise TunnelgraphError(
-            f"stabilize_cycle: about must be 'origin' or 'landmark', got {about!r}"
+            f"stabilize_cycle: about must be one of {', '.join(STABILIZE_ABOUT)}, got {about!r}"
         )
     n = len(laser_rays)
     raw = []
@@ -685,7 +721,9 @@ def stabilize_cycle(
             s_r, t_r = stabilization_params(cur[0], cur[1], l1_ref, l2_ref)
             if s_r <= 0:  # both landmarks on one ray in this frame: no usable scale
                 continue
-            out[i] = stabilize_rays(raw[i], s_r, t_r, about=about, x_L1_ref=l1_ref)
+            out[i] = stabilize_rays(
+                raw[i], s_r, t_r, about=about, x_L1_ref=l1_ref, x_L2_ref=l2_ref, x_L2_s=cur[1]
+            )
             s_all[i], t_all[i], flags[i] = s_r, t_r, True
         if not flags.all():
             logger.info(
