@@ -520,7 +520,7 @@ def test_stabilization_errors():
     with pytest.raises(TunnelgraphError, match="x_L1_ref"):
         stabilize_rays(np.zeros((3, 2)), 1.0, [0, 0], about="landmark")
     with pytest.raises(TunnelgraphError, match="about"):
-        stabilize_rays(np.zeros((3, 2)), 1.0, [0, 0], about="centroid")  # type: ignore[arg-type]
+        stabilize_rays(np.zeros((3, 2)), 1.0, [0, 0], about="centre")  # type: ignore[arg-type]
     with pytest.raises(TunnelgraphError, match="rays"):
         stabilize_rays(np.zeros((3, 3)), 1.0, [0, 0])
     assert stabilize_rays(np.zeros((0, 2)), 1.5, [0.1, 0.0]).shape == (0, 2)
