@@ -24,11 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from tunnelgraph.config import Config, load_config
-from tunnelgraph.evaluation.tables import PAPER_II
+from tunnelgraph.evaluation.tables import (
+    PAPER_I,
+    PAPER_I_COMPARED_UNIT,
+    PAPER_II,
+    table_one_rows,
+)
 from tunnelgraph.io.survey import load_survey
 from tunnelgraph.stages import frontend_survey, load_inputs, simulate_survey, solve_survey
 
-PAPER_I = {"raw": (0.17, 0.10), "stab": (0.14, 0.08)}
 RUNS = (  # name, method, stabilization, pose_adjustment
     ("none", "none", False, False),
     ("stabilization only", "sequential", True, False),
@@ -37,6 +41,7 @@ RUNS = (  # name, method, stabilization, pose_adjustment
     ("graph", "graph", False, False),
 )
 AXES = ("lateral", "vertical", "axial")
+PAPER_KEY = "checkpoint_error_paper_mm"
 BEGIN, END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"
 
 
@@ -80,18 +85,27 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
         "across seeds of that seed's value (regenerate: `python tools/paper_tables.py "
         "--readme README.md`).",
         "",
-        "**Table II — checkpoint error (mm), mean over the checkpoint sections of each survey**",
+        "**Table II — checkpoint error (mm), mean over the checkpoint sections of each survey**: "
+        "*pose-only* maps each marker through its section's true and estimated poses; *paper "
+        "way* locates it from the measurement camera's detection of its origin and the laser "
+        "points nearest it (assumed calibration), so it adds the light section's range error",
         "",
-        "| method | lateral (paper x) | vertical | axial | paper x / y / z |",
-        "|---|---|---|---|---|",
+        "| method | metric | lateral (paper x) | vertical | axial | paper x / y / z |",
+        "|---|---|---|---|---|---|",
     ]
     for label, *_ in RUNS:
-        cells = [
-            pm([results[s][label]["checkpoint_error_mm"][a]["mean"] for s in seeds]) for a in AXES
-        ]
         paper = PAPER_II.get(label)
         ptxt = " / ".join(f"{m} ± {sd}" for m, sd in paper) if paper else ""
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {ptxt} |")
+        for name, key in (("pose-only", "checkpoint_error_mm"), ("paper way", PAPER_KEY)):
+            cells = [
+                pm([((results[s][label].get(key) or {}).get(a) or {}).get("mean") for s in seeds])
+                for a in AXES
+            ]
+            lines.append(
+                f"| {label} | {name} | "
+                + " | ".join(cells)
+                + f" | {ptxt if name != 'pose-only' else ''} |"
+            )
     lines += [
         "",
         "**Diagnostics** (per seed: mean over the 4 joints; d̄ error = angle of a window's mean "
@@ -119,18 +133,31 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
         lines.append(f"| {label} | {pm(jr, 2)} | {pm(de, 1)} | {pm(fr, 2)} | {pm(pr)} | {pm(cs)} |")
     lines += [
         "",
-        "**Table I — angle between each travel direction d and its window mean d̄ (deg)**",
+        "**Table I — travel directions d**: the caption's statistic (mean angle of each inlier d "
+        "to its window mean d̄) and the body text's (angular std of the inlier d of each window "
+        "about their mean, `rings.angular_std`), each the mean across seeds of that seed's mean; "
+        f"the paper's values read as deg and as rad (we compare with the {PAPER_I_COMPARED_UNIT} "
+        "reading: its 0.3 rad outlier threshold acts only then)",
         "",
         "| | no stabilisation | stabilised |",
         "|---|---|---|",
     ]
-    by = [results[s]["sequential"]["direction_angle_deg"]["by_variant"] for s in seeds]
-    cells = [pm([b[v]["mean"] for b in by], 2) for v in ("raw", "stab")]
-    lines.append(f"| ours (mean angle) | {cells[0]} | {cells[1]} |")
-    lines.append(
-        f"| paper | {PAPER_I['raw'][0]} ± {PAPER_I['raw'][1]} | "
-        f"{PAPER_I['stab'][0]} ± {PAPER_I['stab'][1]} |"
-    )
+    per_seed = [
+        table_one_rows(results[s]["sequential"]["direction_angle_deg"]["by_variant"]) for s in seeds
+    ]
+    for i, (row_label, _) in enumerate(per_seed[0]):
+        digits = 2 if "(deg)" in row_label else 4
+        cells = [pm([r[i][1][v][0] for r in per_seed], digits) for v in ("raw", "stab")]
+        lines.append(f"| {row_label} | {cells[0]} | {cells[1]} |")
+    for unit in ("deg", "rad"):
+        other, conv, dig = ("rad", np.radians, 4) if unit == "deg" else ("deg", np.degrees, 1)
+        cells = [
+            f"{PAPER_I[v][0]:.2f} ± {PAPER_I[v][1]:.2f} {unit} "
+            f"({conv(PAPER_I[v][0]):.{dig}f} ± {conv(PAPER_I[v][1]):.{dig}f} {other})"
+            for v in ("raw", "stab")
+        ]
+        note = ", compared" if unit == PAPER_I_COMPARED_UNIT else ""
+        lines.append(f"| paper, read as {unit}{note} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 

@@ -312,6 +312,27 @@ class LandmarkConfig(Model):
         return self
 
 
+class CheckpointDetectionConfig(Model):
+    """The measurement camera's detections of the checkpoint markers' origins (Table II the
+    paper's way, `evaluation.metrics.paper_checkpoint_errors`)."""
+
+    enabled: bool = Field(
+        True,
+        description="write the detections into the survey (frames.npz ck_frame / ck_id / ck_px)",
+    )
+    pixel_noise_px: NonNeg = Field(
+        0.5,
+        description="detection noise of a marker origin (px, 1 sigma, per image axis); ArUco "
+        "corners refine to ~0.1-0.3 px on sharp targets, the origin (diagonals' intersection) "
+        "averages four of them; 0.5 px allows for the compressed 4K fisheye video",
+    )
+    window_m: Pos = Field(
+        0.05,
+        description="detections are written for the frames whose laser plane passes within this "
+        "distance of the marker (m): the frames an operator picks where the laser crosses it",
+    )
+
+
 class CheckpointConfig(Model):
     start_m: float = Field(0.0, description="chainage of the first checkpoint section (m)")
     spacing_m: Pos = Field(6.0, description="distance between checkpoint sections (m)")
@@ -319,6 +340,10 @@ class CheckpointConfig(Model):
     angles_deg: list[float] = Field(
         default_factory=lambda: [-10.0, 45.0, 135.0, 190.0],
         description="polar angles of the markers in each section (deg)",
+    )
+    detection: CheckpointDetectionConfig = Field(
+        default_factory=CheckpointDetectionConfig,
+        description="the measurement camera's detections of the markers' origins",
     )
 
 

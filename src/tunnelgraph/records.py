@@ -86,6 +86,38 @@ class CycleInfo:
 
 
 @dataclass(frozen=True)
+class CheckpointDetections:
+    """The measurement camera's detections of checkpoint-marker origins (Table II the paper's
+    way: the marker is located from this camera's own image and the laser points near it).
+
+    frame: (K,) 0-based frame indices. id: (K,) checkpoint index, ``section * A + marker`` into
+    the checkpoint list (the ground truth's `checkpoint_points` (S, A, 3) flattened; a real
+    survey numbers its surveyed markers the same way). px: (K, 2) distorted pixels of the
+    marker's origin in the measurement camera (u, v; OpenCV, origin at the top-left pixel's
+    centre). Sorted by frame, then id. Stored as the optional arrays ck_frame, ck_id, ck_px of
+    the survey's frames.npz (`io.survey`).
+    """
+
+    frame: NDArray[np.int32]
+    id: NDArray[np.int32]
+    px: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        k = np.shape(self.frame)[0] if np.ndim(self.frame) == 1 else -1
+        if k < 0 or np.shape(self.id) != (k,) or np.shape(self.px) != (k, 2):
+            raise TunnelgraphError(
+                "CheckpointDetections: expected frame (K,), id (K,), px (K, 2), got "
+                f"{np.shape(self.frame)}, {np.shape(self.id)}, {np.shape(self.px)}"
+            )
+        object.__setattr__(self, "frame", readonly(self.frame, np.int32))
+        object.__setattr__(self, "id", readonly(self.id, np.int32))
+        object.__setattr__(self, "px", readonly(self.px, np.float64))
+
+    def __len__(self) -> int:
+        return int(self.frame.shape[0])
+
+
+@dataclass(frozen=True)
 class Frames:
     """Per-frame arrays. Ragged pixel lists: frame i owns rows offsets[i]:offsets[i+1]."""
 
@@ -140,6 +172,7 @@ class Survey:
     telemetry_clock_offset_s: dict[str, float | None] = field(default_factory=dict)
     media: dict[str, Path] = field(default_factory=dict)  # camera frames (io/media.py)
     calibration_files: dict[str, Path] = field(default_factory=dict)
+    checkpoints: CheckpointDetections | None = None  # measurement-camera checkpoint detections
 
 
 @dataclass(frozen=True)

@@ -387,3 +387,25 @@ def angles_to_mean(directions: ArrayLike, mean: ArrayLike) -> Array:
     """Angles (K,) in rad between each direction (K, 3) and `mean` (3,); any lengths."""
     d = _unit_rows(directions, "directions") if np.size(directions) else np.zeros((0, _D))
     return angles_between(d, _unit(mean, "mean")[None, :])
+
+
+def angular_std(directions: ArrayLike, mean: ArrayLike | None = None) -> float:
+    """Angular standard deviation (rad) of directions (K, 3) about their mean direction.
+
+    Table I's body-text statistic ("the standard deviation of the inlier [directions] ... at the
+    first and last 1 meter of every cycle"), for one window's inlier directions:
+    ``sqrt(sum(theta_i^2) / (K - 1))`` with theta_i the angle of direction i to `mean` (3,)
+    (default: their `mean_direction`). The directions' deviations from the mean live in the 2D
+    tangent plane; this is the square root of their total variance, with the degree of freedom
+    the mean consumed removed (for a 2D Gaussian spread of per-axis sigma it estimates
+    sqrt(2) sigma, while the caption's mean angle estimates sqrt(pi / 2) sigma ~ 1.25 sigma).
+    The std of the angles themselves is not used: angles are magnitudes, a ring of directions
+    all at one angle from the mean would have zero std of angle however wide it is.
+    Returns NaN with fewer than two directions (no spread is defined).
+    """
+    d = _unit_rows(directions, "directions") if np.size(directions) else np.zeros((0, _D))
+    if d.shape[0] < 2:
+        return float("nan")
+    m = mean_direction(d) if mean is None else _unit(mean, "mean")
+    theta = angles_between(d, m[None, :])
+    return float(np.sqrt(np.sum(theta**2) / (d.shape[0] - 1)))

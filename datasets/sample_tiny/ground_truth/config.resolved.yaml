@@ -171,6 +171,7 @@ simulation:
     spacing_m: 1.5
     count: null
     angles_deg: [-10.0, 45.0, 135.0, 190.0]
+    detection: {enabled: true, pixel_noise_px: 0.5, window_m: 0.05}
   telemetry:
     attitude_hz: 25.0
     position_hz: 10.0

@@ -1,5 +1,11 @@
-"""`tunnelgraph compare`: every method on one survey, side by side, with the paper's Table II
-and (optionally) the ablation of the graph's factor families.
+"""`tunnelgraph compare`: every method on one survey, side by side, with the paper's Tables I
+and II and (optionally) the ablation of the graph's factor families.
+
+Table II has both checkpoint metrics per method: pose-only (`checkpoint_error_mm`: the marker
+mapped through the section's true and estimated poses) and the paper's way
+(`checkpoint_error_paper_mm`: located through the light section from the measurement camera's
+detection, "—" on surveys without checkpoint detections). Table I (from the front-end's
+travel directions, the same for every method) has both of the paper's statistics in deg and rad.
 
 The survey's inputs are loaded once; each method (and each ablation variant) is solved and
 evaluated through `solve_survey`, so its result folder is the same as `tunnelgraph solve`
@@ -18,7 +24,7 @@ from ..config import Config, GraphConfig
 from ..errors import SurveyFormatError
 from ..io.atomic import write_text_atomic
 from ..stages import has_truth, load_inputs, solve_survey
-from .tables import AXES, PAPER_II, cell, checkpoint_stats, fmt
+from .tables import AXES, PAPER_II, cell, checkpoint_stats, fmt, table_one
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +49,7 @@ def ablation_variants(cfg: Config) -> list[tuple[str, Config]]:
 
 def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
     stats = checkpoint_stats(m)
+    paper = checkpoint_stats(m, "checkpoint_error_paper_mm")
     joints = m.get("joints") or []
     jr = [j["joint_rotation_error_deg"] for j in joints]
     return {
@@ -50,6 +57,8 @@ def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
         "method": m["method"],
         "checkpoint_mm": {a: stats[a][0] for a in AXES},
         "checkpoint_std_mm": {a: stats[a][1] for a in AXES},
+        "checkpoint_paper_mm": {a: paper[a][0] for a in AXES},
+        "checkpoint_paper_std_mm": {a: paper[a][1] for a in AXES},
         "pose_rms_mm": m["pose_error_mm"]["rms"],
         "joint_rotation_deg": sum(jr) / len(jr) if jr else None,
         "nees": m["nees"]["mean"],
@@ -58,14 +67,18 @@ def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
+    """Markdown Table II of `compare`'s rows: per method the pose-only checkpoint error, the
+    paper's way (light section), diagnostics and the paper's values."""
     lines = [
-        "| method | lateral | vertical | axial | pose RMS | joint rot. (deg) | NEES (6) | "
-        "solve s | paper x / y / z |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | lateral | vertical | axial | paper way: lateral / vertical / axial | "
+        "pose RMS | joint rot. (deg) | NEES (6) | solve s | paper x / y / z |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ck, sd = r["checkpoint_mm"], r["checkpoint_std_mm"]
         cells = [cell(ck[a], sd[a]) for a in AXES]
+        pk, ps = r.get("checkpoint_paper_mm") or {}, r.get("checkpoint_paper_std_mm") or {}
+        cells.append(" / ".join(cell(pk.get(a), ps.get(a)) for a in AXES))
         paper = PAPER_II.get(r["label"])
         ptxt = " / ".join(f"{m} ± {s}" for m, s in paper) if paper else ""
         lines.append(
@@ -100,15 +113,21 @@ def compare(
         ]
     inputs = load_inputs(root)  # once for every method and variant
     rows = []
+    by_variant: dict[str, Any] = {}
     for label, c, folder in runs:
         method = "graph" if label.startswith("graph") else label
         log.info("compare: %s", label)
         r = solve_survey(c, inputs, method, folder)
         assert r.metrics is not None
         rows.append(_row(label, r.metrics))
+        by_variant = by_variant or r.metrics["direction_angle_deg"]["by_variant"]
     md = (
-        f"Checkpoint error (mm, mean ± std over the checkpoint sections) on `{root}`; the "
-        "paper's Table II beside (its x taken as lateral).\n\n" + table(rows)
+        f"Checkpoint error (mm, mean ± std over the checkpoint sections) on `{root}`, pose-only "
+        "and the paper's way (each marker located through the light section); the paper's "
+        "Table II beside (its x taken as lateral).\n\n"
+        + table(rows)
+        + "\nTravel directions d (Table I; caption: angle of each inlier d to its window mean "
+        "d̄; body text: std of the inlier d of each window; mean ± std):\n\n" + table_one(by_variant)
     )
     write_text_atomic(out / "comparison.md", md)
     write_text_atomic(out / "comparison.json", json.dumps(rows, indent=1))

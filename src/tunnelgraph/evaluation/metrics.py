@@ -10,7 +10,7 @@ Frames and axes
   paper's Table II axes: its body text calls x the width direction; we map x -> lateral and
   report y, z as vertical and axial, an assumption (the paper does not say which is which).
 
-Metrics (schema in `METRICS_SCHEMA`, pinned by a test; see docs/metrics.md)
+Metrics (schema in `METRICS_SCHEMA`, pinned by a test; see docs/results.md)
 - Checkpoint error (Table II): for each checkpoint marker the estimated section whose true laser
   plane passes closest to it; the marker expressed in that section's frame with the true pose and
   mapped back with the estimated one. Per checkpoint section the absolute per-axis errors are
@@ -21,8 +21,15 @@ Metrics (schema in `METRICS_SCHEMA`, pinned by a test; see docs/metrics.md)
 - Relative pose error over `relative_length_m` of chainage (one cycle): translation error of the
   relative pose between sections that far apart, in % of that length.
 - Cloud to surface: first-order normal distance of merged-cloud points to the true lining.
-- Direction spread (Table I): angle of each inlier travel direction d to its window mean d_bar,
-  per registration variant (no stabilisation = raw, stabilised = stab).
+- Checkpoint error the paper's way (Table II, `paper_checkpoints.py`): each marker located
+  from the measurement camera's detection of its origin and the laser points nearest it in that
+  image, with the assumed calibration, mapped by the method's pose; same axes and aggregation.
+  Absent (null) when the survey has no checkpoint detections or is a rendered-frames survey.
+- Direction spread (Table I), per registration variant (no stabilisation = raw, stabilised =
+  stab), both of the paper's statistics in deg and rad: the caption's angle of each inlier
+  travel direction d to its window mean d_bar (mean, std over all inliers), and the body text's
+  standard deviation of the inlier directions of each window (`rings.angular_std`; mean, std
+  over the windows).
 - NEES (methods with marginal covariances): normalised error squared of every pose, expected 6.
 """
 
@@ -37,7 +44,9 @@ from numpy.typing import NDArray
 
 from .. import geometry as geo
 from ..records import DirectionWindow, FrontendResult, LaserPlane, Solution, Survey, Truth
+from ..rings import angular_std
 from ..tunnel import Alignment, Bump, Profile, Tunnel
+from .paper_checkpoints import PaperCheckpointSettings, paper_checkpoint_errors
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -60,7 +69,18 @@ METRICS_SCHEMA: dict[str, tuple[str, ...]] = {
         "markers",
         "uncovered",
     ),
-    "direction_angle_deg": ("mean", "std", "n", "variant", "by_variant"),
+    "checkpoint_error_paper_mm": (),  # null without checkpoint detections
+    "direction_angle_deg": (
+        "mean",
+        "std",
+        "n",
+        "mean_rad",
+        "std_rad",
+        "inlier_std_deg",
+        "inlier_std_rad",
+        "variant",
+        "by_variant",
+    ),
     "pose_error_mm": ("rms", "max", "final", "lateral", "vertical", "axial"),
     "rotation_error_deg": ("rms", "max", "final"),
     "relative_error_pct": ("length_m", "mean", "rms", "max", "n"),
@@ -78,6 +98,7 @@ class EvaluationSettings:
     relative_length_m: float = 6.0
     max_checkpoint_distance_m: float = 0.05
     cloud_points: int = 200_000
+    paper_checkpoints: PaperCheckpointSettings = PaperCheckpointSettings()
 
 
 def tunnel_from_truth(t: Truth, length: float | None = None) -> Tunnel:
@@ -265,17 +286,86 @@ def merged_cloud(
     return np.concatenate(pts), np.concatenate(fr)
 
 
+def _mean_std(x: Array, scale: float) -> tuple[float | None, float | None]:
+    x = np.asarray(x, float) * scale
+    return (
+        float(x.mean()) if x.size else None,
+        float(x.std(ddof=1)) if x.size > 1 else None,
+    )
+
+
 def direction_spread(windows: dict[str, tuple[DirectionWindow, ...]]) -> dict[str, Any]:
-    """Table I per variant: angles (deg) of inlier d to their window mean."""
+    """Table I per variant, both of the paper's statistics, in deg and rad.
+
+    Caption ("angle between d and d_bar"): `mean`, `std` (deg; `mean_rad`, `std_rad`) of the
+    angles of every inlier d to its window mean, pooled over the windows, `n` of them.
+    Body text ("the standard deviation of the inlier[s] of the k-nearest neighbors at the first
+    and last 1 meter of every cycle"): per window the angular standard deviation of its inlier
+    directions about their mean (`rings.angular_std`), then `inlier_std_deg` /
+    `inlier_std_rad` = {mean, std, n} over the windows with at least two inliers."""
     out: dict[str, Any] = {}
     for variant, wins in windows.items():
-        a = np.degrees(np.concatenate([w.angles for w in wins] + [np.zeros(0)]))
+        a = np.concatenate([w.angles for w in wins] + [np.zeros(0)])  # rad
+        sig = np.array(
+            [
+                angular_std(w.d[w.inlier], w.mean)
+                for w in wins
+                if int(w.inlier.sum()) >= 2 and np.all(np.isfinite(w.mean))
+            ]
+        )
+        m_deg, s_deg = _mean_std(a, 180.0 / np.pi)
+        m_rad, s_rad = _mean_std(a, 1.0)
+        w_deg, ws_deg = _mean_std(sig, 180.0 / np.pi)
+        w_rad, ws_rad = _mean_std(sig, 1.0)
         out[variant] = {
-            "mean": float(a.mean()) if a.size else None,
-            "std": float(a.std(ddof=1)) if a.size > 1 else None,
+            "mean": m_deg,
+            "std": s_deg,
             "n": int(a.size),
+            "mean_rad": m_rad,
+            "std_rad": s_rad,
+            "inlier_std_deg": {"mean": w_deg, "std": ws_deg, "n": int(sig.size)},
+            "inlier_std_rad": {"mean": w_rad, "std": ws_rad, "n": int(sig.size)},
         }
     return out
+
+
+def paper_checkpoints_or_none(
+    survey: Survey,
+    truth: Truth,
+    res: FrontendResult,
+    sol: Solution,
+    est_wTp: Array,
+    settings: EvaluationSettings,
+) -> dict[str, Any] | None:
+    """`checkpoint_error_paper_mm` (`paper_checkpoints.paper_checkpoint_errors`) with the
+    survey's assumed calibration, or None, with a log line saying why: the survey has no
+    checkpoint detections (frames.npz ck_frame / ck_id / ck_px), or it is a rendered-frames
+    survey (the simulator renders no checkpoint markers, so its images could not give them:
+    the metric is available on pixel-list surveys only)."""
+    det = survey.checkpoints
+    if survey.media:
+        log.info(
+            "evaluation: rendered-frames survey: checkpoint markers are not rendered, so "
+            "checkpoint_error_paper_mm is absent (available on pixel-list surveys only)"
+        )
+        return None
+    if det is None or len(det) == 0:
+        log.info(
+            "evaluation: the survey has no checkpoint detections (frames.npz ck_frame, ck_id, "
+            "ck_px), so checkpoint_error_paper_mm is absent"
+        )
+        return None
+    return paper_checkpoint_errors(
+        det,
+        res,
+        sol.frames,
+        est_wTp,
+        survey.measurement_camera,
+        survey.laser,
+        truth,
+        settings.max_checkpoint_distance_m,
+        settings.paper_checkpoints,
+    )
 
 
 def tangent_errors(est_wTp: Array, true_wTp: Array) -> Array:
@@ -350,8 +440,9 @@ def evaluate(
     cloud, _ = merged_cloud(res, sol.frames, est, every)
     tunnel = tunnel_from_truth(truth)
     dist = surface_distances(tunnel, cloud.astype(np.float64)) * 1e3
+    ck_paper = paper_checkpoints_or_none(survey, truth, res, sol, est, cfg)
     spread = direction_spread(windows)
-    chosen = spread.get(variant, {"mean": None, "std": None, "n": 0})
+    chosen = spread.get(variant) or direction_spread({variant: ()})[variant]
     # per cycle: rotation error of Q_1 <- Q_c (true Q_c at its first section)
     cyc_err = []
     for k, c in enumerate(cycles):
@@ -395,6 +486,7 @@ def evaluate(
         "variant": variant,
         "frames_with_pose": int(sol.frames.size),
         "checkpoint_error_mm": ck,
+        "checkpoint_error_paper_mm": ck_paper,
         "direction_angle_deg": {**chosen, "variant": variant, "by_variant": spread},
         "pose_error_mm": {
             "rms": _rms(pe["translation_mm"]),

@@ -4,7 +4,9 @@ A survey is a folder (see `datasets/README.md` for the full specification):
 
     survey.yaml              manifest: version, units, frames, cameras, laser plane, landmarks,
                              cycles, file names
-    frames.npz               per-frame arrays and ragged pixel lists (CSR offsets)
+    frames.npz               per-frame arrays and ragged pixel lists (CSR offsets); optional
+                             ck_frame / ck_id / ck_px: the measurement camera's detections of
+                             the checkpoint markers' origins (`records.CheckpointDetections`)
     telemetry/*.tlog         one MAVLink log per UAV
     ground_truth/truth.npz   simulator truth; never read by a solver
     ground_truth/truth.yaml
@@ -15,6 +17,7 @@ file and key on the first inconsistency. `write_survey` writes a whole folder at
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import tempfile
@@ -29,10 +32,19 @@ from numpy.typing import NDArray
 from ..cameras import FisheyeCamera, PinholeCamera
 from ..config import aruco_dictionary_size
 from ..errors import SurveyFormatError
-from ..records import TRUTH_ARRAYS, CycleInfo, Frames, LaserPlane, Survey, Truth
+from ..records import (
+    TRUTH_ARRAYS,
+    CheckpointDetections,
+    CycleInfo,
+    Frames,
+    LaserPlane,
+    Survey,
+    Truth,
+)
 from .atomic import current_umask, npz_bytes, write_bytes_atomic
 from .yamlfile import DuplicateKeyError, load_yaml, yaml_error_text
 
+log = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 MANIFEST = "survey.yaml"
 FRAMES = "frames.npz"
@@ -334,6 +346,64 @@ def _check_frames(
     )
 
 
+CHECKPOINT_ARRAYS = ("ck_frame", "ck_id", "ck_px")
+
+
+def _check_checkpoints(
+    src: str, arrays: dict[str, np.ndarray], n: int
+) -> CheckpointDetections | None:
+    """The optional checkpoint-marker detections of frames.npz (`records.CheckpointDetections`):
+    all or none of ck_frame (K,) int in 0..n-1, ck_id (K,) int >= 0, ck_px (K, 2) finite
+    pixels; None when absent (surveys of the earlier format, surveys without markers).
+    Detections of frames >= n (a survey cut from a longer one) are kept with a warning: no
+    frame of this survey matches them, so the evaluation never uses them."""
+    if not any(k in arrays for k in CHECKPOINT_ARRAYS):
+        return None
+    for name in CHECKPOINT_ARRAYS:
+        if name not in arrays:
+            raise SurveyFormatError(
+                f"{src}: {name}: missing array (ck_frame, ck_id and ck_px go together)"
+            )
+    f, i, px = (arrays[k] for k in CHECKPOINT_ARRAYS)
+    for name, a, kind in (("ck_frame", f, "iu"), ("ck_id", i, "iu"), ("ck_px", px, "f")):
+        if a.dtype.kind not in kind:
+            raise SurveyFormatError(
+                f"{src}: {name}: expected dtype kind '{kind[0]}', got {a.dtype}"
+            )
+    k = f.shape[0] if f.ndim == 1 else -1
+    if k < 0 or i.shape != (k,) or px.shape != (k, 2):
+        raise SurveyFormatError(
+            f"{src}: ck_frame: expected ck_frame (K,), ck_id (K,), ck_px (K, 2), got "
+            f"{f.shape}, {i.shape}, {px.shape}"
+        )
+    if not np.all(np.isfinite(px)):
+        raise SurveyFormatError(f"{src}: ck_px: contains NaN or infinite values")
+    if k and f.min() < 0:
+        raise SurveyFormatError(f"{src}: ck_frame: frame indices must be non-negative")
+    beyond = int(np.count_nonzero(f >= n))
+    if beyond:  # e.g. a survey cut from a longer one: kept, and never matched to a frame
+        log.warning(
+            "%s: %d checkpoint detection(s) refer to frames beyond the survey's %d; the "
+            "evaluation ignores them",
+            src,
+            beyond,
+            n,
+        )
+    if k and i.min() < 0:
+        raise SurveyFormatError(f"{src}: ck_id: checkpoint ids must be non-negative")
+    return CheckpointDetections(f.astype(np.int32), i.astype(np.int32), px.astype(np.float64))
+
+
+def checkpoint_arrays(det: CheckpointDetections) -> dict[str, np.ndarray]:
+    """The detections' arrays in frames.npz: ck_frame int32, ck_id int32, ck_px float32 (like
+    every pixel list)."""
+    return {
+        "ck_frame": det.frame.astype(np.int32),
+        "ck_id": det.id.astype(np.int32),
+        "ck_px": det.px.astype(np.float32),
+    }
+
+
 def _read_yaml(path: Path) -> Any:
     try:
         return load_yaml(path.read_text(encoding="utf-8"))
@@ -427,9 +497,9 @@ def load_survey(root: str | Path) -> Survey:
     frames_name = r.get("files.frames", str)
     if not (root / frames_name).is_file():
         raise r.fail("files.frames", f"{root / frames_name}: file not found")
-    frames = _check_frames(
-        str(root / frames_name), _read_npz(root / frames_name), tuple(cycles), str(mpath)
-    )
+    frame_arrays = _read_npz(root / frames_name)
+    frames = _check_frames(str(root / frames_name), frame_arrays, tuple(cycles), str(mpath))
+    checkpoints = _check_checkpoints(str(root / frames_name), frame_arrays, frames.n)
     tele: dict[str, Path] = {}
     tele_raw = r.get("files.telemetry", dict, optional=True) or {}
     for name, rel in tele_raw.items():
@@ -491,6 +561,7 @@ def load_survey(root: str | Path) -> Survey:
         telemetry_clock_offset_s=offsets,
         media=media,
         calibration_files=calib,
+        checkpoints=checkpoints,
     )
 
 
@@ -563,7 +634,10 @@ def write_survey(
     try:
         files: dict[str, bytes] = {
             MANIFEST: _dump_yaml(manifest_dict(survey)),
-            FRAMES: npz_bytes(survey.frames.to_arrays()),
+            FRAMES: npz_bytes(
+                survey.frames.to_arrays()
+                | (checkpoint_arrays(survey.checkpoints) if survey.checkpoints is not None else {})
+            ),
         }
         if truth is not None:
             files[TRUTH_YAML] = _dump_yaml(truth_dict(truth))

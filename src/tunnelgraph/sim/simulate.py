@@ -1,8 +1,9 @@
 """Sensor-level simulator of the two-UAV light-section survey.
 
-It models sensors, never answers: it produces laser pixels in both cameras, ArUco corner pixels
-and MAVLink telemetry from true geometry plus sensor noise, and it writes the *assumed*
-calibration (true calibration plus a configured error) into the manifest. No pose is ever
+It models sensors, never answers: it produces laser pixels in both cameras, ArUco corner pixels,
+the measurement camera's detections of the checkpoint markers' origins and MAVLink telemetry
+from true geometry plus sensor noise, and it writes the *assumed* calibration (true calibration
+plus a configured error) into the manifest. No pose is ever
 perturbed to imitate an estimation error; every downstream error comes from running the
 estimators on these measurements. That holds for the faults too (`registration_camera.faults`,
 off by default): on a fraction of frames the registration camera sees a second laser ring and
@@ -30,7 +31,7 @@ from ..cameras import FisheyeCamera, PinholeCamera, fisheye_focal_for_fov, pinho
 from ..config import SimulationConfig, WanderConfig
 from ..errors import TunnelgraphError
 from ..io.tlog import TelemetryLog, tlog_bytes
-from ..records import CycleInfo, Frames, LaserPlane, Survey, Truth, csr
+from ..records import CheckpointDetections, CycleInfo, Frames, LaserPlane, Survey, Truth, csr
 from ..tunnel import (
     Alignment,
     Bump,
@@ -602,6 +603,60 @@ def place_checkpoints(cfg: SimulationConfig, tunnel: Tunnel) -> tuple[Array, Arr
     return cast(Array, s), pts
 
 
+def observe_checkpoints(
+    cfg: SimulationConfig,
+    tunnel: Tunnel,
+    p_cam: FisheyeCamera,
+    laser: LaserPlane,
+    wTp: Array,
+    points: Array,
+    sectors: Array,
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.float32]]:
+    """The measurement camera's detections of the checkpoint markers' origins.
+
+    Returns (frame (K,), id (K,), pixel (K, 2)), sorted by frame then id; id = section * A +
+    marker into `points` (S, A, 3) (world, on the lining). A marker is detected in the frames
+    whose TRUE laser plane passes within `checkpoints.detection.window_m` of it (the paper picks
+    the frame where the laser crosses the marker), when it projects through the TRUE fisheye
+    inside the field of view and the image, outside the UAV's arm sectors, with a clear line of
+    sight; its true pixel gets Gaussian noise of `pixel_noise_px` per axis, drawn on its own
+    random stream ([seed, 4]) in output order, so the detections are deterministic per seed.
+    Empty when `checkpoints.detection.enabled` is false.
+    """
+    det = cfg.checkpoints.detection
+    x = np.asarray(points, float).reshape(-1, 3)
+    if not det.enabled or x.shape[0] == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.float32)
+    rng = np.random.default_rng([cfg.seed, 4])
+    pTw = geo.invert_pose(wTp)
+    n = np.asarray(laser.normal, float)
+    fi, ji, uvs = [], [], []
+    for j in range(x.shape[0]):
+        x_p = geo.transform_points(pTw, x[j][None, :])[:, 0]  # (F, 3) marker in each P
+        near = np.flatnonzero(np.abs(x_p @ n - laser.offset) <= det.window_m)
+        if near.size == 0:
+            continue
+        uv, ok = p_cam.project(x_p[near])
+        az = np.arctan2(uv[:, 1] - p_cam.cy, uv[:, 0] - p_cam.cx)
+        for centre, half in sectors:
+            ok &= np.abs(np.angle(np.exp(1j * (az - centre)))) > half
+        if np.any(ok):
+            clear = line_of_sight_clear(
+                tunnel, wTp[near[ok], :3, 3], np.broadcast_to(x[j], (int(ok.sum()), 3))
+            )
+            ok[np.flatnonzero(ok)[~clear]] = False
+        fi.append(near[ok])
+        ji.append(np.full(int(ok.sum()), j))
+        uvs.append(uv[ok])
+    if not fi:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.float32)
+    f, i, uv = np.concatenate(fi), np.concatenate(ji), np.concatenate(uvs)
+    order = np.lexsort((i, f))
+    f, i, uv = f[order], i[order], uv[order]
+    uv = uv + rng.normal(0.0, det.pixel_noise_px, uv.shape)
+    return f.astype(np.int32), i.astype(np.int32), uv.astype(np.float32)
+
+
 # --- telemetry ---------------------------------------------------------------------------------
 
 
@@ -818,6 +873,7 @@ def simulate(
     ids, wTm, corners = place_landmarks(cfg, tunnel, tl)
     lm_f, lm_id, lm_c = observe_landmarks(cfg, tunnel, q_true, wTq, ids, wTm, corners)
     ck_s, ck_pts = place_checkpoints(cfg, tunnel)
+    ck_f, ck_id, ck_px = observe_checkpoints(cfg, tunnel, p_true, laser_true, wTp, ck_pts, sectors)
 
     q_px, q_off = csr(q_list)
     p_px, p_off = csr(p_list)
@@ -879,6 +935,11 @@ def simulate(
             "registration": Path("telemetry/registration.tlog"),
         },
         telemetry_clock_offset_s={"measurement": None, "registration": None},
+        checkpoints=(
+            CheckpointDetections(ck_f, ck_id, ck_px.astype(np.float64))
+            if cfg.checkpoints.detection.enabled
+            else None
+        ),
     )
     b = tunnel.bumps
     truth = Truth(
