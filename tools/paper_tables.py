@@ -3,13 +3,18 @@
     .venv/bin/python tools/paper_tables.py [--seeds 7 8 9] [--work runs/paper_tables]
                                            [--config configs/sim/paper_model_tunnel.yaml]
                                            [--reuse] [--readme README.md]
+                                           [--about centroid]
 
 For every seed: simulate the config's survey, run the front-end, solve with `none`, the two
 single-step ablations, `sequential` and `graph`, evaluate; then print markdown tables (mean ± std
 across seeds of each seed's value) and, with --readme, replace the block between the markers
 `<!-- paper-tables:begin -->` and `<!-- paper-tables:end -->` in that file.
 --reuse keeps surveys and measurements already in --work (same seed) instead of recomputing.
-Runtime: about 4 minutes per seed on 2 cores (simulation 30 s, front-end ~3 min).
+--about READING... adds, for each further reading of eq. 5's scale centre, a front-end on a copy
+of the survey and the rows of the runs that use stabilised rays, labelled "<run> (<reading>)"
+(the unlabelled rows use the config's own reading; the paper's is `origin`).
+Runtime: about 4 minutes per seed on 2 cores (simulation 30 s, front-end ~3 min), ~3 more per
+further reading.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -50,7 +56,21 @@ def with_switches(cfg: Config, stab: bool, adj: bool) -> Config:
     return cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"sequential": seq})})
 
 
-def run_seed(cfg: Config, name: str, seed: int, work: Path, reuse: bool) -> dict[str, dict]:
+def with_about(cfg: Config, about: str) -> Config:
+    stab = cfg.frontend.stabilization.model_copy(update={"about": about})
+    return cfg.model_copy(
+        update={"frontend": cfg.frontend.model_copy(update={"stabilization": stab})}
+    )
+
+
+def run_seed(
+    cfg: Config, name: str, seed: int, work: Path, reuse: bool, about: tuple[str, ...] = ()
+) -> dict[str, dict]:
+    """Simulate, front-end, solve and evaluate one seed; the metrics of every run by label.
+
+    about: further readings of eq. 5's scale centre (`frontend.stabilization.about`) beside
+    the config's own: each gets its own front-end on a copy of the survey, and the runs that
+    use stabilised rays are solved again on it, labelled "<run> (<reading>)"."""
     root = work / f"seed{seed}" / "survey"
     sim_cfg = cfg.simulation.model_copy(update={"seed": seed})
     scfg = cfg.model_copy(update={"simulation": sim_cfg})
@@ -67,6 +87,19 @@ def run_seed(cfg: Config, name: str, seed: int, work: Path, reuse: bool) -> dict
     for label, method, stab, adj in RUNS:
         res = work / f"seed{seed}" / label.replace(" ", "_")
         out[label] = solve_survey(with_switches(scfg, stab, adj), inputs, method, res).metrics
+    for reading in about:
+        alt, acfg = work / f"seed{seed}" / f"survey_{reading}", with_about(scfg, reading)
+        if not (reuse and (alt / "frontend" / "measurements.npz").exists()):
+            shutil.rmtree(alt, ignore_errors=True)
+            shutil.copytree(root, alt, ignore=shutil.ignore_patterns("frontend"))
+            frontend_survey(acfg, load_survey(alt))
+        alt_inputs = load_inputs(alt)
+        for label, method, stab, adj in RUNS:
+            if stab:
+                lab = f"{label} ({reading})"
+                res = work / f"seed{seed}" / lab.replace(" ", "_").replace("(", "").replace(")", "")
+                sw = with_switches(acfg, stab, adj)
+                out[lab] = solve_survey(sw, alt_inputs, method, res).metrics
     return out
 
 
@@ -80,6 +113,8 @@ def pm(values: list[float | None], digits: int = 0) -> str:
 
 def tables(results: dict[int, dict[str, dict]], config: str) -> str:
     seeds = sorted(results)
+    labels = list(results[seeds[0]])  # RUNS, then the further eq. 5 readings' runs
+    extra = [lab[len("sequential (") : -1] for lab in labels if lab.startswith("sequential (")]
     lines = [
         f"Config `{config}`, seeds {', '.join(map(str, seeds))}; every value is the mean ± std "
         "across seeds of that seed's value (regenerate: `python tools/paper_tables.py "
@@ -93,7 +128,7 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
         "| method | metric | lateral (paper x) | vertical | axial | paper x / y / z |",
         "|---|---|---|---|---|---|",
     ]
-    for label, *_ in RUNS:
+    for label in labels:
         paper = PAPER_II.get(label)
         ptxt = " / ".join(f"{m} ± {sd}" for m, sd in paper) if paper else ""
         for name, key in (("pose-only", "checkpoint_error_mm"), ("paper way", PAPER_KEY)):
@@ -115,7 +150,7 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
         "| pose error RMS (mm) | cloud to surface p95 (mm) |",
         "|---|---|---|---|---|---|",
     ]
-    for label, *_ in RUNS:
+    for label in labels:
         jr, de, fr, pr, cs = [], [], [], [], []
         for s in seeds:
             m = results[s][label]
@@ -139,16 +174,24 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
         f"the paper's values read as deg and as rad (we compare with the {PAPER_I_COMPARED_UNIT} "
         "reading: its 0.3 rad outlier threshold acts only then)",
         "",
-        "| | no stabilisation | stabilised |",
-        "|---|---|---|",
+        "| | no stabilisation | stabilised |" + "".join(f" stabilised ({r}) |" for r in extra),
+        "|---|---|---|" + "---|" * len(extra),
     ]
     per_seed = [
         table_one_rows(results[s]["sequential"]["direction_angle_deg"]["by_variant"]) for s in seeds
     ]
+    per_reading = [
+        [
+            table_one_rows(results[s][f"sequential ({r})"]["direction_angle_deg"]["by_variant"])
+            for s in seeds
+        ]
+        for r in extra
+    ]
     for i, (row_label, _) in enumerate(per_seed[0]):
         digits = 2 if "(deg)" in row_label else 4
         cells = [pm([r[i][1][v][0] for r in per_seed], digits) for v in ("raw", "stab")]
-        lines.append(f"| {row_label} | {cells[0]} | {cells[1]} |")
+        cells += [pm([r[i][1]["stab"][0] for r in rows], digits) for rows in per_reading]
+        lines.append(f"| {row_label} | " + " | ".join(cells) + " |")
     for unit in ("deg", "rad"):
         other, conv, dig = ("rad", np.radians, 4) if unit == "deg" else ("deg", np.degrees, 1)
         cells = [
@@ -157,7 +200,8 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
             for v in ("raw", "stab")
         ]
         note = ", compared" if unit == PAPER_I_COMPARED_UNIT else ""
-        lines.append(f"| paper, read as {unit}{note} | {cells[0]} | {cells[1]} |")
+        blank = " |" * len(extra)
+        lines.append(f"| paper, read as {unit}{note} | {cells[0]} | {cells[1]} |{blank}")
     return "\n".join(lines) + "\n"
 
 
@@ -176,6 +220,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[7, 8, 9])
     ap.add_argument("--work", default="runs/paper_tables")
     ap.add_argument("--reuse", action="store_true", help="keep existing surveys/measurements")
+    ap.add_argument(
+        "--about",
+        nargs="*",
+        default=[],
+        choices=["origin", "landmark", "centroid"],
+        help="further readings of eq. 5's scale centre, each with its own front-end and rows",
+    )
     ap.add_argument("--readme", help="markdown file whose marked block is replaced")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -184,7 +235,9 @@ def main() -> None:
     work = Path(args.work)
     results = {}
     for seed in args.seeds:
-        results[seed] = run_seed(cfg, Path(args.config).stem, seed, work, args.reuse)
+        results[seed] = run_seed(
+            cfg, Path(args.config).stem, seed, work, args.reuse, tuple(args.about)
+        )
         (work / f"seed{seed}" / "summary.json").write_text(json.dumps(results[seed], indent=1))
     block = tables(results, args.config)
     sys.stdout.write(block)
