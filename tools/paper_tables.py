@@ -34,6 +34,7 @@ from tunnelgraph.evaluation.tables import (
     PAPER_I,
     PAPER_I_COMPARED_UNIT,
     PAPER_II,
+    PAPER_KEY,
     table_one_rows,
 )
 from tunnelgraph.io.survey import load_survey
@@ -47,7 +48,7 @@ RUNS = (  # name, method, stabilization, pose_adjustment
     ("graph", "graph", False, False),
 )
 AXES = ("lateral", "vertical", "axial")
-PAPER_KEY = "checkpoint_error_paper_mm"
+
 BEGIN, END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"
 
 

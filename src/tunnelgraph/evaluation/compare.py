@@ -24,7 +24,7 @@ from ..config import Config, GraphConfig
 from ..errors import SurveyFormatError
 from ..io.atomic import write_text_atomic
 from ..stages import has_truth, load_inputs, solve_survey
-from .tables import AXES, PAPER_II, cell, checkpoint_stats, fmt, table_one
+from .tables import AXES, PAPER_II, PAPER_KEY, cell, checkpoint_stats, fmt, table_one
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ def ablation_variants(cfg: Config) -> list[tuple[str, Config]]:
 
 def _row(label: str, m: dict[str, Any]) -> dict[str, Any]:
     stats = checkpoint_stats(m)
-    paper = checkpoint_stats(m, "checkpoint_error_paper_mm")
+    paper = checkpoint_stats(m, PAPER_KEY)
     joints = m.get("joints") or []
     jr = [j["joint_rotation_error_deg"] for j in joints]
     return {

@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 
 AXES = ("lateral", "vertical", "axial")
+# metrics.json key of Table II measured the paper's way (through the light section)
+PAPER_KEY = "checkpoint_error_paper_mm"
 
 # Table II of the paper, mm (mean, std): x (width -> lateral), y, z (-> vertical, axial: assumed)
 PAPER_II: dict[str, tuple[tuple[int, int], ...]] = {

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..evaluation.tables import AXES, PAPER_II, cell, checkpoint_stats, fmt
+from ..evaluation.tables import AXES, PAPER_II, PAPER_KEY, cell, checkpoint_stats, fmt
 from ..io.atomic import write_bytes_atomic, write_text_atomic
 from ..io.results import METRICS, POSE_ERRORS, load_solution, read_ply
 from ..records import MethodResult, Solution
@@ -100,26 +100,38 @@ def fig_clouds(results: list[MethodResult]) -> bytes:
 
 def fig_checkpoints(results: list[MethodResult]) -> bytes:
     plt = _plt()
-    rows = [(r.name, r.metrics) for r in results if r.metrics is not None]
+    # Each method's pose-only metric and, where the survey has checkpoint detections, the
+    # paper's way (through the light section), which is what the paper's bars measure.
+    rows = [
+        (name, r.metrics[key])
+        for r in results
+        if r.metrics is not None
+        for name, key in ((r.name, "checkpoint_error_mm"), (f"{r.name}, paper way", PAPER_KEY))
+        if r.metrics.get(key)
+    ]
     labels = [name for name, _ in rows] + [f"paper {m}" for m in PAPER_II]
-    vals = [[m["checkpoint_error_mm"][a]["mean"] or 0.0 for a in AXES] for _, m in rows]
-    errs = [[m["checkpoint_error_mm"][a]["std"] or 0.0 for a in AXES] for _, m in rows]
+    vals = [[m[a]["mean"] or 0.0 for a in AXES] for _, m in rows]
+    errs = [[m[a]["std"] or 0.0 for a in AXES] for _, m in rows]
     vals += [[v[0] for v in PAPER_II[m]] for m in PAPER_II]
     errs += [[v[1] for v in PAPER_II[m]] for m in PAPER_II]
     fig, ax = plt.subplots(figsize=(8, 4))
     w = 0.8 / len(labels)
     x = np.arange(len(AXES))
     for k, (lab, v, e) in enumerate(zip(labels, vals, errs, strict=True)):
-        name = lab.removeprefix("paper ")
+        name = lab.removeprefix("paper ").removesuffix(", paper way")
         color = COLORS.get(name, "tab:green")
-        hatch = "//" if lab.startswith("paper") else None
+        hatch = "//" if lab.startswith("paper") else ".." if lab.endswith("paper way") else None
         ax.bar(x + k * w, v, w, yerr=e, label=lab, color=color, hatch=hatch, alpha=0.85)
     ax.set_xticks(x + w * (len(labels) - 1) / 2, AXES)
     ax.set_ylabel("checkpoint error (mm), mean ± std")
     ax.set_yscale("log")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
-    ax.set_title("paper: its x beside our lateral (an assumption)", fontsize=9)
+    ax.set_title(
+        "paper: its x beside our lateral (an assumption); 'paper way': located through the "
+        "light section as the paper does",
+        fontsize=9,
+    )
     return _png(fig)
 
 
