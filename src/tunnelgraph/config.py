@@ -606,6 +606,14 @@ class SequentialConfig(Model):
         description="translation fix after the rotation: 3D-3D registration of the two joint "
         "sections (paper) or none (keep the rotation about the Q_c origin)",
     )
+    joint_direction: Literal["mean", "arc"] = Field(
+        "mean",
+        description="the travel direction each side of a joint is read as in eq. 9: the mean "
+        "d_bar over the window of length L (paper), or arc: a least-squares constant-curvature "
+        "fit (heading and pitch of the inlier d linear in the along-track position of each "
+        "pair, from the sections' registrations) evaluated at the joint section, which removes "
+        "the curve's turn kappa L between the two window means (backend/sequential.py)",
+    )
 
 
 class OutputConfig(Model):
