@@ -194,7 +194,9 @@ def media_record(ex: Any) -> dict[str, Any]:
 
 def sequential_settings(cfg: Config) -> SequentialSettings:
     s = cfg.solve.sequential
-    return SequentialSettings(s.stabilization, s.pose_adjustment, s.joint_translation)
+    return SequentialSettings(
+        s.stabilization, s.pose_adjustment, s.joint_translation, joint_direction=s.joint_direction
+    )
 
 
 def evaluation_settings(cfg: Config) -> EvaluationSettings:

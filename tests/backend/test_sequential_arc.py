@@ -242,3 +242,13 @@ def test_config_field():
     assert SequentialConfig(joint_direction="arc").joint_direction == "arc"
     with pytest.raises(ValidationError):
         SequentialConfig(joint_direction="spline")
+
+
+@pytest.mark.parametrize("reading", ["mean", "arc"])
+def test_the_config_selects_the_joint_direction(reading):
+    """`solve.sequential.joint_direction` reaches the back-end's settings (it was dropped once)."""
+    from tunnelgraph.config import Config
+    from tunnelgraph.stages import sequential_settings
+
+    cfg = Config.model_validate({"solve": {"sequential": {"joint_direction": reading}}})
+    assert sequential_settings(cfg).joint_direction == reading
