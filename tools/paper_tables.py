@@ -9,7 +9,9 @@ For every seed: simulate the config's survey, run the front-end, solve with `non
 single-step ablations, `sequential` and `graph`, evaluate; then print markdown tables (mean ± std
 across seeds of each seed's value) and, with --readme, replace the block between the markers
 `<!-- paper-tables:begin -->` and `<!-- paper-tables:end -->` in that file.
---reuse keeps surveys and measurements already in --work (same seed) instead of recomputing.
+--reuse keeps surveys and measurements already in --work (same seed) instead of recomputing;
+--from-json only re-makes the tables from WORK/seed*/summary.json. --block NAME replaces the
+block between `<!-- NAME:begin -->` and `<!-- NAME:end -->` instead (e.g. paper-regime).
 --about READING... adds, for each further reading of eq. 5's scale centre, a front-end on a copy
 of the survey and the rows of the runs that use stabilised rays, labelled "<run> (<reading>)"
 (the unlabelled rows use the config's own reading; the paper's is `origin`).
@@ -48,8 +50,6 @@ RUNS = (  # name, method, stabilization, pose_adjustment
     ("graph", "graph", False, False),
 )
 AXES = ("lateral", "vertical", "axial")
-
-BEGIN, END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"
 
 
 def with_switches(cfg: Config, stab: bool, adj: bool) -> Config:
@@ -112,14 +112,14 @@ def pm(values: list[float | None], digits: int = 0) -> str:
     return f"{v.mean():.{digits}f} ± {sd:.{digits}f}"
 
 
-def tables(results: dict[int, dict[str, dict]], config: str) -> str:
+def tables(results: dict[int, dict[str, dict]], config: str, command: str) -> str:
+    """The markdown tables of every seed's metrics; `command` regenerates them."""
     seeds = sorted(results)
     labels = list(results[seeds[0]])  # RUNS, then the further eq. 5 readings' runs
     extra = [lab[len("sequential (") : -1] for lab in labels if lab.startswith("sequential (")]
     lines = [
         f"Config `{config}`, seeds {', '.join(map(str, seeds))}; every value is the mean ± std "
-        "across seeds of that seed's value (regenerate: `python tools/paper_tables.py "
-        "--readme README.md`).",
+        f"across seeds of that seed's value (regenerate: `{command}`).",
         "",
         "**Table II — checkpoint error (mm), mean over the checkpoint sections of each survey**: "
         "*pose-only* maps each marker through its section's true and estimated poses; *paper "
@@ -206,7 +206,9 @@ def tables(results: dict[int, dict[str, dict]], config: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def update_readme(path: Path, block: str) -> None:
+def update_readme(path: Path, block: str, name: str) -> None:
+    """Replace the text between `<!-- NAME:begin -->` and `<!-- NAME:end -->` in `path`."""
+    BEGIN, END = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
     text = path.read_text()
     if BEGIN not in text or END not in text:
         raise SystemExit(f"{path}: markers {BEGIN} / {END} not found")
@@ -229,6 +231,10 @@ def main() -> None:
         help="further readings of eq. 5's scale centre, each with its own front-end and rows",
     )
     ap.add_argument("--readme", help="markdown file whose marked block is replaced")
+    ap.add_argument("--block", default="paper-tables", help="name of the marked block")
+    ap.add_argument(
+        "--from-json", action="store_true", help="tables from WORK/seed*/summary.json, no runs"
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("tunnelgraph").setLevel(logging.WARNING)
@@ -236,14 +242,25 @@ def main() -> None:
     work = Path(args.work)
     results = {}
     for seed in args.seeds:
+        summary = work / f"seed{seed}" / "summary.json"
+        if args.from_json:
+            results[seed] = json.loads(summary.read_text())
+            continue
         results[seed] = run_seed(
             cfg, Path(args.config).stem, seed, work, args.reuse, tuple(args.about)
         )
-        (work / f"seed{seed}" / "summary.json").write_text(json.dumps(results[seed], indent=1))
-    block = tables(results, args.config)
+        summary.write_text(json.dumps(results[seed], indent=1))
+    command = " ".join(
+        ["python tools/paper_tables.py", f"--config {args.config}", "--seeds"]
+        + [str(s) for s in args.seeds]
+        + ([f"--about {' '.join(args.about)}"] if args.about else [])
+        + ["--readme README.md"]
+        + ([f"--block {args.block}"] if args.block != "paper-tables" else [])
+    )
+    block = tables(results, args.config, command)
     sys.stdout.write(block)
     if args.readme:
-        update_readme(Path(args.readme), block)
+        update_readme(Path(args.readme), block, args.block)
 
 
 if __name__ == "__main__":
