@@ -34,7 +34,7 @@ frontend:
   workers: 2
 solve:
   methods: [none, sequential, graph]
-  sequential: {stabilization: true, pose_adjustment: true, joint_translation: cpd}
+  sequential: {stabilization: true, pose_adjustment: true, joint_translation: cpd, joint_direction: mean}
   graph:
     registration: {enabled: true, sigma_scale: 3.0}
     telemetry_odometry: {enabled: true, sigma_scale: 1.0}
