@@ -738,10 +738,7 @@ def render(doc: dict[str, Any]) -> str:
                 + f" | {_fmt(s['worst_axis'])} | {_fmt(s['pose_rms'])} | {_fmt_nees(s['nees'])}"
                 f" | {s['coverage']} | {_fmt(s['solve_s'], 2)} | {s['n']} | {s['failed']} |"
             )
-    lines += ["", "Cases (shortened as above):", ""]
-    for name, c in cases.items():
-        over = "; ".join(f"`{o}`" for o in c["overrides"]) or "none"
-        lines.append(f"- `{name}`: {c['description']}. Overrides: {over}.")
+    lines += case_lines(cases, "Cases (shortened as above):")
     if errors:
         lines += ["", "Failed runs:", ""]
         for (name, msg), e in errors.items():
@@ -751,6 +748,15 @@ def render(doc: dict[str, Any]) -> str:
             ms = ", ".join(m for m in methods if m in e["methods"])
             lines.append(f"- `{name}` / {ms}, seeds {_seed_text(sorted(e['seeds']))}: {one}")
     return "\n".join(lines) + "\n"
+
+
+def case_lines(cases: dict[str, dict[str, Any]], heading: str) -> list[str]:
+    """Markdown list of the cases: each name, its description and its config overrides."""
+    lines = ["", heading, ""]
+    for name, c in cases.items():
+        over = "; ".join(f"`{o}`" for o in c["overrides"]) or "none"
+        lines.append(f"- `{name}`: {c['description']}. Overrides: {over}.")
+    return lines
 
 
 def _cost_line(doc: dict[str, Any]) -> str:

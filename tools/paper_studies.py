@@ -74,6 +74,7 @@ from bench_generalization import (
     _seed_text,
     _timed,
     case_data,
+    case_lines,
     extract,
     flat_overrides,
     parse_seeds,
@@ -569,10 +570,7 @@ def render(doc: dict[str, Any]) -> str:
             for seed, rec in zip(seeds, _records(doc, name, row), strict=False):
                 if rec["error"]:
                     errors.setdefault((name, str(rec["error"])), set()).add((row, seed))
-    lines += ["", "Cases:", ""]
-    for name, c in cases.items():
-        over = "; ".join(f"`{o}`" for o in c["overrides"]) or "none"
-        lines.append(f"- `{name}`: {c['description']}. Overrides: {over}.")
+    lines += case_lines(cases, "Cases:")
     if errors:
         lines += ["", "Failed runs:", ""]
         for (name, msg), where in errors.items():

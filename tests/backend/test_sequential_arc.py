@@ -4,6 +4,7 @@ windows whose travel directions are sampled exactly from a circular arc."""
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from test_sequential import result as section_result  # the records builder of its cases
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.backend.sequential import (
@@ -56,24 +57,9 @@ def windows_of(cycle: int, side: str, qTp: np.ndarray, first: int) -> DirectionW
 
 
 def result(qTp: np.ndarray) -> FrontendResult:
-    """A front-end result with these registrations and a 4-point dummy section per frame."""
-    F = qTp.shape[0]
-    pts = np.tile(
-        np.array([[1, 0, 0.4], [0, 1, 0.4], [-1, 0, 0.4], [0, -1, 0.4]], np.float32), (F, 1)
-    )
-    return FrontendResult(
-        pts,
-        np.zeros(pts.shape[0], np.float32),
-        np.arange(F + 1, dtype=np.int64) * 4,
-        qTp,
-        np.tile(np.eye(6) * 1e-6, (F, 1, 1)),
-        np.zeros(F, np.int8),
-        np.full(F, 400, np.int32),
-        np.full(F, 400, np.int32),
-        np.full(F, 0.5, np.float32),
-        np.full(F, 5, np.int32),
-        np.ones(F, np.float32),
-    )
+    """Registrations qTp of a four-point section (the back-end reads only poses and points)."""
+    square = np.array([[1, 0, 0.4], [0, 1, 0.4], [-1, 0, 0.4], [0, -1, 0.4]])
+    return section_result(qTp, square)
 
 
 def two_cycles(kappa: float, joint_error_deg: float = 0.0):
