@@ -7,12 +7,17 @@ import logging
 import shutil
 
 import numpy as np
+import pytest
 
 from tunnelgraph.config import parse_config
 from tunnelgraph.io.survey import FRAMES, load_survey
 from tunnelgraph.stages import load_inputs, solve_survey
 
 CFG = parse_config({"solve": {"output": {"cloud": False}}})
+
+
+# Both solve the sample survey (its front-end fixture and a graph solve each): slow.
+pytestmark = pytest.mark.slow
 
 
 def test_sample_with_detections_has_both_checkpoint_metrics(sample_measured, tmp_path):

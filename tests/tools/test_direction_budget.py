@@ -27,6 +27,7 @@ def tool():
     sys.modules.pop("direction_budget", None)
 
 
+@pytest.mark.slow  # simulates and registers the tiny survey per row (~8 s)
 def test_budget_rows_on_the_tiny_survey(tool, tmp_path: Path) -> None:
     out, js = tmp_path / "budget.md", tmp_path / "budget.json"
     out.write_text(
