@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .. import geometry as geo
 from ..records import DirectionWindow, FrontendResult, LaserPlane, Solution, Survey, Truth
@@ -141,6 +141,20 @@ def plane_distances(laser: LaserPlane, wTp: Array, points: Array) -> Array:
     return np.abs(points @ nw.T - off[None, :])
 
 
+def section_stats(err: np.ndarray, ok: ArrayLike) -> dict[str, Any]:
+    """Table II statistics from per-marker errors `err` (S*A, 3; m, AXES order) of S checkpoint
+    sections: per axis and for the norm, the stats of each section's mean absolute error (mm)
+    over the sections `ok` (S,), and their count."""
+    ok = np.asarray(ok, bool)
+    S = ok.shape[0]
+    per_section = np.abs(err).reshape(S, -1, 3).mean(axis=1) * 1e3  # (S, 3)
+    out: dict[str, Any] = {a: _stats(per_section[ok, i]) for i, a in enumerate(AXES)}
+    norm = np.linalg.norm(err, axis=1).reshape(S, -1).mean(axis=1) * 1e3
+    out["norm"] = _stats(norm[ok])
+    out["n_sections"] = int(ok.sum())
+    return out
+
+
 def checkpoint_errors(
     sol_frames: NDArray[np.int64], est_wTp: Array, t: Truth, settings: EvaluationSettings
 ) -> dict[str, Any]:
@@ -179,12 +193,8 @@ def checkpoint_errors(
                 "error_mm": [float(v) for v in err[j] * 1e3],
             }
         )
-    per_section = np.abs(err).reshape(S, A, 3).mean(axis=1) * 1e3  # (S, 3)
     covered = np.array([m["covered"] for m in markers]).reshape(S, A).all(axis=1)
-    out = {a: _stats(per_section[covered, i]) for i, a in enumerate(AXES)}
-    norm = np.linalg.norm(err, axis=1).reshape(S, A).mean(axis=1) * 1e3
-    out["norm"] = _stats(norm[covered])
-    out["n_sections"] = int(covered.sum())
+    out = section_stats(err, covered)
     out["markers"] = markers
     # sections whose markers no estimated laser plane passes within the distance: listed,
     # never dropped silently (their errors are not in the statistics)

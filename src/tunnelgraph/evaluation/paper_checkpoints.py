@@ -189,7 +189,7 @@ def paper_checkpoint_errors(
     method's poses at `sol_frames` (through the true Q_1, `metrics.world_poses`). Markers without
     a usable detection are listed (`located` false) and their sections are left out of the
     statistics (listed in `uncovered`)."""
-    from .metrics import AXES, _stats, plane_distances, start_frame_rotation
+    from .metrics import plane_distances, section_stats, start_frame_rotation
 
     cfg = settings or PaperCheckpointSettings()
     pts = np.asarray(truth.checkpoint_points, float)  # (S, A, 3)
@@ -231,11 +231,7 @@ def paper_checkpoint_errors(
             }
         markers.append(entry)
     ok = covered.reshape(S, A).all(axis=1)
-    per_section = np.abs(err).reshape(S, A, 3).mean(axis=1) * 1e3  # (S, 3)
-    out: dict[str, Any] = {a: _stats(per_section[ok, i]) for i, a in enumerate(AXES)}
-    norm = np.linalg.norm(err, axis=1).reshape(S, A).mean(axis=1) * 1e3
-    out["norm"] = _stats(norm[ok])
-    out["n_sections"] = int(ok.sum())
+    out = section_stats(err, ok)
     out["markers"] = markers
     out["uncovered"] = [
         {
