@@ -54,6 +54,7 @@ NOISE_FREE = dict(
     calibration_error={
         "measurement": {"focal_rel": 0.0},
         "laser": {"offset_m": 0.0, "tilt_x_deg": 0.0, "tilt_y_deg": 0.0},
+        "residual": {"enabled": False},
     },
     landmarks={"corner_noise_px": 0.0, "detection_rate": 1.0},
 )

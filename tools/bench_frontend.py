@@ -34,7 +34,11 @@ def sim_config(
                 "tunnel": {"length": 6.0},
                 "registration_camera": {"pixel_noise_px": q_noise},
                 "measurement_camera": {"pixel_noise_px": p_noise},
-                "calibration_error": {"measurement": {"focal_rel": focal_rel}, "laser": laser},
+                "calibration_error": {
+                    "measurement": {"focal_rel": focal_rel},
+                    "laser": laser,
+                    "residual": {"enabled": False},
+                },
                 "flight": {"registration": {"standoff_m": standoff}},
             }
         }

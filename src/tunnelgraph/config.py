@@ -212,10 +212,48 @@ class PinholeErrorConfig(Model):
     k1: float = Field(0.0, description="error of the assumed k1")
 
 
+class ResidualErrorConfig(Model):
+    """Errors that a good calibration and real hardware still leave, drawn per survey from
+    `seed` (each value ~ N(0, sigma^2), so every seed has its own hardware). Unlike
+    `calibration_error` (fixed, user-set) they are not all inside the solver's calibration
+    model: a conical laser sheet, a camera-to-body mounting error and frame-time jitter have
+    no parameter there. Sources of each magnitude: README, "The simulator's defaults"."""
+
+    enabled: bool = Field(True, description="draw the residual errors (off: all zero)")
+    fisheye_edge_px: NonNeg = Field(
+        1.0, description="1 sigma of the fisheye k1 error, as pixels of radius at 80 deg off-axis"
+    )
+    fisheye_principal_point_px: NonNeg = Field(
+        0.5, description="1 sigma of the fisheye principal-point error per axis (px)"
+    )
+    registration_focal_rel: NonNeg = Field(
+        0.002, description="1 sigma of the registration camera's relative focal error"
+    )
+    registration_edge_px: NonNeg = Field(
+        1.0, description="1 sigma of the registration k1 error, as pixels at the image's side edge"
+    )
+    laser_cone_deg: NonNeg = Field(
+        0.02, description="1 sigma of the laser sheet's cone angle (deviation from a plane, deg)"
+    )
+    mounting_deg: NonNeg = Field(
+        0.1, description="1 sigma per axis of each camera's rotation error against its body (deg)"
+    )
+    mounting_m: NonNeg = Field(
+        0.002, description="1 sigma per axis of each camera's position error on its body (m)"
+    )
+    frame_time_jitter_s: NonNeg = Field(
+        0.001, description="1 sigma of each frame's true exposure time about its time stamp (s)"
+    )
+
+
 class CalibrationErrorConfig(Model):
     measurement: FisheyeErrorConfig = Field(default_factory=FisheyeErrorConfig)
     laser: LaserErrorConfig = Field(default_factory=LaserErrorConfig)
     registration: PinholeErrorConfig = Field(default_factory=PinholeErrorConfig)
+    residual: ResidualErrorConfig = Field(
+        default_factory=ResidualErrorConfig,
+        description="residual errors drawn per survey (outside the solver's calibration model)",
+    )
 
 
 # --- motion -------------------------------------------------------------------------------------

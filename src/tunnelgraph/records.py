@@ -196,6 +196,9 @@ class Truth:
     bumps: F64  # (B, 5) chainage, angle rad, amplitude, sigma_axial, sigma_arc
     clock_offset_s: dict[str, float]
     tunnel_heading_rad: float
+    # the residual errors drawn for this survey (simulator's `calibration_error.residual`;
+    # the true laser's cone is here, `laser` is its plane): for diagnostics only
+    residual_errors: dict[str, Any] = field(default_factory=dict)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k) for k in TRUTH_ARRAYS}

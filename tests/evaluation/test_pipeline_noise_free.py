@@ -51,6 +51,7 @@ NOISE_FREE = {
         "calibration_error": {
             "measurement": {"focal_rel": 0.0},
             "laser": {"offset_m": 0.0, "tilt_x_deg": 0.0, "tilt_y_deg": 0.0},
+            "residual": {"enabled": False},
         },
         "flight": {
             "cycle_length_m": 1.5,

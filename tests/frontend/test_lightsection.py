@@ -89,6 +89,7 @@ def test_focal_error_gives_the_expected_scale_error():
             "calibration_error": {
                 "measurement": {"focal_rel": e},
                 "laser": {"offset_m": 0.0, "tilt_x_deg": 0.0, "tilt_y_deg": 0.0},
+                "residual": {"enabled": False},
             },
         }
     )

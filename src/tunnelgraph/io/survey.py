@@ -578,6 +578,7 @@ def truth_dict(t: Truth) -> dict[str, Any]:
         "alignment": {"radius": t.alignment_radius, "grade": float(t.alignment_grade)},
         "clock_offset_s": {k: float(v) for k, v in t.clock_offset_s.items()},
         "tunnel_heading_rad": float(t.tunnel_heading_rad),
+        "residual_errors": dict(t.residual_errors),
         "arrays": sorted(t.to_arrays()),
     }
 
@@ -602,6 +603,7 @@ def load_truth(root: str | Path) -> Truth:
         alignment_grade=float(align.get("grade", 0.0)),
         clock_offset_s={k: float(v) for k, v in r.get("clock_offset_s", dict).items()},
         tunnel_heading_rad=r.get("tunnel_heading_rad", float),
+        residual_errors=r.get("residual_errors", dict, optional=True) or {},
         **{k: arrays[k] for k in TRUTH_ARRAYS},
     )
 

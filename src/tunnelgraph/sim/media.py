@@ -27,7 +27,7 @@ from ..io import media as mio
 from ..records import LaserPlane, csr
 from ..tunnel import Tunnel, line_of_sight_clear
 from .render import LaserView, Look, Marker, Scene, arm_mask, aruco_sheet, make_scene, render_view
-from .simulate import arm_sectors
+from .simulate import arm_sectors, frame_time_jitter
 
 if TYPE_CHECKING:
     from .simulate import SimulatedSurvey
@@ -242,7 +242,10 @@ def render_media(
     wTp = t.wTp
     marker_ids, marker_wTm, marker_corners = t.landmark_ids, t.landmark_wTm, t.landmark_corners
     times = survey.frames.time
-    t_q = times + r.registration_delay_s
+    # true exposure times: stamps plus each camera's residual jitter (the measurement camera's
+    # is the one its pixel lists and truth were simulated at)
+    t_p = times + frame_time_jitter(cfg, len(times), 0)
+    t_q = times + r.registration_delay_s + frame_time_jitter(cfg, len(times), 1)
     wTq = w.motion.registration(t_q) @ w.bTq
     wTp_q = w.motion.measurement(t_q) @ w.bTp
     scene = build_scene(cfg, tunnel, marker_ids, marker_wTm)
@@ -254,7 +257,7 @@ def render_media(
     mio.write_calibration(root / "media" / "registration.yaml", survey.registration_camera)
     mc, rc = cfg.measurement_camera, cfg.registration_camera
     sectors = arm_sectors(cfg)
-    on_p, on_q = exposure_on(cfg, times), exposure_on(cfg, t_q)
+    on_p, on_q = exposure_on(cfg, t_p), exposure_on(cfg, t_q)
     step = r.chapter_frames
     jobs = [
         RenderJob(

@@ -74,23 +74,91 @@ def build_tunnel(cfg: SimulationConfig) -> Tunnel:
     return Tunnel(prof, Alignment(a.radius, a.grade), cfg.tunnel.length, bumps)
 
 
+@dataclass(frozen=True)
+class ResidualErrors:
+    """The residual errors drawn for one survey (`calibration_error.residual`; all zero when
+    off). Pixel-model errors enter the *assumed* cameras, like `calibration_error`; the cone,
+    the mounting errors and the jitter are properties of the *true* hardware that no assumed
+    value can express."""
+
+    fisheye_k1: float = 0.0
+    fisheye_cx_px: float = 0.0
+    fisheye_cy_px: float = 0.0
+    registration_focal_rel: float = 0.0
+    registration_k1: float = 0.0
+    laser_cone_deg: float = 0.0  # > 0: the sheet leans forward (+z) away from the axis
+    mount_p: tuple[float, ...] = (0.0,) * 6  # rotation vector (deg, 3), translation (m, 3)
+    mount_q: tuple[float, ...] = (0.0,) * 6
+    jitter_sigma_s: float = 0.0
+
+    def as_dict(self) -> dict[str, float | list[float]]:
+        return {
+            k: (list(v) if isinstance(v, tuple) else float(v)) for k, v in vars(self).items()
+        }
+
+
+RESIDUAL_EDGE_THETA_DEG = 80.0  # where `fisheye_edge_px` is counted
+
+
+def draw_residual_errors(cfg: SimulationConfig) -> ResidualErrors:
+    """One survey's residual errors from `cfg.seed` (their own random stream)."""
+    r = cfg.calibration_error.residual
+    if not r.enabled:
+        return ResidualErrors()
+    rng = np.random.default_rng([cfg.seed, 7000])
+    z = rng.standard_normal(18)
+    m, q = cfg.measurement_camera, cfg.registration_camera
+    fx = m.fx or fisheye_focal_for_fov(m.width, m.height, m.fov_deg, m.k)
+    theta = np.deg2rad(RESIDUAL_EDGE_THETA_DEG)
+    fq = q.fx or pinhole_focal_for_hfov(q.width, q.hfov_deg)
+    x_edge = 0.5 * q.width / fq  # normalised radius of the image's side edge
+
+    def mount(zz: Array) -> tuple[float, ...]:
+        return tuple(float(x) for x in (*(r.mounting_deg * zz[:3]), *(r.mounting_m * zz[3:])))
+
+    return ResidualErrors(
+        fisheye_k1=float(r.fisheye_edge_px * z[0] / (fx * theta**3)),
+        fisheye_cx_px=float(r.fisheye_principal_point_px * z[1]),
+        fisheye_cy_px=float(r.fisheye_principal_point_px * z[2]),
+        registration_focal_rel=float(r.registration_focal_rel * z[3]),
+        registration_k1=float(r.registration_edge_px * z[4] / (fq * x_edge**3)),
+        laser_cone_deg=float(r.laser_cone_deg * z[5]),
+        mount_p=mount(z[6:12]),
+        mount_q=mount(z[12:18]),
+        jitter_sigma_s=float(r.frame_time_jitter_s),
+    )
+
+
+def frame_time_jitter(cfg: SimulationConfig, n: int, stream: int = 0) -> Array:
+    """(n,) true exposure time minus time stamp of frames 0..n-1 (s): the residual jitter on
+    its own random stream per camera (`stream`), clipped to 0.4 frame so frames keep their
+    order."""
+    sigma = draw_residual_errors(cfg).jitter_sigma_s
+    if sigma == 0:
+        return np.zeros(n)
+    z = np.random.default_rng([cfg.seed, 7001, stream]).standard_normal(n)
+    lim = 0.4 / cfg.measurement_camera.fps
+    return np.clip(sigma * z, -lim, lim)
+
+
 def build_cameras(
     cfg: SimulationConfig,
 ) -> tuple[FisheyeCamera, FisheyeCamera, PinholeCamera, PinholeCamera]:
     """(true fisheye, assumed fisheye, true pinhole, assumed pinhole)."""
+    res = draw_residual_errors(cfg)
     m = cfg.measurement_camera
     fx = m.fx or fisheye_focal_for_fov(m.width, m.height, m.fov_deg, m.k)
     cx, cy = (m.width - 1) / 2.0, (m.height - 1) / 2.0
     p_true = FisheyeCamera(m.width, m.height, fx, fx, cx, cy, m.k, m.fov_deg)
     e = cfg.calibration_error.measurement
-    k_as = (m.k[0] + e.k1, m.k[1], m.k[2], m.k[3])
+    k_as = (m.k[0] + e.k1 + res.fisheye_k1, m.k[1], m.k[2], m.k[3])
     p_as = FisheyeCamera(
         m.width,
         m.height,
         fx * (1 + e.focal_rel),
         fx * (1 + e.focal_rel),
-        cx + e.cx_px,
-        cy + e.cy_px,
+        cx + e.cx_px + res.fisheye_cx_px,
+        cy + e.cy_px + res.fisheye_cy_px,
         k_as,
         m.fov_deg,
     )
@@ -99,19 +167,29 @@ def build_cameras(
     qcx, qcy = (r.width - 1) / 2.0, (r.height - 1) / 2.0
     q_true = PinholeCamera(r.width, r.height, fq, fq, qcx, qcy, r.dist)
     eq = cfg.calibration_error.registration
-    dist_as = (r.dist[0] + eq.k1, *r.dist[1:])
-    q_as = PinholeCamera(
-        r.width, r.height, fq * (1 + eq.focal_rel), fq * (1 + eq.focal_rel), qcx, qcy, dist_as
-    )  # type: ignore[arg-type]
+    dist_as = (r.dist[0] + eq.k1 + res.registration_k1, *r.dist[1:])
+    fq_as = fq * (1 + eq.focal_rel) * (1 + res.registration_focal_rel)
+    q_as = PinholeCamera(r.width, r.height, fq_as, fq_as, qcx, qcy, dist_as)  # type: ignore[arg-type]
     return p_true, p_as, q_true, q_as
 
 
-def build_lasers(cfg: SimulationConfig) -> tuple[LaserPlane, LaserPlane]:
-    """(true, assumed) laser planes in the measurement-camera frame.
+@dataclass(frozen=True)
+class LaserCone(LaserPlane):
+    """The true laser sheet: a shallow cone about the plane's normal through the emitter at
+    offset * normal, its rays leaning `cone_deg` out of the plane (0: the plane itself).
+    Simulator only; a survey's assumed laser is always a plane."""
 
-    The true plane is z = offset; the assumed one is tilted and shifted by the configured error.
+    cone_deg: float = 0.0
+
+
+def build_lasers(cfg: SimulationConfig) -> tuple[LaserCone, LaserPlane]:
+    """(true, assumed) laser sheets in the measurement-camera frame.
+
+    The true sheet is z = offset, bent into a cone by the residual error; the assumed plane is
+    tilted and shifted by the configured error.
     """
-    true = LaserPlane((0.0, 0.0, 1.0), cfg.laser.offset_m)
+    cone = draw_residual_errors(cfg).laser_cone_deg
+    true = LaserCone((0.0, 0.0, 1.0), cfg.laser.offset_m, cone)
     e = cfg.calibration_error.laser
     n = geo.rot_x(np.deg2rad(e.tilt_x_deg)) @ geo.rot_y(np.deg2rad(e.tilt_y_deg)) @ [0, 0, 1.0]
     assumed = LaserPlane(tuple(float(x) for x in n), cfg.laser.offset_m + e.offset_m)  # type: ignore[arg-type]
@@ -119,12 +197,25 @@ def build_lasers(cfg: SimulationConfig) -> tuple[LaserPlane, LaserPlane]:
 
 
 def body_T_cameras(cfg: SimulationConfig) -> tuple[Array, Array]:
-    """bTp and bTq: camera poses in their UAV body frames (FRD)."""
+    """bTp and bTq: the cameras' design poses in their UAV body frames (FRD), as a survey
+    states them."""
     bTp = geo.make_pose(B_R_CAM, cfg.measurement_camera.lever_arm_m)
     pitch = np.deg2rad(cfg.registration_camera.pitch_deg)
     # Pitching up turns the optical axis towards the camera's -y (image up).
     bTq = geo.make_pose(B_R_CAM @ geo.rot_x(pitch), (0.1, 0.0, 0.05))
     return bTp, bTq
+
+
+def true_body_T_cameras(cfg: SimulationConfig) -> tuple[Array, Array]:
+    """bTp and bTq as mounted: the design poses with the residual mounting error (camera
+    frame) applied."""
+    bTp, bTq = body_T_cameras(cfg)
+    res = draw_residual_errors(cfg)
+
+    def err(m: tuple[float, ...]) -> Array:
+        return geo.make_pose(geo.exp_so3(np.deg2rad(np.asarray(m[:3]))), np.asarray(m[3:]))
+
+    return bTp @ err(res.mount_p), bTq @ err(res.mount_q)
 
 
 # --- smooth random processes -------------------------------------------------------------------
@@ -410,12 +501,16 @@ def plan_faults(cfg: SimulationConfig, n: int, laser_on: NDArray[np.bool_]) -> F
 
 
 def laser_rays(plane: LaserPlane, phi: Array) -> tuple[Array, Array]:
-    """Emitter origin (3,) and unit emission directions (..., 3) in the camera frame."""
+    """Emitter origin (3,) and unit emission directions (..., 3) in the camera frame (leaning
+    out of the plane by a `LaserCone`'s angle)."""
     n = np.asarray(plane.normal, dtype=float)
     e1 = np.cross([0.0, 1.0, 0.0], n)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     dirs = np.cos(phi)[..., None] * e1 + np.sin(phi)[..., None] * e2
+    cone = np.deg2rad(getattr(plane, "cone_deg", 0.0))
+    if cone:
+        dirs = np.cos(cone) * dirs + np.sin(cone) * n
     return plane.offset * n, dirs
 
 
@@ -800,14 +895,16 @@ def simulate(
     tunnel = build_tunnel(cfg)
     p_true, p_as, q_true, q_as = build_cameras(cfg)
     laser_true, laser_as = build_lasers(cfg)
-    bTp, bTq = body_T_cameras(cfg)
+    bTp_design, bTq_design = body_T_cameras(cfg)
+    bTp, bTq = true_body_T_cameras(cfg)
     tl = plan_timeline(cfg)
     fps = cfg.measurement_camera.fps
     times = np.arange(int(np.floor(tl.duration * fps)) + 1) / fps
     cycle, section, handoff = frame_labels(tl, times)
     motion = build_motion(cfg, tunnel, tl)
-    wTbm = motion.measurement(times)
-    wTbr = motion.registration(times)
+    t_true = times + frame_time_jitter(cfg, len(times))
+    wTbm = motion.measurement(t_true)
+    wTbr = motion.registration(t_true)
     wTp = wTbm @ bTp
     wTq = wTbr @ bTq
     if not np.all(tunnel.inside(wTp[:, :3, 3]) > 0.2) or not np.all(
@@ -820,7 +917,7 @@ def simulate(
     bl = cfg.laser.blink
     laser_on = np.ones(times.shape, dtype=bool)
     if bl.period_s > 0 and bl.off_s > 0:
-        laser_on = np.mod(times, bl.period_s) >= bl.off_s
+        laser_on = np.mod(t_true, bl.period_s) >= bl.off_s
 
     mc, rc = cfg.measurement_camera, cfg.registration_camera
     sectors = arm_sectors(cfg)
@@ -924,8 +1021,8 @@ def simulate(
         measurement_camera=p_as,
         registration_camera=q_as,
         laser=laser_as,
-        bTp=bTp,
-        bTq=bTq,
+        bTp=bTp_design,
+        bTq=bTq_design,
         landmark_dictionary=cfg.landmarks.dictionary,
         landmark_size=cfg.landmarks.size_m,
         cycles=tuple(cycles),
@@ -962,6 +1059,7 @@ def simulate(
         ).reshape(-1, 5),
         clock_offset_s={"measurement": offsets.measurement, "registration": offsets.registration},
         tunnel_heading_rad=float(np.deg2rad(cfg.telemetry.tunnel_heading_deg)),
+        residual_errors=draw_residual_errors(cfg).as_dict(),
     )
     world = World(tunnel, p_true, q_true, laser_true, bTp, bTq, motion)
     return SimulatedSurvey(survey, truth, tlogs, p_true_pts, world, faults)
