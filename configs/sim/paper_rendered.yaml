@@ -13,6 +13,10 @@ simulation:
     length: 30.0
   measurement_camera: {width: 1440, height: 1440}
   registration_camera: {width: 1360, height: 765}
+  # residual calibration errors in this camera's pixels: half the full-resolution defaults,
+  # the same errors in angle
+  calibration_error:
+    residual: {fisheye_edge_px: 0.5, fisheye_principal_point_px: 0.25, registration_edge_px: 0.5}
   flight:
     cycle_length_m: 6.0
     mean_speed_mps: 0.1

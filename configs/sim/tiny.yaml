@@ -5,6 +5,10 @@ simulation:
     length: 3.0
   measurement_camera: {width: 1440, height: 1440, pixel_noise_px: 0.3}
   registration_camera: {width: 1360, height: 765}
+  # residual calibration errors in this camera's pixels: half the full-resolution defaults,
+  # the same errors in angle
+  calibration_error:
+    residual: {fisheye_edge_px: 0.5, fisheye_principal_point_px: 0.25, registration_edge_px: 0.5}
   laser: {points_per_ring: 240, blink: {period_s: 4.0, off_s: 0.2}}
   flight:
     cycle_length_m: 1.5

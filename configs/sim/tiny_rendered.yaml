@@ -8,6 +8,10 @@ simulation:
     length: 3.0
   measurement_camera: {width: 720, height: 720, pixel_noise_px: 0.3}
   registration_camera: {width: 680, height: 383}
+  # residual calibration errors in this camera's pixels: a quarter of the full-resolution
+  # defaults, the same errors in angle
+  calibration_error:
+    residual: {fisheye_edge_px: 0.25, fisheye_principal_point_px: 0.125, registration_edge_px: 0.25}
   laser: {points_per_ring: 240, blink: {period_s: 4.0, off_s: 0.2}}
   flight:
     cycle_length_m: 1.5

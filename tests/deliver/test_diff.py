@@ -232,6 +232,9 @@ def _solved_world_cloud(root, overrides):
     from conftest import ROOT, merge
 
     data = yaml.safe_load((ROOT / "configs/sim/tiny.yaml").read_text())
+    # without the residual calibration errors: the bounds below come from the tiny graph's
+    # accuracy without them (their effect on accuracy is the benchmarks' business)
+    overrides = merge({"calibration_error": {"residual": {"enabled": False}}}, overrides)
     cfg = parse_config(merge(data, {"simulation": overrides, "frontend": {"workers": 2}}))
     survey = root / "survey"
     simulate_survey(cfg, survey, root.name)

@@ -403,7 +403,9 @@ def test_marker_rays_tiny_sim_close_to_truth(tiny_sim, tiny_config):
     f = tiny_sim.survey.frames
     truth = tiny_sim.truth
     obs = observations_from_survey(f.lm_frame, f.lm_id, f.lm_corners, f.time)
-    rays = marker_rays(obs.corners, tiny_sim.survey.registration_camera)
+    # the true camera: the survey's assumed one carries the simulated calibration error
+    cam = truth.registration_camera
+    rays = marker_rays(obs.corners, cam)
     # True centre: the square's centre (= its diagonal intersection) seen from wTq.
     j = np.searchsorted(truth.landmark_ids, obs.id)
     assert np.array_equal(truth.landmark_ids[j], obs.id)
@@ -415,7 +417,7 @@ def test_marker_rays_tiny_sim_close_to_truth(tiny_sim, tiny_config):
     # the simulator adds Gaussian noise of sigma_c px to each corner coordinate; propagated to
     # the ray, the squared Mahalanobis error of each ray is chi^2 with 2 dof: P(m > x) = e^-x/2
     sigma_c = tiny_config.simulation.landmarks.corner_noise_px
-    cov = ray_covariances(obs.corners, tiny_sim.survey.registration_camera, sigma_c)
+    cov = ray_covariances(obs.corners, cam, sigma_c)
     e = rays - expected
     m = np.einsum("ki,kij,kj->k", e, np.linalg.inv(cov), e)
     n = m.size

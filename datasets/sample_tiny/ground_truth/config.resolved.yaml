@@ -140,6 +140,8 @@ simulation:
     measurement: {focal_rel: 0.001, k1: 0.0, cx_px: 0.0, cy_px: 0.0}
     laser: {offset_m: 0.001, tilt_x_deg: 0.05, tilt_y_deg: 0.05}
     registration: {focal_rel: 0.0, k1: 0.0}
+    residual: {enabled: true, fisheye_edge_px: 0.5, fisheye_principal_point_px: 0.25, registration_focal_rel: 0.002,
+      registration_edge_px: 0.5, laser_cone_deg: 0.02, mounting_deg: 0.1, mounting_m: 0.002, frame_time_jitter_s: 0.001}
   flight:
     cycle_length_m: 1.5
     start_chainage_m: 0.0

@@ -26,5 +26,17 @@ profile_center: [0.0, 2.0]
 alignment: {radius: null, grade: 0.0}
 clock_offset_s: {measurement: 153.25, registration: 87.7}
 tunnel_heading_rad: 0.6457718232379019
+residual_errors:
+  fisheye_k1: -0.0013602032075716963
+  fisheye_cx_px: -0.12074148441558823
+  fisheye_cy_px: -0.10498822924149068
+  registration_focal_rel: 0.0007522241363441209
+  registration_k1: 0.0013361172769544255
+  laser_cone_deg: -0.008313743908040629
+  mount_p: [-0.08046041879557558, -0.1370599366854261, 0.05487533056561048, 0.003764883583605658, 0.002991930699084391,
+    -0.0002991642221539472]
+  mount_q: [-0.011837963135276255, 0.09985760180839753, 0.09564955380187955, -0.0005917389874774227, -0.00045296436682209986,
+    0.001973897811924774]
+  jitter_sigma_s: 0.001
 arrays: [bumps, checkpoint_chainage, checkpoint_points, landmark_corners, landmark_ids, landmark_wTm,
   profile_rho, wTp, wTq]

@@ -1044,7 +1044,7 @@ def simulate(
         wTq=wTq,
         measurement_camera=p_true,
         registration_camera=q_true,
-        laser=laser_true,
+        laser=LaserPlane(laser_true.normal, laser_true.offset),  # the cone: residual_errors
         landmark_ids=ids,
         landmark_wTm=wTm,
         landmark_corners=corners,
