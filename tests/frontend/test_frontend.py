@@ -44,6 +44,13 @@ def test_registrations_are_mostly_good_and_near_the_truth(measured):
     to scaling about Q's origin), so the error along the line of sight is (s - 1) |t|, s the
     ring's rho^2-weighted scale; the plane-offset error scales the ring by up to
     offset_err / z0 either way.
+
+    The simulator's residual errors (truth.yaml `residual_errors`) add, to first order: a k1
+    error dk1 moves theta by -dk1 theta^3 (a scale like eps's); the laser cone c moves the sheet
+    by rho tan c at radius rho (like an offset error); the registration camera's focal error
+    df scales the range by df, its k1 error dk1_q by up to dk1_q r^2 at the ring's largest
+    normalised image radius r. Principal-point and mounting errors and the jitter do not
+    change the scale (first order) or Q <- P.
     """
     import yaml
 
@@ -57,21 +64,28 @@ def test_registrations_are_mostly_good_and_near_the_truth(measured):
     sim = yaml.safe_load((measured / "ground_truth" / "config.resolved.yaml").read_text())
     err = sim["simulation"]["calibration_error"]
     eps, off = err["measurement"]["focal_rel"], err["laser"]["offset_m"]
+    res = t.residual_errors
+    dk1, cone = res["fisheye_k1"], np.deg2rad(res["laser_cone_deg"])
     z0 = t.laser.offset
-    scale = []
+    scale, sheet = [], []
     for f in ok:  # rho^2-weighted relative scale of each measured ring
         p = raw.section(f).astype(np.float64)
         rho = np.hypot(p[:, 0], p[:, 1])
         th = np.arctan2(rho, p[:, 2])
-        scale.append(np.sum(-2 * eps * th / np.sin(2 * th) * rho**2) / np.sum(rho**2))
-    scale = np.asarray(scale)
+        dth = -eps * th - dk1 * th**3
+        scale.append(np.sum(2 * dth / np.sin(2 * th) * rho**2) / np.sum(rho**2))
+        sheet.append(np.max(rho) * abs(np.tan(cone)))
+    scale = np.asarray(scale) + res["registration_focal_rel"]
     rng = np.linalg.norm(true[:, :3, 3], axis=1)
     los = true[:, :3, 3] / rng[:, None]
     along = np.einsum("ki,ki->k", raw.qTp[ok][:, :3, 3] - true[:, :3, 3], los) / rng
     # the noise: the registrations' own sigma along the line of sight, over sqrt(frames)
     sig = np.sqrt(np.einsum("ki,kij,kj->k", los, raw.qTp_cov[ok][:, 3:, 3:], los)) / rng
     noise = 3 * np.median(sig) / np.sqrt(ok.size)
-    lo, hi = np.median(scale) - off / z0 - noise, np.median(scale) + off / z0 + noise
+    cam = s.registration_camera
+    r_img = np.hypot(0.5 * cam.width / cam.fx, 0.5 * cam.height / cam.fy)
+    either = (off + np.median(sheet)) / z0 + abs(res["registration_k1"]) * r_img**2 + noise
+    lo, hi = np.median(scale) - either, np.median(scale) + either
     assert lo <= np.median(along) <= hi
     # the rotation: a ring 7-13 m away fixes its roll about the line of sight to first order
     # (the image turns), a tilt across it only through perspective, so roll errors are smaller
