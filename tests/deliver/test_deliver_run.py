@@ -20,16 +20,10 @@ pytestmark = pytest.mark.slow
 # The tiny survey without the simulator's residual calibration errors: these tests check the
 # deliverables against bounds derived from the tiny graph's accuracy without them (~20-40 mm);
 # the residual errors' effect on accuracy is measured by the benchmarks, not here.
-TINY = (
-    (ROOT / "configs/sim/tiny.yaml")
-    .read_text()
-    .replace(
-        "residual: {fisheye_edge_px: 0.5, fisheye_principal_point_px: 0.25, "
-        "registration_edge_px: 0.5}",
-        "residual: {enabled: false}",
-    )
-    + "frontend: {workers: 2}\n"
-)
+TINY = (ROOT / "configs/sim/tiny.yaml").read_text().replace(
+    "residual: {fisheye_edge_px: 0.5, fisheye_principal_point_px: 0.25, registration_edge_px: 0.5}",
+    "residual: {enabled: false}",
+) + "frontend: {workers: 2}\n"
 assert "residual: {enabled: false}" in TINY
 
 

@@ -137,7 +137,8 @@ def test_mounting_error_moves_the_true_cameras_not_the_stated_ones(strong):
     design = body_T_cameras(cfg)
     np.testing.assert_array_equal(sim.survey.bTp, design[0])
     np.testing.assert_array_equal(sim.survey.bTq, design[1])
-    for stated, true, m in zip(design, (sim.world.bTp, sim.world.bTq), (d.mount_p, d.mount_q)):
+    mounted = (sim.world.bTp, sim.world.bTq)
+    for stated, true, m in zip(design, mounted, (d.mount_p, d.mount_q), strict=True):
         e = geo.invert_pose(stated) @ true  # the error in the camera frame
         np.testing.assert_allclose(np.rad2deg(geo.log_so3(e[:3, :3])), m[:3], atol=1e-9)
         np.testing.assert_allclose(e[:3, 3], m[3:], atol=1e-12)

@@ -3,7 +3,10 @@
 It models sensors, never answers: it produces laser pixels in both cameras, ArUco corner pixels,
 the measurement camera's detections of the checkpoint markers' origins and MAVLink telemetry
 from true geometry plus sensor noise, and it writes the *assumed* calibration (true calibration
-plus a configured error) into the manifest. No pose is ever
+plus a configured error) into the manifest. Residual hardware errors drawn per seed
+(`calibration_error.residual`: fisheye and registration-camera distortion, a conical laser
+sheet, camera mounting, frame-time jitter) make the true sensors differ from what the survey
+states in ways the solver's calibration model does not contain. No pose is ever
 perturbed to imitate an estimation error; every downstream error comes from running the
 estimators on these measurements. That holds for the faults too (`registration_camera.faults`,
 off by default): on a fraction of frames the registration camera sees a second laser ring and
@@ -92,9 +95,7 @@ class ResidualErrors:
     jitter_sigma_s: float = 0.0
 
     def as_dict(self) -> dict[str, float | list[float]]:
-        return {
-            k: (list(v) if isinstance(v, tuple) else float(v)) for k, v in vars(self).items()
-        }
+        return {k: (list(v) if isinstance(v, tuple) else float(v)) for k, v in vars(self).items()}
 
 
 RESIDUAL_EDGE_THETA_DEG = 80.0  # where `fisheye_edge_px` is counted
