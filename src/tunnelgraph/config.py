@@ -591,7 +591,24 @@ class FrontendClockConfig(Model):
         None, description="boot-clock time at camera time 0 (s); null: manifest, else estimated"
     )
     registration: float | None = Field(None, description="as above, registration UAV")
-    search_s: tuple[float, float] = Field((-300.0, 300.0), description="offsets searched (s)")
+    search_s: tuple[float, float] | None = Field(
+        None,
+        description="offsets searched (s), t_boot = t_cam + offset; null: derived from the log's "
+        "and the frames' time spans (every offset that puts the frames inside the log's attitude "
+        "and position streams, widened by span_margin_s on each side)",
+    )
+    span_margin_s: float = Field(
+        1.0,
+        ge=0,
+        description="slack (s) on each side of the derived window (search_s null): offsets that "
+        "put up to this much of the frames outside the log are searched too",
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> FrontendClockConfig:
+        if self.search_s is not None and not self.search_s[1] > self.search_s[0]:
+            raise ValueError(f"search_s: expected [lo, hi] with hi > lo, got {list(self.search_s)}")
+        return self
 
 
 class FrontendTelemetryConfig(Model):

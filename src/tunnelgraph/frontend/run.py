@@ -234,7 +234,8 @@ class FrontendSettings:
     telemetry: bool = True
     telemetry_noise: TelemetryNoise = TelemetryNoise()
     clock_offsets: tuple[tuple[str, float], ...] = ()  # overrides of the manifest's offsets
-    clock_search_s: tuple[float, float] = (-300.0, 300.0)
+    clock_search_s: tuple[float, float] | None = None  # None: `clock_search_window`
+    clock_span_margin_s: float = 1.0
 
 
 def _windows(
@@ -331,15 +332,16 @@ def _camera_speed(survey: Survey, res: FrontendResult, window_s: float = 1.0) ->
 
 
 def _read_logs(survey: Survey, settings: FrontendSettings) -> dict[str, TelemetryLog]:
-    """Every telemetry log of the survey, read (and so validated) before any registration."""
-    from ..io.tlog import read_tlog
+    """Every flight log of the survey (``.tlog``, DataFlash ``.bin`` or ULog ``.ulg``, told
+    apart by content), read (and so validated) before any registration."""
+    from ..io.flightlog import read_flight_log
 
     if not (settings.telemetry and survey.telemetry):
         return {}
     span = float(survey.frames.time[-1] - survey.frames.time[0])
     logs = {}
     for uav, path in survey.telemetry.items():
-        lg = read_tlog(path).log
+        lg = read_flight_log(path).log
         for stream, t in (("ATTITUDE", lg.attitude_t), ("LOCAL_POSITION_NED", lg.position_t)):
             covered = float(t[-1] - t[0]) if t.size > 1 else 0.0
             if covered < span:
@@ -349,6 +351,48 @@ def _read_logs(survey: Survey, settings: FrontendSettings) -> dict[str, Telemetr
                 )
         logs[uav] = lg
     return logs
+
+
+def clock_search_window(
+    lg: TelemetryLog,
+    t_cam: Array,
+    margin_s: float = 1.0,
+    step: float | None = None,
+    *,
+    label: str = "log",
+) -> tuple[float, float]:
+    """Clock offsets (s, ``t_boot = t_cam + offset``) that put the frames inside the log.
+
+    The log's usable span [b0, b1] is where both its attitude and its position streams have
+    samples; the frames span [t0, t1] (camera clock, s). Every offset in
+    [b0 - t0 - margin_s, b1 - t1 + margin_s] keeps the frames within `margin_s` of the log's span.
+    With `step`, the bounds are rounded outwards to multiples of it, so the estimator's grid
+    holds the same offsets as a configured window on that grid (for example (-300, 300) s).
+
+    Raises:
+        TelemetryError: the window is empty: the log's span is shorter than the frames' by more
+            than 2 * margin_s, or a stream has no samples.
+    """
+    t_cam = np.asarray(t_cam, dtype=np.float64)
+    if lg.attitude_t.size == 0 or lg.position_t.size == 0 or t_cam.size == 0:
+        raise TelemetryError(
+            f"{label}: no clock-offset window: attitude {lg.attitude_t.size}, position "
+            f"{lg.position_t.size} samples, {t_cam.size} frames"
+        )
+    b0 = max(float(lg.attitude_t[0]), float(lg.position_t[0]))
+    b1 = min(float(lg.attitude_t[-1]), float(lg.position_t[-1]))
+    t0, t1 = float(t_cam[0]), float(t_cam[-1])
+    lo, hi = b0 - t0 - margin_s, b1 - t1 + margin_s
+    if not hi > lo:
+        raise TelemetryError(
+            f"{label}: its attitude and position cover {max(b1 - b0, 0.0):.2f} s "
+            f"(t = {b0:.2f} .. {b1:.2f} s), shorter than the {t1 - t0:.2f} s of frames: no clock "
+            "offset puts the frames inside the log (a truncated or wrong log? set "
+            "frontend.telemetry.clock_offset_s.search_s or the offset to override)"
+        )
+    if step is not None and step > 0:
+        lo, hi = np.floor(lo / step) * step, np.ceil(hi / step) * step
+    return float(lo), float(hi)
 
 
 def _telemetry(
@@ -373,9 +417,13 @@ def _telemetry(
             moving = ~f.handoff if uav == "measurement" else f.handoff
             sig = np.where(moving, speed, np.nan)
             v_log = np.linalg.norm(lg.velocity_ned[:, :2], axis=1)
-            est = estimate_clock_offset(
-                lg.position_t, v_log, f.time, sig, settings.clock_search_s, step=1.0 / survey.fps
-            )
+            step = 1.0 / survey.fps
+            search = settings.clock_search_s  # a configured window wins
+            if search is None:
+                search = clock_search_window(
+                    lg, f.time, settings.clock_span_margin_s, step, label=f"{uav} log"
+                )
+            est = estimate_clock_offset(lg.position_t, v_log, f.time, sig, search, step=step)
             offset = est.offset
             source[uav] = "estimated (ambiguous)" if est.ambiguous else "estimated"
             log.info(
@@ -472,4 +520,5 @@ def settings_from_config(cfg: FrontendConfig) -> FrontendSettings:
         ),
         clock_offsets=clocks,
         clock_search_s=t.clock_offset_s.search_s,
+        clock_span_margin_s=t.clock_offset_s.span_margin_s,
     )

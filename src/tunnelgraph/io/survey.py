@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from ..cameras import FisheyeCamera, PinholeCamera
 from ..config import aruco_dictionary_size
 from ..errors import SurveyFormatError
+from ..geometry import rpy_to_matrix
 from ..records import (
     TRUTH_ARRAYS,
     CheckpointDetections,
@@ -194,6 +195,10 @@ class _Reader:
         return arr
 
     def pose(self, key: str) -> F64:
+        """A 4x4 pose aTb: a 4x4 list, or ``{translation_m: [x, y, z], rpy_deg: [r, p, y]}``."""
+        node = self.get(key, lambda x: x)
+        if isinstance(node, dict):
+            return self._pose_from_rpy(key, node)
         v = self.get(key, list)
         try:
             T = np.asarray(v, dtype=float)
@@ -206,6 +211,24 @@ class _Reader:
             raise self.fail(key, "rotation part is not a proper rotation matrix")
         if not np.allclose(T[3], [0, 0, 0, 1]):
             raise self.fail(key, "last row must be [0, 0, 0, 1]")
+        return T
+
+    def _pose_from_rpy(self, key: str, node: dict[str, Any]) -> F64:
+        """bTc from the camera's origin in the body frame and its roll/pitch/yaw (degrees).
+
+        R = Rz(yaw) Ry(pitch) Rx(roll) (`geometry.rpy_to_matrix`), the rotation taking camera
+        axes (OpenCV: x right, y down, z forward) to body axes (FRD); see datasets/README.md."""
+        extra = sorted(set(node) - {"translation_m", "rpy_deg"})
+        if extra:
+            raise self.fail(f"{key}.{extra[0]}", "unknown key (expected translation_m and rpy_deg)")
+        t = self.vector(f"{key}.translation_m", 3)
+        rpy = self.vector(f"{key}.rpy_deg", 3)
+        if np.any(np.abs(rpy) > 360.0):
+            raise self.fail(f"{key}.rpy_deg", f"angles must be within +-360 degrees, got {rpy}")
+        r, p, y = np.deg2rad(rpy)
+        T = np.eye(4)
+        T[:3, :3] = rpy_to_matrix(r, p, y)
+        T[:3, 3] = t
         return T
 
 
