@@ -9,10 +9,7 @@ frontend:
     max_angle_rad: 0.3, w: 0.0, max_pairs_per_window: 100}
   telemetry:
     enabled: true
-    clock_offset_s:
-      measurement: null
-      registration: null
-      search_s: [-300.0, 300.0]
+    clock_offset_s: {measurement: null, registration: null, search_s: null, span_margin_s: 1.0}
     roll_pitch_noise_deg: 0.2
     roll_pitch_bias_deg: 0.3
     yaw_drift_deg_per_min: 0.5
