@@ -3,7 +3,11 @@ were not chosen on, reported on fresh seeds.
 
     .venv/bin/python tools/bench_generalization.py [--seeds 101-108] [--cases straight,...]
         [--work runs/bench_generalization] [--out FILE.md] [--jobs 2] [--reuse]
-        [--length 8] [--fps 15] [--tuning] [--quick] [--from-json FILE.json]
+        [--length 8] [--fps 15] [--tuning] [--quick] [--from-json FILE.json] [--budget]
+
+--budget runs the residual-error budget's cases instead (`budget_cases`: the straight survey
+with, without and with one group of the simulator's residual errors), a diagnosis for the
+tuning set: `--budget --tuning`.
 
 Protocol
 - Tuning set: seeds 7, 8, 9 of configs/sim/paper_model_tunnel.yaml. Defaults (solver sigmas,
@@ -239,6 +243,42 @@ def build_cases(base: Config) -> dict[str, Case]:
                 f"sigmas_{label}",
                 f"the straight survey re-solved with every solver sigma x {factor:g}",
                 sigma_factor=factor,
+            )
+        )
+    return {c.name: c for c in cases}
+
+
+# the residual-error budget's groups: the `calibration_error.residual` fields each case keeps
+RESIDUAL_GROUPS = {
+    "fisheye": ("fisheye_edge_px", "fisheye_principal_point_px"),
+    "registration_camera": ("registration_focal_rel", "registration_edge_px"),
+    "laser_cone": ("laser_cone_deg",),
+    "mounting": ("mounting_deg", "mounting_m"),
+    "jitter": ("frame_time_jitter_s",),
+}
+
+
+def budget_cases(base: Config) -> dict[str, Case]:
+    """The residual-error budget (`--budget`; issue 14, item 1): the straight survey with the
+    simulator's residual errors as configured (`straight`), without them (`residual_none`), and
+    with one group of them alone at its configured sigma (`residual_only_GROUP`, every other
+    residual sigma 0), to show which error costs the solver what. A diagnosis, to be run on
+    the tuning set."""
+    r = base.simulation.calibration_error.residual
+    fields = [f for g in RESIDUAL_GROUPS.values() for f in g]
+    off = {"calibration_error": {"residual": {"enabled": False}}}
+    cases = [
+        Case("straight", "the paper config as is (every residual error at its sigma)"),
+        Case("residual_none", "the paper config without residual errors", off),
+    ]
+    for name, group in RESIDUAL_GROUPS.items():
+        only = {f: (getattr(r, f) if f in group else 0.0) for f in fields}
+        kept = ", ".join(f"{f} {getattr(r, f):g}" for f in group)
+        cases.append(
+            Case(
+                f"residual_only_{name}",
+                f"the paper config with only {kept} (every other residual sigma 0)",
+                {"calibration_error": {"residual": only}},
             )
         )
     return {c.name: c for c in cases}
@@ -882,6 +922,11 @@ def main() -> None:
     ap.add_argument("--length", type=float, default=DEFAULT_LENGTH_M, help="survey length (m)")
     ap.add_argument("--fps", type=float, default=DEFAULT_FPS, help="camera frame rate (Hz)")
     ap.add_argument("--list-cases", action="store_true", help="print the cases and exit")
+    ap.add_argument(
+        "--budget",
+        action="store_true",
+        help="the residual-error budget's cases (budget_cases) instead of the protocol's",
+    )
     args = ap.parse_args()
 
     if args.from_json:
@@ -893,7 +938,7 @@ def main() -> None:
         return
 
     base = load_config(PAPER_CONFIG)
-    all_cases = build_cases(base)
+    all_cases = budget_cases(base) if args.budget else build_cases(base)
     if args.list_cases:
         for c in all_cases.values():
             print(f"{c.name}: {c.description}")

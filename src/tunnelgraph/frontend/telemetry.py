@@ -1,6 +1,7 @@
 """Autopilot telemetry for the factor graph: resampling, clock alignment and priors (no IO).
 
-Input is a `TelemetryLog` (from ``io.tlog.read_tlog`` or ``io.dataflash.read_dataflash``);
+Input is a `TelemetryLog` (from ``io.flightlog.read_flight_log``: a MAVLink ``.tlog``, an
+ArduPilot DataFlash ``.bin`` or a PX4 ULog ``.ulg``);
 output are frozen records of arrays at the camera frame times.
 
 Frames and clocks

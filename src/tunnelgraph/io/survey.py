@@ -7,7 +7,7 @@ A survey is a folder (see `datasets/README.md` for the full specification):
     frames.npz               per-frame arrays and ragged pixel lists (CSR offsets); optional
                              ck_frame / ck_id / ck_px: the measurement camera's detections of
                              the checkpoint markers' origins (`records.CheckpointDetections`)
-    telemetry/*.tlog         one MAVLink log per UAV
+    telemetry/*.{tlog,bin,ulg}  one flight log per UAV (optional)
     ground_truth/truth.npz   simulator truth; never read by a solver
     ground_truth/truth.yaml
 
