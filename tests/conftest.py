@@ -26,6 +26,20 @@ def shared_file(*parts: str) -> Path:
     return p
 
 
+def load_module(path: Path, name: str):
+    """Import the Python file `path` (a tool or a test helper outside a package) as module
+    `name`, registered in sys.modules so that its dataclasses can look their module up."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def merge(a, b):
     """a updated recursively with b (dicts merged key by key)."""
     out = dict(a)

@@ -145,14 +145,11 @@ def test_frontend_and_graph_solve_without_a_log(tmp_path: Path, keep: tuple[str,
 def test_run_without_registration_log_and_a_ulog_measurement_log(tmp_path: Path) -> None:
     """`run` on a survey whose registration UAV has no log and whose measurement log is a PX4
     ULog (written from the sample's .tlog by the test writer)."""
-    import importlib.util
+    from conftest import load_module
 
-    spec = importlib.util.spec_from_file_location(
-        "ulog_writer", Path(__file__).resolve().parents[1] / "io" / "ulog_writer.py"
+    writer = load_module(
+        Path(__file__).resolve().parents[1] / "io" / "ulog_writer.py", "ulog_writer"
     )
-    assert spec is not None and spec.loader is not None
-    writer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(writer)
     telemetry_ulog_bytes = writer.telemetry_ulog_bytes
 
     root = survey_with_logs(tmp_path / "survey", ("measurement",))

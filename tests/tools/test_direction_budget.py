@@ -3,7 +3,6 @@ inputs swapped in, so the noise-free inputs give the smaller direction errors.""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -11,19 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, load_module
 
 TOOL = ROOT / "tools" / "direction_budget.py"
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("direction_budget", TOOL)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["direction_budget"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    yield mod
+    yield load_module(TOOL, "direction_budget")
     sys.modules.pop("direction_budget", None)
 
 

@@ -4,24 +4,18 @@ only that group."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, load_module
 
 TOOL = ROOT / "tools" / "bench_generalization.py"
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("bench_generalization", TOOL)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_generalization"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    yield mod
+    yield load_module(TOOL, "bench_generalization")
     sys.modules.pop("bench_generalization", None)
 
 
