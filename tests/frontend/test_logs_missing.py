@@ -120,6 +120,7 @@ def test_clock_config() -> None:
 # --- either UAV without a log ---------------------------------------------------------------
 
 
+@pytest.mark.slow  # a front-end run and a graph solve of the sample per case (~15 s each)
 @pytest.mark.parametrize("keep", [("measurement",), ("registration",), ()])
 def test_frontend_and_graph_solve_without_a_log(tmp_path: Path, keep: tuple[str, ...]) -> None:
     root = survey_with_logs(tmp_path / "survey", keep)
