@@ -63,7 +63,15 @@ from tunnelgraph.records import Gap
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DataflashReadResult", "gps_to_unix", "read_dataflash"]
+# clean_rows, rates_from_attitude and find_gaps are shared with the ULog reader (io/ulog.py)
+__all__ = [
+    "DataflashReadResult",
+    "clean_rows",
+    "find_gaps",
+    "gps_to_unix",
+    "rates_from_attitude",
+    "read_dataflash",
+]
 
 _HEAD = b"\xa3\x95"
 _FMT_TYPE = 0x80
@@ -405,7 +413,7 @@ def _assemble(col: _Collect, path: Path) -> _Assembled:
 
     def clean(name: str, rows: Sequence[tuple[float, ...]], width: int) -> np.ndarray:
         nonlocal n_bad
-        arr, dropped = _clean_rows(name, np.array(rows, dtype=np.float64).reshape(-1, width), path)
+        arr, dropped = clean_rows(name, np.array(rows, dtype=np.float64).reshape(-1, width), path)
         n_bad += dropped
         return arr
 
@@ -417,7 +425,7 @@ def _assemble(col: _Collect, path: Path) -> _Assembled:
     att = clean("ATT", col.att, 4)
     imu = clean("IMU", col.imu, 4)
     gaps: list[Gap] = []
-    gaps += _find_gaps("ATT", att[:, 0])
+    gaps += find_gaps("ATT", att[:, 0])
 
     # Old logs write roll as int16 centidegrees without wrapping it (-181 deg upside down).
     rpy = np.deg2rad(att[:, 1:4])
@@ -428,7 +436,7 @@ def _assemble(col: _Collect, path: Path) -> _Assembled:
             rates = np.column_stack([np.interp(att[:, 0], imu[:, 0], imu[:, k]) for k in (1, 2, 3)])
             rates_source = "IMU"
         else:
-            rates = _rates_from_attitude(att[:, 0], rpy)
+            rates = rates_from_attitude(att[:, 0], rpy)
             rates_source = "ATT"
     else:
         rates = np.zeros((0, 3))
@@ -439,7 +447,7 @@ def _assemble(col: _Collect, path: Path) -> _Assembled:
         if len(cores) > 1:
             logger.info("%s: %s cores %s; reading core %d", path, pos_source, sorted(cores), core)
         pos = clean(pos_source, cores[core], 7)
-        gaps += _find_gaps(pos_source, pos[:, 0])
+        gaps += find_gaps(pos_source, pos[:, 0])
     else:
         logger.warning("%s: no EKF position messages (XKF1, NKF1, EKF1)", path)
         pos = np.zeros((0, 7))
@@ -448,7 +456,7 @@ def _assemble(col: _Collect, path: Path) -> _Assembled:
     if dist_t.size:
         rows = clean("RFND", list(zip(dist_t, dist_m, strict=True)), 2)
         dist_t, dist_m = rows[:, 0], rows[:, 1]
-        gaps += _find_gaps("RFND", dist_t)
+        gaps += find_gaps("RFND", dist_t)
 
     boot_unix_s, gps_time = _boot_unix(col, path)
     sysid = int(col.params.get("SYSID_THISMAV", 1))
@@ -474,7 +482,7 @@ def _assemble(col: _Collect, path: Path) -> _Assembled:
     return _Assembled(log, tuple(gaps), n_bad, pos_source, rates_source, gps_time)
 
 
-def _clean_rows(name: str, rows: np.ndarray, path: Path) -> tuple[np.ndarray, int]:
+def clean_rows(name: str, rows: np.ndarray, path: Path) -> tuple[np.ndarray, int]:
     """Drop time outliers, sort by time (stable), drop repeated times; column 0 is time (s).
 
     Returns the cleaned rows and the number of outliers dropped (repeated times are logged but
@@ -581,7 +589,7 @@ def _boot_unix(col: _Collect, path: Path) -> tuple[float, bool]:
     return 0.0, False
 
 
-def _rates_from_attitude(t: np.ndarray, rpy: np.ndarray) -> np.ndarray:
+def rates_from_attitude(t: np.ndarray, rpy: np.ndarray) -> np.ndarray:
     """Body rates (N, 3) rad/s from consecutive attitudes, interpolated at the sample times."""
     n = t.size
     if n < 2:
@@ -593,7 +601,7 @@ def _rates_from_attitude(t: np.ndarray, rpy: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t, mid, w[:, k]) for k in range(3)])
 
 
-def _find_gaps(name: str, t: np.ndarray) -> list[Gap]:
+def find_gaps(name: str, t: np.ndarray) -> list[Gap]:
     """Steps longer than 5x the stream's median step and than 0.5 s."""
     if t.size < 3:
         return []

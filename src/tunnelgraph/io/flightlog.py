@@ -25,6 +25,7 @@ from typing import Literal
 
 from tunnelgraph.errors import TelemetryError
 from tunnelgraph.io.tlog import TelemetryLog
+from tunnelgraph.io.ulog import ULOG_MAGIC  # pyulog itself is imported only to read
 from tunnelgraph.records import Gap
 
 logger = logging.getLogger(__name__)
@@ -33,7 +34,6 @@ __all__ = ["FlightLogFormat", "FlightLogReadResult", "detect_format", "read_flig
 
 FlightLogFormat = Literal["tlog", "dataflash", "ulog"]
 
-_ULOG_MAGIC = b"ULog\x01\x12\x35"
 _DATAFLASH_HEAD = b"\xa3\x95\x80"
 _MAVLINK_MARKERS = (0xFD, 0xFE)
 _TLOG_TS_LEN = 8
@@ -73,7 +73,7 @@ def detect_format(path: str | Path) -> FlightLogFormat:
         head = fh.read(16)
     if not head:
         raise TelemetryError(f"{path}: empty flight log")
-    if head.startswith(_ULOG_MAGIC):
+    if head.startswith(ULOG_MAGIC):
         return "ulog"
     if head.startswith(_DATAFLASH_HEAD):
         return "dataflash"

@@ -43,10 +43,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.errors import TelemetryError
-from tunnelgraph.io.dataflash import _clean_rows, _find_gaps, _rates_from_attitude
+from tunnelgraph.io.dataflash import clean_rows, find_gaps, rates_from_attitude
 from tunnelgraph.io.tlog import TelemetryLog
 from tunnelgraph.records import Gap
 
@@ -103,22 +104,11 @@ class UlogReadResult:
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices from (..., 4) Hamilton quaternions ``[w, x, y, z]``.
 
-    The quaternions are normalised first; PX4's ``vehicle_attitude.q`` maps body FRD vectors
-    into local NED, so the result is nRb."""
+    The quaternions are normalised first (scipy's `Rotation` does it); PX4's
+    ``vehicle_attitude.q`` maps body FRD vectors into local NED, so the result is nRb."""
     q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = (q[..., k] for k in range(4))
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    xyzw = q.reshape(-1, 4)[:, [1, 2, 3, 0]]  # scipy's scalar-last order
+    return Rotation.from_quat(xyzw).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
 def read_ulog(path: str | Path) -> UlogReadResult:
@@ -163,7 +153,7 @@ def read_ulog(path: str | Path) -> UlogReadResult:
         nonlocal n_bad
         finite = np.all(np.isfinite(rows), axis=1)
         n_bad += int(np.sum(~finite))
-        out, dropped = _clean_rows(name, rows[finite], path)
+        out, dropped = clean_rows(name, rows[finite], path)
         n_bad += dropped
         return out
 
@@ -172,12 +162,12 @@ def read_ulog(path: str | Path) -> UlogReadResult:
     q = np.column_stack([_field(att_d, f"q[{k}]", path, "vehicle_attitude") for k in range(4)])
     att = clean("vehicle_attitude", np.column_stack([_time_s(att_d), q]))
     rpy = geo.matrix_to_rpy(quaternion_to_matrix(att[:, 1:5])) if att.shape[0] else np.zeros((0, 3))
-    gaps += _find_gaps("vehicle_attitude", att[:, 0])
+    gaps += find_gaps("vehicle_attitude", att[:, 0])
     att_t = att[:, 0]
 
     # Body rates: the gyro topic if logged, else finite differences of the attitude.
     rates_source = "vehicle_attitude"
-    rates = _rates_from_attitude(att_t, rpy)
+    rates = rates_from_attitude(att_t, rpy)
     gyro_d = data.get(("vehicle_angular_velocity", 0))
     if gyro_d is not None:
         xyz = [_field(gyro_d, f"xyz[{k}]", path, "vehicle_angular_velocity") for k in range(3)]
@@ -197,13 +187,13 @@ def read_ulog(path: str | Path) -> UlogReadResult:
             ok &= pos_d[flag].astype(bool)
     n_bad += int(np.sum(~ok))
     pos = clean("vehicle_local_position", pos_rows[ok])
-    gaps += _find_gaps("vehicle_local_position", pos[:, 0])
+    gaps += find_gaps("vehicle_local_position", pos[:, 0])
 
     dist_t, dist_m, lo, hi, orient = _rangefinder(data, path)
     if dist_t.size:
         rows = clean("distance_sensor", np.column_stack([dist_t, dist_m]))
         dist_t, dist_m = rows[:, 0], rows[:, 1]
-        gaps += _find_gaps("distance_sensor", dist_t)
+        gaps += find_gaps("distance_sensor", dist_t)
     else:
         logger.warning("%s: no distance_sensor samples: no height priors from this log", path)
 
