@@ -10,7 +10,7 @@ from tunnelgraph.config import Config, parse_config
 
 from conftest import ROOT
 
-VERBS = ["simulate", "dump-config", "frontend", "solve", "compare", "evaluate", "run"]
+VERBS = ["simulate", "dump-config", "frontend", "solve", "compare", "evaluate", "run", "calibrate"]
 
 
 def run_cli(*args, cwd=ROOT):

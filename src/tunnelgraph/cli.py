@@ -289,6 +289,32 @@ def _cmd_diff(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    from .calibrate.boards import BoardSpec
+    from .calibrate.run import calibrate_camera, check_job, make_job, parse_squares, summary_lines
+
+    board = BoardSpec(
+        args.board,
+        parse_squares(args.squares),
+        args.square_size,
+        args.marker_size,
+        args.dictionary if args.board == "charuco" else None,
+        args.legacy_pattern,
+    )
+    job = make_job(
+        args.inputs, args.out, args.model, board, args.fov_deg, args.focal_px, args.fix, args.every
+    )
+    n = check_job(job).count
+    with _bar(n, "detect", args) as bar:
+        fit = calibrate_camera(job, bar.update)
+    for line in summary_lines(fit):
+        log.info("%s", line)
+    for w in fit.warnings:
+        log.warning("%s", w)
+    log.info("wrote %s", job.out)
+    return 0
+
+
 def _cmd_dump_config(args: argparse.Namespace) -> int:
     from .config import Config, config_to_yaml, load_config
 
@@ -444,6 +470,37 @@ def build_parser() -> argparse.ArgumentParser:
     df.add_argument("--out", required=True, help="folder to write")
     df.add_argument("--threshold-mm", type=float, default=10.0, help="change regions beyond")
     df.set_defaults(func=_cmd_diff)
+
+    ca = sub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="calibrate a camera from board images (the survey's calibration files)",
+        description="Calibrate a sensor from your own recordings.",
+    )
+    ca_sub = ca.add_subparsers(dest="what", required=True, metavar="WHAT")
+    cc = ca_sub.add_parser(
+        "camera",
+        parents=[common],
+        help="intrinsics from ChArUco or checkerboard images or a video",
+        description="Fit the fisheye model (beyond 180 deg) or the pinhole model with "
+        "distortion to a board seen in images, image folders or videos; print every parameter "
+        "with its σ, the reprojection RMS and coverage warnings; write the OpenCV calibration "
+        "file the survey format reads (media.<camera>.calibration).",
+    )
+    cc.add_argument("inputs", nargs="+", help="image files, image folders or video files")
+    cc.add_argument("--model", required=True, choices=("fisheye", "pinhole"))
+    cc.add_argument("--board", default="charuco", choices=("charuco", "checkerboard"))
+    cc.add_argument("--squares", required=True, help="squares, COLUMNSxROWS (e.g. 9x7)")
+    cc.add_argument("--square-size", type=float, required=True, help="square side (m)")
+    cc.add_argument("--marker-size", type=float, help="ChArUco marker side (m)")
+    cc.add_argument("--dictionary", default="DICT_5X5_100", help="ArUco dictionary (ChArUco)")
+    cc.add_argument("--legacy-pattern", action="store_true", help="OpenCV < 4.6 ChArUco layout")
+    cc.add_argument("--fov-deg", type=float, help="fisheye: full field of view (deg, lens data)")
+    cc.add_argument("--focal-px", type=float, help="starting focal length (px), if known")
+    cc.add_argument("--fix", help="parameters held at their start, e.g. k3 or k3,k4")
+    cc.add_argument("--every", type=int, default=1, help="use every N-th frame of a video/folder")
+    cc.add_argument("--out", required=True, help="calibration file to write (.yaml)")
+    cc.set_defaults(func=_cmd_calibrate_camera)
 
     return p
 

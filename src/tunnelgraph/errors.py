@@ -15,3 +15,7 @@ class SurveyFormatError(TunnelgraphError):
 
 class TelemetryError(TunnelgraphError):
     """A telemetry log cannot be read."""
+
+
+class CalibrationError(TunnelgraphError):
+    """A calibration cannot be made from the given images, board or settings."""

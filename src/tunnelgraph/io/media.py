@@ -14,7 +14,7 @@ Calibration files are OpenCV FileStorage YAML as `cv2.FileStorage` writes them: 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
@@ -179,8 +179,13 @@ def write_image(path: Path, frame: NDArray[np.uint8], jpeg_quality: int = 92) ->
 # --- calibration files ---------------------------------------------------------------------------
 
 
-def write_calibration(path: Path, cam: FisheyeCamera | PinholeCamera) -> None:
-    """An OpenCV FileStorage YAML calibration file for one camera (atomic)."""
+def write_calibration(
+    path: Path,
+    cam: FisheyeCamera | PinholeCamera,
+    extra: Mapping[str, str | int | float | NDArray[np.float64]] | None = None,
+) -> None:
+    """An OpenCV FileStorage YAML calibration file for one camera (atomic); `extra` adds nodes
+    after the camera's (e.g. the calibration's reprojection error and σ; readers ignore them)."""
     import cv2
 
     with atomic_file(path) as tmp:
@@ -195,6 +200,8 @@ def write_calibration(path: Path, cam: FisheyeCamera | PinholeCamera) -> None:
         fs.write("distortion_coefficients", np.array(d, float).reshape(1, -1))
         if isinstance(cam, FisheyeCamera):
             fs.write("fov_deg", float(cam.fov_deg))
+        for key, value in (extra or {}).items():
+            fs.write(key, value)
         fs.release()
 
 
@@ -241,3 +248,48 @@ def read_calibration(path: str | Path, model: str) -> FisheyeCamera | PinholeCam
         return PinholeCamera(*base, coeffs)  # type: ignore[arg-type]
     finally:
         fs.release()
+
+
+@dataclass(frozen=True)
+class CalibrationImages:
+    """The images of a calibration: each input is an image file or a camera's frames
+    (`index_media`: a video, a chapter folder, an image folder), of which every `every`-th
+    frame is used."""
+
+    sources: tuple[Path | MediaIndex, ...]
+    every: int
+
+    @property
+    def count(self) -> int:
+        """How many images `read` yields."""
+        return sum(1 if isinstance(s, Path) else -(-s.count // self.every) for s in self.sources)
+
+    def read(self) -> Iterator[tuple[str, NDArray[np.uint8]]]:
+        """(name, BGR image) of every image used; a file that cannot be decoded raises an error
+        naming it."""
+        import cv2
+
+        for s in self.sources:
+            if isinstance(s, Path):
+                img = cv2.imread(str(s), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise SurveyFormatError(f"{s}: cannot decode the image")
+                yield s.name, cast(NDArray[np.uint8], img)
+                continue
+            for k, img in enumerate(read_frames(s, 0, s.count)):
+                if k % self.every == 0:
+                    yield f"{s.root.name}#{k}", img
+
+
+def calibration_images(paths: tuple[Path, ...], every: int = 1) -> CalibrationImages:
+    """Index the inputs of a calibration (image files, image folders, videos); an input that is
+    missing or of no known kind raises an error naming it."""
+    if not paths:
+        raise SurveyFormatError("no calibration images given")
+    sources: list[Path | MediaIndex] = []
+    for p in paths:
+        if p.is_file() and p.suffix.lower() in IMAGE_EXT:
+            sources.append(p)
+        else:
+            sources.append(index_media(p))
+    return CalibrationImages(tuple(sources), every)
