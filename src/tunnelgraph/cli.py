@@ -289,11 +289,20 @@ def _cmd_diff(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
-    from .calibrate.boards import BoardSpec
-    from .calibrate.run import calibrate_camera, check_job, make_job, parse_squares, summary_lines
+def _board_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--board", default="charuco", choices=("charuco", "checkerboard"))
+    p.add_argument("--squares", required=True, help="squares, COLUMNSxROWS (e.g. 9x7)")
+    p.add_argument("--square-size", type=float, required=True, help="square side (m)")
+    p.add_argument("--marker-size", type=float, help="ChArUco marker side (m)")
+    p.add_argument("--dictionary", default="DICT_5X5_100", help="ArUco dictionary (ChArUco)")
+    p.add_argument("--legacy-pattern", action="store_true", help="OpenCV < 4.6 ChArUco layout")
 
-    board = BoardSpec(
+
+def _board(args: argparse.Namespace) -> Any:
+    from .calibrate.boards import BoardSpec
+    from .calibrate.run import parse_squares
+
+    return BoardSpec(
         args.board,
         parse_squares(args.squares),
         args.square_size,
@@ -301,6 +310,38 @@ def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
         args.dictionary if args.board == "charuco" else None,
         args.legacy_pattern,
     )
+
+
+def _cmd_calibrate_laser(args: argparse.Namespace) -> int:
+    from .calibrate.run import (
+        LaserCalibrationJob,
+        calibrate_laser,
+        check_laser_job,
+        laser_summary_lines,
+    )
+
+    job = LaserCalibrationJob(
+        tuple(Path(p) for p in args.inputs),
+        Path(args.camera),
+        _board(args),
+        Path(args.out),
+        args.every,
+    )
+    n = check_laser_job(job)[0].count
+    with _bar(n, "laser", args) as bar:
+        fit = calibrate_laser(job, bar.update)
+    for line in laser_summary_lines(fit):
+        log.info("%s", line)
+    for w in fit.warnings:
+        log.warning("%s", w)
+    log.info("wrote %s", job.out)
+    return 0
+
+
+def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    from .calibrate.run import calibrate_camera, check_job, make_job, summary_lines
+
+    board = _board(args)
     job = make_job(
         args.inputs, args.out, args.model, board, args.fov_deg, args.focal_px, args.fix, args.every
     )
@@ -489,18 +530,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cc.add_argument("inputs", nargs="+", help="image files, image folders or video files")
     cc.add_argument("--model", required=True, choices=("fisheye", "pinhole"))
-    cc.add_argument("--board", default="charuco", choices=("charuco", "checkerboard"))
-    cc.add_argument("--squares", required=True, help="squares, COLUMNSxROWS (e.g. 9x7)")
-    cc.add_argument("--square-size", type=float, required=True, help="square side (m)")
-    cc.add_argument("--marker-size", type=float, help="ChArUco marker side (m)")
-    cc.add_argument("--dictionary", default="DICT_5X5_100", help="ArUco dictionary (ChArUco)")
-    cc.add_argument("--legacy-pattern", action="store_true", help="OpenCV < 4.6 ChArUco layout")
+    _board_arguments(cc)
     cc.add_argument("--fov-deg", type=float, help="fisheye: full field of view (deg, lens data)")
     cc.add_argument("--focal-px", type=float, help="starting focal length (px), if known")
     cc.add_argument("--fix", help="parameters held at their start, e.g. k3 or k3,k4")
     cc.add_argument("--every", type=int, default=1, help="use every N-th frame of a video/folder")
     cc.add_argument("--out", required=True, help="calibration file to write (.yaml)")
     cc.set_defaults(func=_cmd_calibrate_camera)
+    cl = ca_sub.add_parser(
+        "laser",
+        parents=[common],
+        help="the laser plane from images of the laser line on a board",
+        description="Find the board and the laser line on it in each image, the board's pose "
+        "through the calibrated measurement camera, and one plane through the line's points; "
+        "write the survey manifest's `laser_plane` with the tilts' and offset's σ.",
+    )
+    cl.add_argument("inputs", nargs="+", help="colour images, image folders or video files")
+    cl.add_argument("--camera", required=True, help="the measurement camera's calibration file")
+    _board_arguments(cl)
+    cl.add_argument("--every", type=int, default=1, help="use every N-th frame of a video/folder")
+    cl.add_argument("--out", required=True, help="laser-plane file to write (.yaml)")
+    cl.set_defaults(func=_cmd_calibrate_laser)
 
     return p
 

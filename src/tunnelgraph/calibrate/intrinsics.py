@@ -143,11 +143,13 @@ def pose_from_rays(b_xy: Array, c_rays: Array) -> Array | None:
     return cTb
 
 
-def _pack(cTb: Array) -> Array:
+def pack_pose(cTb: Array) -> Array:
+    """A pose as 6 numbers: rotation vector (rad), translation (m)."""
     return np.concatenate([Rotation.from_matrix(cTb[:3, :3]).as_rotvec(), cTb[:3, 3]])
 
 
-def _unpack(x6: Array) -> Array:
+def unpack_pose(x6: Array) -> Array:
+    """The 4x4 pose of `pack_pose`'s 6 numbers."""
     cTb = np.eye(4)
     cTb[:3, :3] = Rotation.from_rotvec(x6[:3]).as_matrix()
     cTb[:3, 3] = x6[3:]
@@ -339,17 +341,17 @@ def calibrate_intrinsics(
             replace(views[i], ids=views[i].ids[masks[i]], px=views[i].px[masks[i]]) for i in used
         ]
         prob = _problem(model, width, height, fov_deg, q0, free, corners, fit_views)
-        x0 = np.concatenate([q0[free], *[_pack(poses[i]) for i in used]])
+        x0 = np.concatenate([q0[free], *[pack_pose(poses[i]) for i in used]])
         x, r, jac = _solve(prob, x0)
         q0 = q0.copy()
         q0[free] = x[:nf]
         for i, p in zip(used, x[nf:].reshape(-1, 6), strict=True):
-            poses[i] = _unpack(p)
+            poses[i] = unpack_pose(p)
         norms = np.hypot(r[0::2], r[1::2])
         sigma_axis = float(np.median(norms)) / 1.1774  # Rayleigh median = 1.1774 σ
         threshold = REJECT_SIGMA * max(sigma_axis, 1e-3)
         every = _problem(model, width, height, fov_deg, q0, free, corners, [views[i] for i in used])
-        x_all = np.concatenate([q0[free], *[_pack(poses[i]) for i in used]])
+        x_all = np.concatenate([q0[free], *[pack_pose(poses[i]) for i in used]])
         r_all = every.residuals(x_all)
         n_all = np.hypot(r_all[0::2], r_all[1::2])
         new_masks = [np.zeros(len(v.ids), bool) for v in views]

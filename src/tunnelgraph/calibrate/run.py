@@ -1,5 +1,7 @@
-"""`tunnelgraph calibrate camera`: images or videos of a board -> an OpenCV calibration file.
+"""`tunnelgraph calibrate camera`: images or videos of a board -> an OpenCV calibration file;
+`tunnelgraph calibrate laser`: images of the laser line on a board -> the survey's laser plane.
 
+`calibrate camera`:
 1. check everything a user can get wrong before any image is decoded (inputs exist, the output
    folder is writable, the board is valid, a fisheye has its field of view);
 2. read every `every`-th image, detect the board (`boards.detect_board`);
@@ -7,6 +9,10 @@
 4. write the calibration file the survey format reads (`io.media.write_calibration`), with the
    fit's reprojection RMS, σ of every parameter, corner counts, coverage and warnings as extra
    nodes.
+
+`calibrate laser`: the same checks, then per image the board, its pose through the calibrated
+measurement camera and the laser line on it (`laser.laser_points`); one plane through all
+(`laser.fit_laser_plane`), written as the survey manifest's `laser_plane` plus the fit's σ.
 """
 
 from __future__ import annotations
@@ -19,11 +25,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from ..cameras import FisheyeCamera
 from ..errors import CalibrationError
-from ..io.atomic import check_output_dir
+from ..io.atomic import check_output_dir, write_text_atomic
 from ..io.media import CalibrationImages, calibration_images, write_calibration
 from .boards import BoardSpec, BoardView, detect_board
 from .intrinsics import NAMES, IntrinsicsFit, Model, calibrate_intrinsics
+from .laser import LaserPlaneFit, fit_laser_plane, laser_points
 
 log = logging.getLogger(__name__)
 
@@ -107,10 +115,6 @@ def calibration_extras(
     fit: IntrinsicsFit, board: BoardSpec
 ) -> dict[str, str | int | float | NDArray[np.float64]]:
     """The fit's quality as extra nodes of the calibration file."""
-    b = board
-    desc = f"{b.kind} {b.squares[0]}x{b.squares[1]} squares of {b.square_m} m"
-    if b.kind == "charuco":
-        desc += f", markers {b.marker_m} m, {b.dictionary}{' (legacy)' if b.legacy else ''}"
     return {
         "avg_reprojection_error": fit.rms_px,
         "parameter_names": " ".join(fit.names),
@@ -120,9 +124,17 @@ def calibration_extras(
         "n_rejected": fit.n_rejected,
         "coverage": fit.coverage,
         "max_off_axis_deg": fit.max_theta_deg,
-        "board": desc,
+        "board": board_text(board),
         "warnings": "; ".join(fit.warnings) if fit.warnings else "none",
     }
+
+
+def board_text(b: BoardSpec) -> str:
+    """One line describing a board."""
+    desc = f"{b.kind} {b.squares[0]}x{b.squares[1]} squares of {b.square_m} m"
+    if b.kind == "charuco":
+        desc += f", markers {b.marker_m} m, {b.dictionary}{' (legacy)' if b.legacy else ''}"
+    return desc
 
 
 def summary_lines(fit: IntrinsicsFit) -> list[str]:
@@ -172,3 +184,97 @@ def make_job(
     return CameraCalibrationJob(
         tuple(Path(p) for p in inputs), board, model, Path(out), fov_deg, focal_px, names, every
     )
+
+
+@dataclass(frozen=True)
+class LaserCalibrationJob:
+    """What to calibrate: the inputs (colour images, image folders, videos of the laser line on
+    the board), the measurement camera's calibration file, the board, every how many frames to
+    use, and the YAML file to write."""
+
+    inputs: tuple[Path, ...]
+    camera: Path
+    board: BoardSpec
+    out: Path
+    every: int = 1
+
+
+def check_laser_job(job: LaserCalibrationJob) -> tuple[CalibrationImages, FisheyeCamera]:
+    """Every check that needs no image decoded; returns the indexed inputs and the camera."""
+    from ..io.media import read_calibration
+
+    if job.every < 1:
+        raise CalibrationError(f"--every: expected >= 1, got {job.every}")
+    if job.out.suffix.lower() not in (".yaml", ".yml"):
+        raise CalibrationError(f"{job.out}: --out must be a .yaml / .yml file")
+    check_output_dir(job.out.parent if str(job.out.parent) else Path("."), "--out's folder")
+    cam = read_calibration(job.camera, "opencv_fisheye")
+    assert isinstance(cam, FisheyeCamera)
+    return calibration_images(job.inputs, job.every), cam
+
+
+def calibrate_laser(
+    job: LaserCalibrationJob, progress: Callable[[int], object] | None = None
+) -> LaserPlaneFit:
+    """Run the whole laser job (see the module docstring) and return the fit."""
+    images, cam = check_laser_job(job)
+    per_view = []
+    for name, img in images.read():
+        if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+            raise CalibrationError(
+                f"{name}: image is {img.shape[1]} x {img.shape[0]} px, the camera's "
+                f"calibration ({job.camera}) is {cam.width} x {cam.height}"
+            )
+        if np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2]):
+            raise CalibrationError(
+                f"{name}: the image is grey; the laser line is found by its colour"
+            )
+        view = detect_board(img, job.board, name)
+        if view is not None:
+            per_view.append(laser_points(img, cam, view, job.board))
+        if progress is not None:
+            progress(1)
+    fit = fit_laser_plane(per_view)
+    write_text_atomic(job.out, laser_yaml(fit, job))
+    return fit
+
+
+def laser_yaml(fit: LaserPlaneFit, job: LaserCalibrationJob) -> str:
+    """The calibration file: `laser_plane` exactly as survey.yaml takes it, then the fit."""
+    import yaml
+
+    doc = {
+        "laser_plane": {
+            "frame": "measurement camera",
+            "normal": [float(x) for x in fit.normal],
+            "offset": float(fit.offset_m),
+        },
+        "calibration": {
+            "tilt_x_deg": fit.tilt_x_deg,
+            "tilt_y_deg": fit.tilt_y_deg,
+            "sigma_tilt_x_deg": fit.sigma_tilt_x_deg,
+            "sigma_tilt_y_deg": fit.sigma_tilt_y_deg,
+            "sigma_offset_m": fit.sigma_offset_m,
+            "rms_m": fit.rms_m,
+            "n_points": fit.n_points,
+            "n_rejected": fit.n_rejected,
+            "n_images": len(fit.points_per_view),
+            "camera": str(job.camera),
+            "board": board_text(job.board),
+            "warnings": list(fit.warnings),
+        },
+    }
+    return yaml.safe_dump(doc, sort_keys=False)
+
+
+def laser_summary_lines(fit: LaserPlaneFit) -> list[str]:
+    """A printable summary of a laser-plane fit (the warnings are `fit.warnings`)."""
+    n = fit.normal
+    return [
+        f"{len(fit.points_per_view)} images, {fit.n_points} line points "
+        f"({fit.n_rejected} rejected), RMS {1e3 * fit.rms_m:.2f} mm from the plane",
+        f"  normal = ({n[0]:.6f}, {n[1]:.6f}, {n[2]:.6f}), offset = "
+        f"{fit.offset_m:.5f} ± {fit.sigma_offset_m * 1e3:.3f} mm",
+        f"  tilt_x = {fit.tilt_x_deg:.4f} ± {fit.sigma_tilt_x_deg:.4f} deg, "
+        f"tilt_y = {fit.tilt_y_deg:.4f} ± {fit.sigma_tilt_y_deg:.4f} deg",
+    ]

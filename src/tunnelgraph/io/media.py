@@ -276,9 +276,12 @@ class CalibrationImages:
                     raise SurveyFormatError(f"{s}: cannot decode the image")
                 yield s.name, cast(NDArray[np.uint8], img)
                 continue
+            names = {
+                part.first: part.path.name for part in s.parts if not part.video
+            }  # an image folder's frames are named by their files, a video's by their index
             for k, img in enumerate(read_frames(s, 0, s.count)):
                 if k % self.every == 0:
-                    yield f"{s.root.name}#{k}", img
+                    yield names.get(k, f"{s.root.name}#{k}"), img
 
 
 def calibration_images(paths: tuple[Path, ...], every: int = 1) -> CalibrationImages:
