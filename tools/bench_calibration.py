@@ -10,6 +10,12 @@ board poses a careful user would hold (`sim.boards.calibration_poses`: centres s
 the image / image circle, board about half the image wide, tilted 10-45 deg), detects the
 corners with OpenCV and fits. Targets (issue 18): focal within 0.05 %, principal point within
 0.3 px. Prints one markdown row per camera and seed.
+
+Then the laser plane (issue 18 item 3) per seed: a sheet tilted N(0, 0.2 deg) about x and y,
+0.45 m + N(0, 5 mm) ahead, drawn on `--laser-views` rendered colour images of a board
+(small markers, `LASER_BOARD`) held where the sheet crosses it, located through the fisheye
+*as this seed calibrated it* (the intrinsics' error is in the result). Targets: tilt within
+0.01 deg, offset within 0.3 mm.
 """
 
 from __future__ import annotations
@@ -20,14 +26,26 @@ from dataclasses import replace
 
 import numpy as np
 
+from tunnelgraph import geometry as geo
 from tunnelgraph.calibrate.boards import BoardSpec, detect_board
 from tunnelgraph.calibrate.intrinsics import calibrate_intrinsics, params_of
+from tunnelgraph.calibrate.laser import fit_laser_plane, laser_points
 from tunnelgraph.cameras import FisheyeCamera, PinholeCamera
 from tunnelgraph.config import SimulationConfig
-from tunnelgraph.sim.boards import board_albedo, calibration_poses, render_board
+from tunnelgraph.records import LaserPlane
+from tunnelgraph.sim.boards import (
+    BoardLaser,
+    BoardLook,
+    board_albedo,
+    calibration_poses,
+    laser_board_poses,
+    render_board,
+)
 from tunnelgraph.sim.simulate import build_cameras
 
 BOARD = BoardSpec("charuco", (9, 7), 0.04, 0.03, "DICT_5X5_100")
+LASER_BOARD = BoardSpec("charuco", (8, 6), 0.06, 0.036, "DICT_4X4_50")
+Camera = FisheyeCamera | PinholeCamera
 
 
 def unknown_cameras(seed: int, scale: float) -> tuple[FisheyeCamera, PinholeCamera]:
@@ -55,7 +73,7 @@ def unknown_cameras(seed: int, scale: float) -> tuple[FisheyeCamera, PinholeCame
     return out[0], out[1]  # type: ignore[return-value]
 
 
-def run(cam: FisheyeCamera | PinholeCamera, n_views: int, seed: int) -> str:
+def run(cam: FisheyeCamera | PinholeCamera, n_views: int, seed: int) -> tuple[str, Camera]:
     model = "fisheye" if isinstance(cam, FisheyeCamera) else "pinhole"
     rng = np.random.default_rng([seed, 19])
     albedo = board_albedo(BOARD)
@@ -71,11 +89,39 @@ def run(cam: FisheyeCamera | PinholeCamera, n_views: int, seed: int) -> str:
     t2 = time.perf_counter()
     e = params_of(fit.camera) - params_of(cam)
     s = fit.sigma
-    return (
+    row = (
         f"| {model} {cam.width}x{cam.height} | {seed} | {len(views)}/{n_views} | "
         f"{fit.rms_px:.3f} | {100 * e[0] / cam.fx:+.4f} | {100 * e[1] / cam.fy:+.4f} | "
         f"{100 * s[0] / cam.fx:.4f} | {e[2]:+.3f} / {e[3]:+.3f} | {s[2]:.3f} / {s[3]:.3f} | "
         f"{fit.max_theta_deg:.0f} | {fit.n_rejected} | {t1 - t0:.0f} + {t2 - t1:.1f} |"
+    )
+    return row, fit.camera
+
+
+def run_laser(true_cam: FisheyeCamera, calibrated: FisheyeCamera, n_views: int, seed: int) -> str:
+    """The laser plane of one seed (tilts N(0, 0.2 deg), offset 0.45 m + N(0, 5 mm)) from
+    `n_views` rendered images of its line on a board, through the camera as calibrated."""
+    rng = np.random.default_rng([seed, 20])
+    tx, ty = rng.normal(0.0, 0.2, 2)
+    offset = 0.45 + rng.normal(0.0, 0.005)
+    n = geo.rot_x(np.deg2rad(tx)) @ geo.rot_y(np.deg2rad(ty)) @ [0.0, 0.0, 1.0]
+    plane = LaserPlane((float(n[0]), float(n[1]), float(n[2])), float(offset))
+    albedo = board_albedo(LASER_BOARD)
+    look = BoardLook(light_dn=110.0)
+    t0 = time.perf_counter()
+    per_view = []
+    for cTb in laser_board_poses(true_cam, LASER_BOARD, plane, n_views, rng):
+        img = render_board(true_cam, cTb, LASER_BOARD, rng, look, albedo, BoardLaser(plane))
+        view = detect_board(img, LASER_BOARD, "v")
+        if view is not None:
+            per_view.append(laser_points(img, calibrated, view, LASER_BOARD))
+    fit = fit_laser_plane(per_view)
+    return (
+        f"| {true_cam.width}x{true_cam.height} | {seed} | {len(fit.points_per_view)}/{n_views} | "
+        f"{fit.n_points} | {fit.tilt_x_deg - tx:+.4f} / {fit.tilt_y_deg - ty:+.4f} | "
+        f"{fit.sigma_tilt_x_deg:.4f} / {fit.sigma_tilt_y_deg:.4f} | "
+        f"{1e3 * (fit.offset_m - offset):+.3f} | {1e3 * fit.sigma_offset_m:.3f} | "
+        f"{1e3 * fit.rms_m:.2f} | {time.perf_counter() - t0:.0f} |"
     )
 
 
@@ -84,6 +130,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[701, 702, 703])
     ap.add_argument("--views", type=int, nargs=2, default=[30, 40], help="fisheye, pinhole")
     ap.add_argument("--scale", type=float, default=1.0, help="resolution scale of both cameras")
+    ap.add_argument("--laser-views", type=int, default=16, help="laser images per seed (0: none)")
     ap.add_argument("--out", help="also write the table to this markdown file")
     args = ap.parse_args()
     lines = [
@@ -92,10 +139,26 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     print("\n".join(lines), flush=True)
+    calibrated = {}
     for seed in args.seeds:
         fish, pin = unknown_cameras(seed, args.scale)
         for cam, n in ((fish, args.views[0]), (pin, args.views[1])):
-            lines.append(run(cam, n, seed))
+            row, est = run(cam, n, seed)
+            lines.append(row)
+            print(row, flush=True)
+            if isinstance(est, FisheyeCamera):
+                calibrated[seed] = (fish, est)
+    if args.laser_views:
+        head = [
+            "",
+            "| fisheye | seed | images used | points | tilt x / y err deg | σ tilt x / y deg | "
+            "offset err mm | σ offset mm | RMS mm | s |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        lines += head
+        print("\n".join(head), flush=True)
+        for seed, (true_cam, est) in calibrated.items():
+            lines.append(run_laser(true_cam, est, args.laser_views, seed))
             print(lines[-1], flush=True)
     if args.out:
         from pathlib import Path
