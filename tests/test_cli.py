@@ -10,7 +10,17 @@ from tunnelgraph.config import Config, parse_config
 
 from conftest import ROOT
 
-VERBS = ["simulate", "dump-config", "frontend", "solve", "compare", "evaluate", "run", "calibrate"]
+VERBS = [
+    "simulate",
+    "dump-config",
+    "frontend",
+    "solve",
+    "compare",
+    "evaluate",
+    "run",
+    "calibrate",
+    "plan",
+]
 
 
 def run_cli(*args, cwd=ROOT):

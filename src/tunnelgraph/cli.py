@@ -89,6 +89,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.workers is not None:
         sim_cfg = sim_cfg.model_copy(update={"workers": args.workers})
     resolved = cfg.model_copy(update={"simulation": sim_cfg})
+    from .plan import configured_flight_warnings, inputs_from_config
+
+    for w in configured_flight_warnings(sim_cfg, inputs_from_config(sim_cfg)):
+        log.warning("%s: flight: %s (tunnelgraph plan)", args.config, w)
     n = int(plan_timeline(sim_cfg).duration * sim_cfg.measurement_camera.fps) + 1
     t0 = time.perf_counter()
     rendering = sim_cfg.render.enabled
@@ -286,6 +290,50 @@ def _cmd_diff(args: argparse.Namespace) -> int:
     check_output_dir(out, "--out")
     with folder_lock(out, "--out"):
         diff_results(a, b, out, args.threshold_mm)
+    return 0
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    import yaml
+
+    from .config import load_config
+    from .io.atomic import write_text_atomic
+    from .plan import configured_flight_warnings, inputs_from_config, plan_document, plan_flight
+
+    cfg = load_config(args.config)
+    if not (args.depth_sigma_mm > 0 and args.focal_sigma_rel >= 0):
+        raise TunnelgraphError("--depth-sigma-mm must be > 0 and --focal-sigma-rel >= 0")
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        check_output_dir(out.parent if str(out.parent) else Path("."), "--out's folder")
+    inputs = inputs_from_config(cfg.simulation, args.depth_sigma_mm / 1e3, args.focal_sigma_rel)
+    plan = plan_flight(inputs)
+    configured = configured_flight_warnings(cfg.simulation, inputs)
+    log.info(
+        "registration standoff %.2f-%.2f m (ring seen whole from %.2f m; depth σ %.1f-%.1f mm), "
+        "cycle length %.2f m",
+        plan.standoff_min_m,
+        plan.standoff_max_m,
+        plan.standoff_min_m,
+        1e3 * plan.depth_sigma_at_min_m,
+        1e3 * plan.depth_sigma_at_max_m,
+        plan.cycle_length_m,
+    )
+    for z in plan.landmarks:
+        log.info(
+            "landmark at %.0f deg: %.2f-%.2f m ahead of a hover point",
+            z.angle_deg,
+            z.ahead_min_m,
+            z.ahead_max_m,
+        )
+    for w in plan.warnings:
+        log.warning("plan: %s", w)
+    for w in configured:
+        log.warning("%s: flight: %s", args.config, w)
+    if out is not None:
+        doc = plan_document(plan, inputs, configured)
+        write_text_atomic(out, yaml.safe_dump(doc, sort_keys=False, allow_unicode=True))
+        log.info("wrote %s", out)
     return 0
 
 
@@ -511,6 +559,24 @@ def build_parser() -> argparse.ArgumentParser:
     df.add_argument("--out", required=True, help="folder to write")
     df.add_argument("--threshold-mm", type=float, default=10.0, help="change regions beyond")
     df.set_defaults(func=_cmd_diff)
+
+    pl = sub.add_parser(
+        "plan",
+        parents=[common],
+        help="flight plan before flying: standoff range, cycle length, landmark places",
+        description="From the config's design profile, registration camera, heights and "
+        "landmarks: the registration standoff range in which the laser ring is seen whole and "
+        "registered within the depth tolerance, the cycle length it allows, and where landmarks "
+        "are seen from both hover points of a hand-off; warns about the config's own flight; "
+        "writes the plan as YAML with --out.",
+    )
+    pl.add_argument("config", help="YAML config file (its `simulation` section)")
+    pl.add_argument("--out", help="flight-plan file to write (.yaml)")
+    pl.add_argument("--depth-sigma-mm", type=float, default=10.0, help="depth tolerance (mm)")
+    pl.add_argument(
+        "--focal-sigma-rel", type=float, default=5e-4, help="calibration's relative focal σ"
+    )
+    pl.set_defaults(func=_cmd_plan)
 
     ca = sub.add_parser(
         "calibrate",

@@ -1,0 +1,353 @@
+"""Flight planning before anyone flies (issue 18 item 0): from the design profile and the
+registration camera, the standoff range in which the laser ring is seen whole and registered
+precisely enough, the cycle length that range allows, and where landmarks must stand to be
+seen from both hover points of a hand-off.
+
+Geometry (straight tunnel, the hover frame): x along the tunnel axis, y left, z up, origin on
+the axis at invert level below the registration camera's hover point; the camera at height
+`camera_height_m`, `camera_lateral_m` left of the axis, looking along +x and pitched up by
+`pitch_deg`; the ring at distance s ahead is the design profile at chainage s.
+
+1. **Seen whole**: the nearest standoff `s_min` at which every point of the ring projects
+   inside the image, `margin_px` in from its edges (the ring only shrinks as it recedes).
+2. **Registered precisely enough**: the 2D-3D registration's depth error at standoff s,
+   to first order: the ring's image radius r = f R / s moves by f R / s² per metre, and N
+   centres of noise σ_px fix the mean radius to σ_px / √N; a relative focal error ε of the
+   camera's calibration scales the depth by ε:  σ_s(s)² = (σ_px s² / (f R √N))² + (ε s)²,
+   with R the ring's RMS radius about its centre. `s_max` is where σ_s reaches the user's
+   tolerance `depth_sigma_m`.
+3. **Cycle length**: the ring recedes from the start standoff over a cycle, so
+   L = s_max − s_start with s_start = s_min, shortened until a landmark is seen from both
+   hover points of a hand-off (4.).
+4. **Landmarks**: a marker of side a on the lining at polar angle φ, `ahead` metres beyond the
+   next hover point, is seen from this hover point (distance L + ahead) and the next (ahead)
+   when it projects inside the image with a side of at least `min_side_px` from both; the
+   plan gives, per angle, the range of `ahead` where that holds.
+
+Every input is what a user knows before flying: the design profile, the camera (as calibrated,
+with the calibration's focal σ), the heights they will fly, their laser-centre noise and their
+accuracy tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .cameras import PinholeCamera, pinhole_focal_for_hfov
+from .config import SimulationConfig
+from .tunnel import Profile
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PlanInputs:
+    """What the plan needs (see the module docstring): the profile; the registration camera,
+    its pitch (deg, up) and hover position (m); the number of laser centres per ring and their
+    noise (px); the camera calibration's relative focal σ; the depth tolerance (m); the
+    landmarks' side (m), polar angles (deg) and smallest decodable side (px); the image margin
+    (px); the slack (m of `ahead`) a landmark's placement needs."""
+
+    profile: Profile
+    camera: PinholeCamera
+    pitch_deg: float
+    camera_height_m: float
+    camera_lateral_m: float = 0.0
+    points_per_ring: int = 720
+    pixel_noise_px: float = 0.5
+    focal_rel_sigma: float = 5e-4
+    depth_sigma_m: float = 0.01
+    marker_side_m: float = 0.4
+    marker_angles_deg: tuple[float, ...] = tuple(range(-180, 180, 15))
+    min_side_px: float = 20.0
+    margin_px: float = 10.0
+    zone_width_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class LandmarkZone:
+    """Where a landmark at polar angle `angle_deg` is seen from both hover points: `ahead`
+    (m beyond the next hover point) from `ahead_min_m` to `ahead_max_m`; NaN when nowhere."""
+
+    angle_deg: float
+    ahead_min_m: float
+    ahead_max_m: float
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """The plan: the standoff range (m), the cycle length (m), the depth σ (m) at both ends of
+    the range, the landmark zones, and the warnings (a plan that cannot be flown)."""
+
+    standoff_min_m: float
+    standoff_max_m: float
+    cycle_length_m: float
+    depth_sigma_at_min_m: float
+    depth_sigma_at_max_m: float
+    landmarks: tuple[LandmarkZone, ...]
+    warnings: tuple[str, ...]
+
+
+def camera_rotation(pitch_deg: float) -> Array:
+    """hTc: the registration camera's axes (OpenCV: x right, y down, z forward) in the hover
+    frame (x forward, y left, z up), pitched up by `pitch_deg`."""
+    p = np.deg2rad(pitch_deg)
+    z = np.array([np.cos(p), 0.0, np.sin(p)])
+    x = np.array([0.0, -1.0, 0.0])
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def ring_points(inputs: PlanInputs, s: float) -> Array:
+    """The ring at standoff s (m) in the camera frame (N, 3)."""
+    uv = inputs.profile.polyline()[:: max(1, inputs.profile.n // 720)]
+    h = np.column_stack([np.full(len(uv), s), uv[:, 0], uv[:, 1]])
+    eye = np.array([0.0, inputs.camera_lateral_m, inputs.camera_height_m])
+    return (h - eye) @ camera_rotation(inputs.pitch_deg)
+
+
+def ring_inside(inputs: PlanInputs, s: float) -> bool:
+    """True when the whole ring at standoff s projects inside the image, margin_px in."""
+    cam = inputs.camera
+    uv, ok = cam.project(ring_points(inputs, s))
+    m = inputs.margin_px
+    ok &= (uv[:, 0] >= m) & (uv[:, 0] <= cam.width - 1 - m)
+    ok &= (uv[:, 1] >= m) & (uv[:, 1] <= cam.height - 1 - m)
+    return bool(ok.all())
+
+
+def depth_sigma(inputs: PlanInputs, s: float) -> float:
+    """The first-order depth σ (m) of the registration at standoff s (module docstring)."""
+    uv = inputs.profile.polyline()
+    centre = uv.mean(axis=0)
+    r_rms = float(np.sqrt(np.mean(np.sum((uv - centre) ** 2, axis=1))))
+    f = np.sqrt(inputs.camera.fx * inputs.camera.fy)
+    noise = inputs.pixel_noise_px * s**2 / (f * r_rms * np.sqrt(inputs.points_per_ring))
+    return float(np.hypot(noise, inputs.focal_rel_sigma * s))
+
+
+def _bisect(pred, lo: float, hi: float, iters: int = 60) -> float:
+    """The boundary between pred False at lo and pred True at hi."""
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if pred(mid) else (mid, hi)
+    return hi
+
+
+def landmark_zone(inputs: PlanInputs, angle_deg: float, cycle_m: float) -> LandmarkZone:
+    """`LandmarkZone` of one polar angle for cycles of `cycle_m` (`ahead` scanned every 5 cm
+    from 0.5 m to 60 m); the marker lies flat on the lining, its edges along the tunnel and
+    along the profile."""
+    prof = inputs.profile
+    th = np.deg2rad(angle_deg)
+    rho = float(prof.radius(th))
+    u, v = prof.center_u + rho * np.cos(th), prof.center_v + rho * np.sin(th)
+    eye = np.array([0.0, inputs.camera_lateral_m, inputs.camera_height_m])
+    hTc = camera_rotation(inputs.pitch_deg)
+    tangent = np.array([0.0, -np.sin(th), np.cos(th)])
+    a = 0.5 * inputs.marker_side_m
+    corners = np.array([[-a, -a], [a, -a], [a, a], [-a, a]])
+    local = corners[:, :1] * [1.0, 0.0, 0.0] + corners[:, 1:] * tangent  # (4, 3)
+    aheads = np.arange(0.5, 60.0, 0.05)
+    ok = np.ones(len(aheads), bool)
+    for extra in (0.0, cycle_m):  # seen from the next hover point and from this one
+        c = np.column_stack([aheads + extra, np.full(len(aheads), u), np.full(len(aheads), v)])
+        pts = (c[:, None, :] + local[None, :, :]).reshape(-1, 3)
+        uv, inside = inputs.camera.project((pts - eye) @ hTc)
+        uv, inside = uv.reshape(-1, 4, 2), inside.reshape(-1, 4)
+        side = np.linalg.norm(uv - np.roll(uv, 1, axis=1), axis=2).min(axis=1)
+        ok &= inside.all(axis=1) & (side >= inputs.min_side_px)
+    good = aheads[ok]
+    if not len(good):
+        return LandmarkZone(float(angle_deg), float("nan"), float("nan"))
+    return LandmarkZone(float(angle_deg), float(good.min()), float(good.max()))
+
+
+def ring_fraction(inputs: PlanInputs, s: float) -> float:
+    """The fraction of the ring's length at standoff s that projects inside the image."""
+    cam = inputs.camera
+    pts = ring_points(inputs, s)
+    uv, ok = cam.project(pts)
+    m = inputs.margin_px
+    ok &= (uv[:, 0] >= m) & (uv[:, 0] <= cam.width - 1 - m)
+    ok &= (uv[:, 1] >= m) & (uv[:, 1] <= cam.height - 1 - m)
+    seg = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)
+    return float(np.sum(seg * ok) / np.sum(seg))
+
+
+def plan_flight(inputs: PlanInputs) -> FlightPlan:
+    """The flight plan (module docstring). The cycle is the depth-limited span, shortened (by
+    bisection, to 1 cm) until a landmark at one of `marker_angles_deg` is seen from both hover
+    points over `zone_width_m` of placement;
+    warnings when no standoff sees the ring whole, when the depth tolerance is already exceeded
+    where the ring first fits, or when no cycle length lets both hover points see a landmark."""
+    warns: list[str] = []
+    far = 200.0
+    nan = float("nan")
+    if not ring_inside(inputs, far):
+        msg = (
+            "the ring never fits the registration camera's image (check its pitch, height and "
+            "field of view against the profile)"
+        )
+        return FlightPlan(nan, nan, nan, nan, nan, (), (msg,))
+    s_min = _bisect(lambda s: ring_inside(inputs, s), 0.3, far)
+    if depth_sigma(inputs, s_min) > inputs.depth_sigma_m:
+        warns.append(
+            f"where the ring first fits the image ({s_min:.1f} m) the registration's depth σ is "
+            f"{1e3 * depth_sigma(inputs, s_min):.1f} mm, above the tolerance "
+            f"{1e3 * inputs.depth_sigma_m:.1f} mm: a wider lens or a better calibration"
+        )
+        s_max = s_min
+    else:
+        s_max = _bisect(lambda s: depth_sigma(inputs, s) > inputs.depth_sigma_m, s_min, 1e4)
+
+    def holds(c: float) -> bool:  # a landmark zone at least zone_width_m wide at cycle c
+        zs = [landmark_zone(inputs, a, c) for a in inputs.marker_angles_deg]
+        return any(z.ahead_max_m - z.ahead_min_m >= inputs.zone_width_m for z in zs)
+
+    cycle = s_max - s_min
+    if not holds(cycle):
+        if holds(0.05):  # the zone narrows as the cycle grows: bisect to 1 cm
+            lo, hi = 0.05, cycle
+            while hi - lo > 0.01:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if holds(mid) else (lo, mid)
+            cycle = lo
+        else:
+            cycle = 0.0
+            warns.append(
+                "no cycle length lets both hover points see a landmark at the given angles "
+                "(larger markers, other angles)"
+            )
+    zones = tuple(landmark_zone(inputs, a, cycle) for a in inputs.marker_angles_deg)
+    return FlightPlan(
+        standoff_min_m=s_min,
+        standoff_max_m=s_min + cycle,
+        cycle_length_m=cycle,
+        depth_sigma_at_min_m=depth_sigma(inputs, s_min),
+        depth_sigma_at_max_m=depth_sigma(inputs, s_min + cycle),
+        landmarks=zones,
+        warnings=tuple(warns),
+    )
+
+
+def check_flight(
+    inputs: PlanInputs,
+    standoff_m: float,
+    cycle_length_m: float,
+    landmarks: tuple[tuple[float, float], ...],
+) -> list[str]:
+    """Warnings for a configured flight against the plan: a start standoff where the ring is
+    not seen whole (with the fraction that is), a ring receding past the depth tolerance
+    within a cycle, landmarks (polar angle deg, ahead m) not seen from both hover points of a
+    hand-off of cycles of `cycle_length_m`."""
+    out = []
+    if not ring_inside(inputs, standoff_m):
+        whole = (
+            f"; it is seen whole from {_bisect(lambda s: ring_inside(inputs, s), 0.3, 200.0):.1f} m"
+            if ring_inside(inputs, 200.0)
+            else "; it is never seen whole"
+        )
+        out.append(
+            f"standoff {standoff_m:.1f} m: {100 * ring_fraction(inputs, standoff_m):.0f} % of "
+            f"the ring is in the registration image{whole}"
+        )
+    end = standoff_m + cycle_length_m
+    if depth_sigma(inputs, end) > inputs.depth_sigma_m:
+        out.append(
+            f"the ring recedes to {end:.1f} m within a cycle, where the registration's depth σ "
+            f"is {1e3 * depth_sigma(inputs, end):.1f} mm, above the tolerance "
+            f"{1e3 * inputs.depth_sigma_m:.1f} mm: shorter cycles"
+        )
+    for angle, ahead in landmarks:
+        zone = landmark_zone(inputs, angle, cycle_length_m)
+        if not (zone.ahead_min_m <= ahead <= zone.ahead_max_m):
+            where = (
+                f"{zone.ahead_min_m:.1f}-{zone.ahead_max_m:.1f} m"
+                if np.isfinite(zone.ahead_min_m)
+                else "nowhere"
+            )
+            out.append(
+                f"a landmark at {angle:.0f} deg, {ahead:.1f} m ahead of a hover point, is not "
+                f"seen from both hover points of a {cycle_length_m:.1f} m cycle (at that angle: "
+                f"{where})"
+            )
+    return out
+
+
+def inputs_from_config(
+    sim: SimulationConfig,
+    depth_sigma_m: float = 0.01,
+    focal_rel_sigma: float = 5e-4,
+) -> PlanInputs:
+    """The plan's inputs from a config's `simulation` section, which states the design profile,
+    the registration camera, the heights flown and the landmarks; the depth tolerance (m) and
+    the calibration's relative focal σ are the user's."""
+    from .tunnel import design_profile
+
+    p = sim.tunnel.profile
+    prof = design_profile(p.kind, p.width, p.height, p.diameter, p.path, p.samples)
+    r = sim.registration_camera
+    f = r.fx or pinhole_focal_for_hfov(r.width, r.hfov_deg)
+    cam = PinholeCamera(r.width, r.height, f, f, (r.width - 1) / 2, (r.height - 1) / 2, r.dist)
+    return PlanInputs(
+        profile=prof,
+        camera=cam,
+        pitch_deg=r.pitch_deg,
+        camera_height_m=sim.flight.registration.height_m,
+        camera_lateral_m=sim.flight.registration.lateral_m,
+        points_per_ring=sim.laser.points_per_ring,
+        pixel_noise_px=r.pixel_noise_px,
+        focal_rel_sigma=focal_rel_sigma,
+        depth_sigma_m=depth_sigma_m,
+        marker_side_m=sim.landmarks.size_m,
+        marker_angles_deg=tuple(sim.landmarks.angles_deg),
+        min_side_px=sim.landmarks.min_side_px,
+    )
+
+
+def configured_flight_warnings(sim: SimulationConfig, inputs: PlanInputs) -> list[str]:
+    """`check_flight` of the config's own flight (standoff, cycle length, landmarks)."""
+    fl = sim.flight
+    marks = tuple((float(a), float(sim.landmarks.ahead_m)) for a in sim.landmarks.angles_deg)
+    return check_flight(inputs, fl.registration.standoff_m, fl.cycle_length_m, marks)
+
+
+def plan_document(plan: FlightPlan, inputs: PlanInputs, configured: list[str]) -> dict:
+    """The flight-plan file's content (YAML-ready)."""
+    return {
+        "flight_plan": {
+            "registration_standoff_m": {
+                "min": round(plan.standoff_min_m, 3),
+                "max": round(plan.standoff_max_m, 3),
+            },
+            "cycle_length_m": round(plan.cycle_length_m, 3),
+            "depth_sigma_mm": {
+                "at_min": round(1e3 * plan.depth_sigma_at_min_m, 3),
+                "at_max": round(1e3 * plan.depth_sigma_at_max_m, 3),
+            },
+            "landmarks": [
+                {
+                    "angle_deg": z.angle_deg,
+                    "ahead_m": None
+                    if not np.isfinite(z.ahead_min_m)
+                    else [round(z.ahead_min_m, 2), round(z.ahead_max_m, 2)],
+                }
+                for z in plan.landmarks
+            ],
+            "warnings": list(plan.warnings),
+        },
+        "assumptions": {
+            "depth_sigma_tolerance_mm": 1e3 * inputs.depth_sigma_m,
+            "focal_rel_sigma": inputs.focal_rel_sigma,
+            "pixel_noise_px": inputs.pixel_noise_px,
+            "points_per_ring": inputs.points_per_ring,
+            "marker_side_m": inputs.marker_side_m,
+            "min_side_px": inputs.min_side_px,
+            "camera_height_m": inputs.camera_height_m,
+            "pitch_deg": inputs.pitch_deg,
+        },
+        "configured_flight_warnings": configured,
+    }

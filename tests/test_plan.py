@@ -1,0 +1,115 @@
+"""`tunnelgraph plan`: the standoff range, the depth σ model, the landmark zones and the
+warnings about a configured flight, on geometries whose answers are known in closed form and
+on the project's configs (the paper's flight, the 16 m Maoliling profile)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from tunnelgraph.cameras import PinholeCamera
+from tunnelgraph.cli import main
+from tunnelgraph.config import SimulationConfig, parse_config
+from tunnelgraph.plan import (
+    PlanInputs,
+    check_flight,
+    configured_flight_warnings,
+    depth_sigma,
+    inputs_from_config,
+    landmark_zone,
+    plan_flight,
+    ring_fraction,
+)
+from tunnelgraph.tunnel import design_profile
+
+from conftest import ROOT, TEST_DATA
+
+MAOLILING = TEST_DATA / "tunnel_profiles" / "maoliling_design_first_lining.txt"
+
+
+def _round_tunnel(margin: float = 10.0) -> PlanInputs:
+    """A circular tunnel of radius 4 m with the camera on its axis, level, no distortion."""
+    prof = design_profile("circular", diameter=8.0)
+    cam = PinholeCamera(1601, 901, 800.0, 800.0, 800.0, 450.0)
+    return PlanInputs(prof, cam, 0.0, camera_height_m=4.0, margin_px=margin)
+
+
+@pytest.fixture(scope="module")
+def round_plan():
+    inp = _round_tunnel()
+    return inp, plan_flight(inp)
+
+
+def test_whole_ring_standoff_in_closed_form(round_plan):
+    """On the axis the crown and invert are the ring's points nearest the image's top and
+    bottom edges: they enter at f R / s = cy - margin."""
+    inp, plan = round_plan
+    assert plan.standoff_min_m == pytest.approx(800.0 * 4.0 / (450.0 - 10.0), rel=1e-6)
+    assert ring_fraction(inp, 0.99 * plan.standoff_min_m) < 1.0
+    assert ring_fraction(inp, 1.01 * plan.standoff_min_m) == 1.0
+
+
+def test_depth_sigma_model(round_plan):
+    inp, plan = round_plan
+    s = 10.0
+    noise = 0.5 * s**2 / (800.0 * 4.0 * np.sqrt(720))
+    assert depth_sigma(inp, s) == pytest.approx(np.hypot(noise, 5e-4 * s), rel=1e-3)
+    assert plan.depth_sigma_at_max_m <= inp.depth_sigma_m + 1e-9
+
+
+def test_landmark_zone_shrinks_with_the_cycle_and_the_plan_keeps_slack(round_plan):
+    inp, plan = round_plan
+    short, long = landmark_zone(inp, 0.0, 2.0), landmark_zone(inp, 0.0, 3.0)
+    assert short.ahead_min_m <= long.ahead_min_m and short.ahead_max_m >= long.ahead_max_m
+    assert np.isnan(landmark_zone(inp, 0.0, 30.0).ahead_min_m)  # too far from the earlier one
+    widths = [z.ahead_max_m - z.ahead_min_m for z in plan.landmarks]
+    assert max(widths) >= inp.zone_width_m - 0.05 - 1e-9
+
+
+def test_paper_flight_the_plan_warns_about_the_invert():
+    """The paper config flies the registration UAV 7 m behind the ring at 3.2 m with the camera
+    3 deg up: the flat invert enters the image only from 7.8 m (the wall and crown earlier),
+    so a third of the ring's length is outside the image at each cycle's start; its 6 m cycle
+    and its landmarks 6.5 m ahead are within the plan."""
+    cfg = parse_config(yaml.safe_load((ROOT / "configs/sim/paper_model_tunnel.yaml").read_text()))
+    inp = inputs_from_config(cfg.simulation)
+    warns = configured_flight_warnings(cfg.simulation, inp)
+    assert len(warns) == 1 and "seen whole from 7.8 m" in warns[0]
+    vfov_low = np.arctan((inp.camera.height - 1 - inp.camera.cy - 10) / inp.camera.fy)
+    # the invert below the camera: 3.2 m down, seen at the image's lower edge (less pitch)
+    floor = 3.2 / np.tan(vfov_low - np.deg2rad(3.0))
+    assert plan_flight(inp).standoff_min_m == pytest.approx(floor, abs=0.15)  # distortion
+    ok = check_flight(inp, 8.0, 6.0, ((-15.0, 6.5), (195.0, 6.5)))
+    assert ok == []
+
+
+def test_wide_profile_at_the_default_standoff_warns_and_its_own_plan_does_not():
+    sim = SimulationConfig.model_validate(
+        {
+            "tunnel": {"profile": {"kind": "polyline", "path": str(MAOLILING)}},
+            "flight": {"measurement": {"height_m": 4.5}, "registration": {"height_m": 4.5}},
+        }
+    )
+    inp = inputs_from_config(sim)
+    warns = configured_flight_warnings(sim, inp)
+    assert any("% of the ring" in w for w in warns)
+    assert any("not seen from both hover points" in w for w in warns)
+    plan = plan_flight(inp)
+    assert 10.0 < plan.standoff_min_m < 12.0  # walls at +-8.2 m, invert and crown
+    zone = max(plan.landmarks, key=lambda z: z.ahead_max_m - z.ahead_min_m)
+    planned = ((zone.angle_deg, 0.5 * (zone.ahead_min_m + zone.ahead_max_m)),)
+    assert check_flight(inp, plan.standoff_min_m + 0.01, plan.cycle_length_m, planned) == []
+
+
+def test_cli_writes_the_plan(tmp_path, caplog):
+    out = tmp_path / "plan.yaml"
+    assert main(["plan", str(ROOT / "configs/sim/paper_model_tunnel.yaml"), "--out", str(out)]) == 0
+    doc = yaml.safe_load(out.read_text())
+    fp = doc["flight_plan"]
+    assert fp["registration_standoff_m"]["min"] < fp["registration_standoff_m"]["max"]
+    assert fp["cycle_length_m"] == pytest.approx(
+        fp["registration_standoff_m"]["max"] - fp["registration_standoff_m"]["min"], abs=2e-3
+    )
+    assert len(doc["configured_flight_warnings"]) == 1
+    assert main(["plan", str(ROOT / "configs/sim/tiny.yaml"), "--depth-sigma-mm", "0"]) == 2
