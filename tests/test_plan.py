@@ -113,3 +113,32 @@ def test_cli_writes_the_plan(tmp_path, caplog):
     )
     assert len(doc["configured_flight_warnings"]) == 1
     assert main(["plan", str(ROOT / "configs/sim/tiny.yaml"), "--depth-sigma-mm", "0"]) == 2
+
+
+def test_auto_flight_is_the_plans_and_has_no_warnings():
+    """`auto` standoff, cycle and landmark place on the 16 m Maoliling profile: the flight the
+    plan gives (the hand analysis of tools/bench_generalization.py chose 11 m / 10.5 m with
+    0.6 m markers), and the configured-flight check finds nothing to warn about."""
+    raw = {
+        "tunnel": {"profile": {"kind": "polyline", "path": str(MAOLILING)}},
+        "flight": {
+            "cycle_length_m": "auto",
+            "measurement": {"height_m": 4.5},
+            "registration": {"height_m": 4.5, "standoff_m": "auto"},
+        },
+        "landmarks": {"ahead_m": "auto", "size_m": 0.6},
+    }
+    sim = SimulationConfig.model_validate(raw)
+    inp = inputs_from_config(sim)
+    plan = plan_flight(inp)
+    assert sim.flight.registration.standoff_m == pytest.approx(
+        np.ceil(plan.standoff_min_m * 10) / 10
+    )
+    assert 0 < sim.flight.cycle_length_m <= plan.cycle_length_m
+    assert configured_flight_warnings(sim, inp) == []
+    # a camera that never sees the ring whole has no automatic flight: a config error
+    bad = {**raw, "registration_camera": {"pitch_deg": 40.0}}
+    with pytest.raises(ValueError, match="finds no flight"):
+        SimulationConfig.model_validate(bad)
+    # numbers stay numbers: no plan is run
+    assert SimulationConfig.model_validate({}).flight.registration.standoff_m == 7.0

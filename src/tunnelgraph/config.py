@@ -278,8 +278,9 @@ class MeasurementUavConfig(Model):
 class RegistrationUavConfig(Model):
     standoff_m: Pos = Field(
         7.0,
-        description="hover distance behind the ring at the start of each cycle (m); at 80 deg "
-        "HFOV the walls of an 8.8 m tunnel enter the image from about 5.5 m",
+        description="hover distance behind the ring at the start of each cycle (m), or `auto`: "
+        "where `tunnelgraph plan` sees the ring whole; at 80 deg HFOV the walls of an 8.8 m "
+        "tunnel enter the image from about 5.5 m, its invert (3 deg pitch, 3.2 m up) from 7.8 m",
     )
     height_m: Pos = Field(3.2, description="hover height above the invert (m)")
     lateral_m: float = Field(0.0, description="lateral offset, left positive (m)")
@@ -298,7 +299,9 @@ class RegistrationUavConfig(Model):
 
 
 class FlightConfig(Model):
-    cycle_length_m: Pos = Field(6.0, description="distance flown per measurement cycle (m)")
+    cycle_length_m: Pos = Field(
+        6.0, description="distance flown per measurement cycle (m), or `auto` (tunnelgraph plan)"
+    )
     start_chainage_m: float = Field(0.0, description="ring chainage at the first frame (m)")
     mean_speed_mps: Pos = Field(0.1, description="mean speed of the measurement UAV (m/s)")
     handoff_s: Pos = Field(10.0, description="time the registration UAV takes to move up (s)")
@@ -334,7 +337,11 @@ class LandmarkConfig(Model):
     dictionary: str = Field("DICT_4X4_50", description="OpenCV ArUco dictionary name")
     size_m: Pos = Field(0.4, description="marker side length (m)")
     per_cycle: int = Field(2, ge=0, le=8, description="markers per cycle")
-    ahead_m: Pos = Field(6.5, description="chainage ahead of each registration hover point (m)")
+    ahead_m: Pos = Field(
+        6.5,
+        description="chainage ahead of each registration hover point (m), or `auto`: the middle "
+        "of the places `tunnelgraph plan` finds seen from both hover points of a hand-off",
+    )
     angles_deg: list[float] = Field(
         default_factory=lambda: [-15.0, 195.0],
         description="polar angles about the profile centre, cycled over the markers (deg)",
@@ -488,6 +495,25 @@ class SimulationConfig(Model):
     telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
     render: RenderConfig = Field(default_factory=RenderConfig, description="rendered frames")
     workers: int = Field(2, ge=1, le=64, description="processes for ray casting (same bytes)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _planned_flight(cls, data: Any) -> Any:
+        """`auto` for flight.registration.standoff_m, flight.cycle_length_m or
+        landmarks.ahead_m: the value `tunnelgraph plan` gives for this profile and camera
+        (`plan.planned_flight`), resolved here so that every stage sees numbers."""
+        if not isinstance(data, dict):
+            return data
+        from .plan import AUTO_KEYS, planned_flight
+
+        def get(d: Any, path: tuple[str, ...]) -> Any:
+            for k in path:
+                d = d.get(k) if isinstance(d, dict) else None
+            return d
+
+        if not any(get(data, k) == "auto" for k in AUTO_KEYS):
+            return data
+        return planned_flight(data)
 
     @model_validator(mode="after")
     def _check(self) -> SimulationConfig:

@@ -32,6 +32,7 @@ accuracy tolerance.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -351,3 +352,71 @@ def plan_document(plan: FlightPlan, inputs: PlanInputs, configured: list[str]) -
         },
         "configured_flight_warnings": configured,
     }
+
+
+AUTO_KEYS: tuple[tuple[str, ...], ...] = (
+    ("flight", "registration", "standoff_m"),
+    ("flight", "cycle_length_m"),
+    ("landmarks", "ahead_m"),
+)
+
+
+def planned_flight(data: dict) -> dict:  # type: ignore[type-arg]
+    """A raw `simulation` mapping with every `auto` of AUTO_KEYS replaced by the plan's value:
+    the standoff where the ring is first seen whole (rounded up to 0.1 m), the longest cycle the
+    depth tolerance and the landmarks allow from that standoff (rounded down to 0.1 m), the
+    landmarks' `ahead` in the middle of the places every configured angle is seen from both
+    hover points (0.1 m). Raises ValueError when the plan has no such flight."""
+    import copy
+
+    raw = copy.deepcopy(data)
+    auto = []
+    for path in AUTO_KEYS:
+        d: Any = raw
+        for k in path[:-1]:
+            d = d.get(k) if isinstance(d, dict) else None
+        if isinstance(d, dict) and d.get(path[-1]) == "auto":
+            auto.append(path)
+            del d[path[-1]]  # the placeholder: the field's default (not used by the plan)
+    sim = SimulationConfig.model_validate(raw)
+    inputs = inputs_from_config(sim)
+    plan = plan_flight(inputs)
+    if not np.isfinite(plan.standoff_min_m) or plan.cycle_length_m <= 0.1:
+        why = "; ".join(plan.warnings) or "no cycle fits"
+        raise ValueError(f"flight `auto`: tunnelgraph plan finds no flight ({why})")
+    fl = sim.flight
+    standoff = fl.registration.standoff_m
+    if ("flight", "registration", "standoff_m") in auto:
+        standoff = np.ceil(plan.standoff_min_m * 10 - 1e-9) / 10
+    cycle = fl.cycle_length_m
+    if ("flight", "cycle_length_m") in auto:
+        cycle = np.floor(min(plan.cycle_length_m, plan.standoff_max_m - standoff) * 10) / 10
+        if cycle < 0.1:
+            raise ValueError(
+                f"flight.cycle_length_m `auto`: a standoff of {standoff:.1f} m leaves no cycle "
+                f"within the plan's range {plan.standoff_min_m:.1f}-{plan.standoff_max_m:.1f} m"
+            )
+    ahead = sim.landmarks.ahead_m
+    if ("landmarks", "ahead_m") in auto:
+        zones = [landmark_zone(inputs, a, cycle) for a in inputs.marker_angles_deg]
+        lo = max(z.ahead_min_m for z in zones)
+        hi = min(z.ahead_max_m for z in zones)
+        if not (lo <= hi):
+            raise ValueError(
+                "landmarks.ahead_m `auto`: no place is seen from both hover points at every "
+                f"angle of landmarks.angles_deg with {cycle:.1f} m cycles"
+            )
+        ahead = round(0.5 * (lo + hi), 1)
+    out = copy.deepcopy(data)
+    out.setdefault("flight", {})
+    for path, value in (
+        (("flight", "registration", "standoff_m"), float(standoff)),
+        (("flight", "cycle_length_m"), float(cycle)),
+        (("landmarks", "ahead_m"), float(ahead)),
+    ):
+        if path in auto:
+            d = out
+            for k in path[:-1]:
+                d = d.setdefault(k, {})
+            d[path[-1]] = value
+    return out
