@@ -3,12 +3,17 @@ length, and the ablation of the graph's factor families.
 
     .venv/bin/python tools/bench_solve.py --survey runs/paper_model_tunnel/survey
                                           [--copies 1 10 33] [--quick]
+                                          [--variants chain+lm chunked+gn]
 
 The survey must have front-end measurements and ground truth (e.g. after `make demo`).
 Growth with length: the survey's measured cycles repeated end to end (`tile_input`: every
 measurement is relative, so copy k+1 hangs off copy k's last section, as at a hand-off; marker
 ids are renamed per copy, frames outside the cycles dropped). 1, 10 and 33 copies of the paper
-survey are ~30 m, 300 m and 1 km. Each length runs in its own process (peak RSS per length).
+survey are ~30 m, 300 m and 1 km. Each length and solver variant runs in its own process
+(peak RSS per run). Variants (`VARIANTS`): chain+lm = chained initial values and
+Levenberg-Marquardt (the defaults), chunked+gn = chunked initial values and Gauss-Newton with
+its LM fallback (`solve.graph.init`, `optimizer`); "final cost" is the full-rate graph's error
+at the solution, comparable between variants of one length.
 Accuracy is not evaluated on the tiled surveys (their truth is not a tunnel). The ablation
 switches one family at a time (`compare.ablation_variants`) and evaluates every variant.
 """
@@ -103,14 +108,25 @@ def tile_input(data: SolveInput, copies: int) -> SolveInput:
     return SolveInput(tiled, None, {}, tuple(cycles), handoff, odo, {}, lms)
 
 
-def length_run(survey_dir: str, copies: int) -> dict:  # type: ignore[type-arg]
-    """One tiled solve (run in a child process): timings, sizes, peak RSS."""
+# name -> solve.graph overrides
+VARIANTS: dict[str, dict[str, str]] = {
+    "chain+lm": {"init": "chain", "optimizer": "lm"},
+    "chunked+gn": {"init": "chunked", "optimizer": "gauss_newton"},
+    "chunked+lm": {"init": "chunked", "optimizer": "lm"},
+}
+
+
+def length_run(survey_dir: str, copies: int, variant: str = "chain+lm") -> dict:  # type: ignore[type-arg]
+    """One tiled solve (run in a child process): timings, sizes, peak RSS, final cost."""
     survey = load_survey(survey_dir)
     data = tile_input(load_solve_input(survey), copies)
+    cfg = Config().solve.graph.model_copy(update=VARIANTS[variant])
     t0 = time.perf_counter()
-    sol, _, total = solve("graph", data, None, Config().solve.graph, survey.fps)
+    sol, _, total = solve("graph", data, None, cfg, survey.fps)
     i = sol.info
+    init = i.get("init") or {}
     return {
+        "variant": variant,
         "copies": copies,
         "cycles": len(data.cycles),
         "frames": int(sol.frames.size),
@@ -119,7 +135,12 @@ def length_run(survey_dir: str, copies: int) -> dict:  # type: ignore[type-arg]
         "build": i["seconds_build"],
         "optimise": i["seconds_optimize"],
         "iterations": i["iterations"],
+        "optimizer": i.get("optimizer", "lm"),
+        "init": init.get("seconds", 0.0),  # type: ignore[union-attr]
+        "init_iterations": sum(init.get("iterations", [])),  # type: ignore[union-attr]
+        "error_final": i["error_final"],
         "marginals": i["seconds_marginals"],
+        "sigma_sections": i.get("marginal_sections", 0),
         "calibration": i.get("calibration_seconds", 0.0),
         "total": round(total, 2),
         "wall": round(time.perf_counter() - t0, 2),
@@ -133,33 +154,45 @@ def main() -> None:
     ap.add_argument("--survey", required=True)
     ap.add_argument("--copies", type=int, nargs="+", default=[1, 10, 33])
     ap.add_argument("--quick", action="store_true", help="skip the ablation")
+    ap.add_argument(
+        "--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS), metavar="V"
+    )
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # child process: one length
+    ap.add_argument("--variant", default="chain+lm", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one is not None:
-        print(json.dumps(length_run(args.survey, args.one)))
+        print(json.dumps(length_run(args.survey, args.one, args.variant)))
         return
     survey = load_survey(args.survey)
     length = float(survey.cycles[-1].index) * 6.0
 
     print("## Graph cost versus survey length (the survey's cycles repeated)\n")
     print(
-        "| copies | ~length m | cycles | frames | variables | factors | calibration stage s | "
-        "build s | optimise s | iterations | marginals s | total s | peak RSS MB |"
+        "| copies | ~length m | variant | cycles | frames | variables | factors | calibration "
+        "stage s | build s | init s (iterations) | optimise s | iterations | optimiser | "
+        "marginals s (sections with sigma) | total s | peak RSS MB | final cost |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for k in args.copies:
-        cmd = [sys.executable, __file__, "--survey", args.survey, "--one", str(k)]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if out.returncode != 0:
-            print(f"| {k} | failed: {out.stderr.strip().splitlines()[-1:]} |")
-            continue
-        r = json.loads(out.stdout.strip().splitlines()[-1])
-        print(
-            f"| {k} | {k * length:.0f} | {r['cycles']} | {r['frames']} | {r['variables']} | "
-            f"{r['factors']} | {r['calibration']:.1f} | {r['build']:.1f} | {r['optimise']:.1f} | "
-            f"{r['iterations']} | {r['marginals']:.1f} | {r['total']:.1f} | {r['rss_mb']} |",
-            flush=True,
-        )
+        for v in args.variants:
+            cmd = [sys.executable, __file__, "--survey", args.survey, "--one", str(k)]
+            out = subprocess.run(
+                [*cmd, "--variant", v], capture_output=True, text=True, check=False
+            )
+            if out.returncode != 0:
+                tail = out.stderr.strip().splitlines()[-1:]
+                print(f"| {k} | {k * length:.0f} | {v} | failed (exit {out.returncode}): {tail} |")
+                continue
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            print(
+                f"| {k} | {k * length:.0f} | {v} | {r['cycles']} | {r['frames']} | "
+                f"{r['variables']} | {r['factors']} | {r['calibration']:.1f} | {r['build']:.1f} | "
+                f"{r['init']:.1f} ({r['init_iterations']}) | {r['optimise']:.1f} | "
+                f"{r['iterations']} | {r['optimizer']} | {r['marginals']:.1f} "
+                f"({r['sigma_sections']}) | "
+                f"{r['total']:.1f} | {r['rss_mb']} | {r['error_final']:.7g} |",
+                flush=True,
+            )
     if args.quick:
         return
 

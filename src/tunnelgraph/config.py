@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from .errors import ConfigError
 
@@ -938,13 +945,57 @@ class GraphConfig(Model):
     robust: RobustConfig = Field(default_factory=RobustConfig)
     noise: NoiseModelConfig = Field(default_factory=NoiseModelConfig)
     frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
-    max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")
+    max_iterations: int = Field(
+        100, ge=1, description="optimiser iterations (Gauss-Newton and its LM fallback together)"
+    )
     relative_tolerance: Pos = Field(
         1e-4,
         description="stop on this relative error decrease (1e-4: final cost within 0.01 % of "
         "1e-6's on the paper survey, in 7 instead of 11 iterations)",
     )
-    marginals: bool = Field(True, description="compute every section's marginal covariance")
+    optimizer: Literal["lm", "gauss_newton"] = Field(
+        "lm",
+        description="lm: Levenberg-Marquardt; gauss_newton: undamped steps driven one at a "
+        "time, falling back to LM from the last good values when a step raises the error or "
+        "the linear system is indeterminant (robust.loss gnc always runs GTSAM's GncLM)",
+    )
+    init: Literal["chain", "chunked"] = Field(
+        "chunked",
+        description="initial values: chain = the registrations chained cycle to cycle (eq. 1, "
+        "3; the joints' rotation error accumulates along the survey); chunked = each run of "
+        "`chunk_cycles` cycles solved alone from the chained values and attached rigidly to "
+        "the previous run at their shared cycle (backend/graph/chunked.py; the same as chain "
+        "up to `chunk_cycles` cycles; 300 m tiled: 3 instead of 24 LM iterations)",
+    )
+    chunk_cycles: int = Field(
+        5,
+        ge=2,
+        description="cycles per chunk of init: chunked (consecutive chunks share one cycle; "
+        "5 = the paper survey's length, whose chained solve converges in 7 iterations)",
+    )
+    chunk_tolerance: Pos = Field(
+        1e-2,
+        description="a chunk's solve stops on this relative error decrease (init: chunked; "
+        "only initial values: the global pass then converges to `relative_tolerance`)",
+    )
+    marginals: Literal["all", "keyframes", "checkpoints", "none"] = Field(
+        "all",
+        description="marginal covariances computed: all = every section; keyframes = every "
+        "`marginals_every`-th section of each cycle plus its first and last; checkpoints = "
+        "the sections in which a checkpoint marker was detected; none = no marginals (no "
+        "sigma is written). The sections left out get NaN covariances; the marker corners' "
+        "marginals come with every mode but none (true / false: all / none)",
+    )
+    marginals_every: int = Field(
+        10, ge=1, description="section step of marginals: keyframes (sections ~3 mm apart)"
+    )
+
+    @field_validator("marginals", mode="before")
+    @classmethod
+    def _marginals_bool(cls, v: Any) -> Any:
+        if isinstance(v, bool):  # the former switch: true = every section, false = none
+            return "all" if v else "none"
+        return v
 
     @model_validator(mode="after")
     def _check(self) -> GraphConfig:

@@ -5,14 +5,17 @@
       solution.yaml          method, registration variant, per-joint corrections, timings
       poses.npz              frames (K,), poses (K, 4, 4) Q_1 <- P, cycle_poses (C, 4, 4),
                              graph only: covariances (K, 6, 6) marginals [rot rad, trans m],
-                             right perturbation, and their 1-sigma `sigmas` (K, 6)
+                             right perturbation, and their 1-sigma `sigmas` (K, 6); NaN for
+                             the sections solve.graph.marginals left out (keyframes,
+                             checkpoints), both absent with marginals none
       poses.tum              the same poses as TUM text: time tx ty tz qx qy qz qw
       cloud.ply              merged cloud in Q_1 (binary PLY: x y z, cycle, section, frame, time,
                              [intensity], [extra dimensions])
       cloud.las              the same cloud as LAS 1.4 (format 6 + WKT CRS + extra bytes;
                              io/exports.py)
       cloud.e57              the same cloud as E57 (xyz, timeStamp, [intensity]; io/exports.py)
-      poses.csv              the poses with their 1-sigma marginals (graph) [and extra columns],
+      poses.csv              the poses with their 1-sigma marginals (graph; `nan` where no
+                             marginal was computed, empty without any) [and extra columns],
                              io/exports.py
       landmarks.csv          marker corners in Q_1 (id, corner, x, y, z, 1-sigma per axis),
                              also in poses.npz (landmark_*), when the solution has them

@@ -5,15 +5,29 @@ and scale, odometry scales) is estimated on a graph of every `calibration.stride
 the first `calibration.cycles` cycles, whose registration and odometry factors are custom
 (Python callbacks, ~100x slower than native); then the registrations and the odometry are
 corrected and the full-rate graph is solved with native factors only. Each stage is
-`build` -> `optimize` -> `marginals` -> `to_solution`.
+`build` -> (`chunked_init`) -> `optimize` -> `marginals` -> `to_solution`.
+
+Optimisers (`solve.graph.optimizer`): Levenberg-Marquardt, or Gauss-Newton driven one
+`iterate()` at a time (`gauss_newton`): GTSAM's own `GaussNewtonOptimizer.optimize()` treats a
+rise in error as convergence (`checkConvergence`: absolute decrease <= tolerance) and returns
+the raised values, so the loop here keeps the last good values and hands them to LM when a step
+raises the error or the linear system is indeterminant. Robust M-estimators (Huber, ...) live in
+the factors' noise models and are re-weighted at every linearisation by either optimiser.
+
+Memory and stack: the optimiser (and its Bayes tree) is freed before `Marginals` builds its own;
+`solve_graph` runs in a thread whose stack grows with the number of variables (`with_stack`):
+GTSAM's elimination and Bayes-tree code recurse along the tree's depth, and a 200k-variable
+pose chain overflowed the default 8 MB stack (measured: a 100k chain needs 8-12 MB).
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from dataclasses import dataclass, replace
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,6 +61,12 @@ from .variance import KindStats
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
+T = TypeVar("T")
+
+# stack of the solve thread: 512 B per variable (~5x the ~100 B per elimination-tree level a
+# pose chain needed), at least 64 MiB; virtual memory only until touched
+STACK_BYTES_PER_VARIABLE = 512
+STACK_MIN_BYTES = 64 << 20
 
 
 def solved_frames(
@@ -102,6 +122,7 @@ class Built:
     first: int  # the gauge frame (first solved frame of cycle 1)
     kinds: list[str]  # the kind of every factor, in graph order
     seconds: float
+    init: dict[str, object] = field(default_factory=dict)  # how `values` were made (chunked)
 
     @property
     def counts(self) -> Counts:
@@ -148,43 +169,157 @@ def build(
 
 @dataclass(frozen=True)
 class Optimized:
+    """An optimiser's result: the solved values, iterations, the cost before and after."""
+
     result: Any  # gtsam.Values
-    iterations: int  # LM iterations (-1 with GNC: GncLMOptimizer does not report them)
+    iterations: int  # optimiser iterations (-1 with GNC: GncLMOptimizer does not report them)
     error_initial: float
     error_final: float
     seconds: float
     weights: Array | None = None  # GNC: every factor's final weight, in graph order
+    path: str = "lm"  # "lm", "gauss_newton", "gauss_newton+lm" (the fallback taken), "gnc"
 
 
-def optimize(b: Built, cfg: GraphConfig, initial: Any = None) -> Optimized:
-    """Levenberg-Marquardt on the built graph (the calibration variables eliminated last),
-    from its own initial values or from `initial` (Values with the same keys); with
-    `robust.loss: gnc` inside GTSAM's graduated non-convexity (`_optimize_gnc`)."""
+def _lm_params(cfg: GraphConfig, ordering: Any, max_iterations: int | None = None) -> Any:
     import gtsam
 
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(cfg.max_iterations)
+    params.setMaxIterations(max_iterations or cfg.max_iterations)
     params.setRelativeErrorTol(cfg.relative_tolerance)
-    if b.ctx.calibrating:  # the calibration touches every registration: eliminate it last (it
-        # did not change the measured cost, 20.9 s against 18.5 s for 15 cycles; kept as the
-        # natural order for a global variable)
-        k = b.ctx.keys
-        last = [k.bias, k.scale, *k.odometry_scale.values()]
-        params.setOrdering(gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(b.graph, last))
+    if ordering is not None:
+        params.setOrdering(ordering)
+    return params
+
+
+def _ordering(b: Built) -> Any:
+    """The calibration variables eliminated last (None without them): they touch every
+    registration (it did not change the measured cost, 20.9 s against 18.5 s for 15 cycles;
+    kept as the natural order for a global variable)."""
+    import gtsam
+
+    if not b.ctx.calibrating:
+        return None
+    k = b.ctx.keys
+    last = [k.bias, k.scale, *k.odometry_scale.values()]
+    return gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(b.graph, last)
+
+
+def levenberg_marquardt(
+    graph: Any, start: Any, cfg: GraphConfig, ordering: Any = None, max_iterations: int = 0
+) -> tuple[Any, int]:
+    """(solved Values, iterations) of GTSAM's Levenberg-Marquardt from `start`; the optimiser
+    is freed before returning (the values are copied out of it)."""
+    import gtsam
+
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, start, _lm_params(cfg, ordering, max_iterations))
+    result = gtsam.Values(opt.optimize())
+    its = int(opt.iterations())
+    del opt
+    return result, its
+
+
+def gauss_newton(
+    graph: Any, start: Any, cfg: GraphConfig, ordering: Any = None
+) -> tuple[Any, int, str]:
+    """(solved Values, iterations, path) of undamped Gauss-Newton steps from `start`, one
+    `iterate()` at a time, stopping like LM (relative decrease <= `relative_tolerance`, or an
+    absolute decrease <= LM's absolute tolerance). A step that raises the error (beyond the
+    relative tolerance) or meets an indeterminant linear system hands the last good values to
+    LM for the remaining iterations: path "gauss_newton+lm"; else "gauss_newton"."""
+    import gtsam
+
+    params = gtsam.GaussNewtonParams()
+    if ordering is not None:
+        params.setOrdering(ordering)
+    abs_tol = gtsam.LevenbergMarquardtParams().getAbsoluteErrorTol()
+    rel_tol = cfg.relative_tolerance
+    opt = gtsam.GaussNewtonOptimizer(graph, start, params)
+    best, err = start, float(graph.error(start))
+    its, fallback = 0, ""
+    while its < cfg.max_iterations:
+        try:
+            opt.iterate()
+        except RuntimeError as exc:  # IndeterminantLinearSystemException
+            fallback = f"indeterminant linear system ({str(exc).strip().splitlines()[0]})"
+            break
+        its += 1
+        new = float(opt.error())
+        log.debug("gauss-newton iteration %d: error %.9g", its, new)
+        if not np.isfinite(new) or new > err * (1.0 + rel_tol):
+            fallback = f"error rose from {err:.6g} to {new:.6g}"
+            break
+        if new > err:  # a rise within the tolerance: converged at the last good values
+            break
+        best = gtsam.Values(opt.values())  # a copy: iterate() replaces the optimiser's state
+        decrease, err = err - new, new
+        if decrease <= abs_tol or decrease <= rel_tol * (err + decrease):
+            break
+    del opt
+    if not fallback:
+        return best, its, "gauss_newton"
+    log.info("gauss-newton: %s after %d iterations; Levenberg-Marquardt from there", fallback, its)
+    result, more = levenberg_marquardt(graph, best, cfg, ordering, max(1, cfg.max_iterations - its))
+    return result, its + more, "gauss_newton+lm"
+
+
+def run_optimizer(
+    graph: Any, start: Any, cfg: GraphConfig, ordering: Any = None
+) -> tuple[Any, int, str]:
+    """(solved Values, iterations, path) of the configured optimiser (`cfg.optimizer`, without
+    GNC) on any graph from `start`."""
+    if cfg.optimizer == "gauss_newton":
+        return gauss_newton(graph, start, cfg, ordering)
+    result, its = levenberg_marquardt(graph, start, cfg, ordering)
+    return result, its, "lm"
+
+
+def optimize(b: Built, cfg: GraphConfig, initial: Any = None) -> Optimized:
+    """The configured optimiser (`run_optimizer`: LM, or Gauss-Newton with an LM fallback) on
+    the built graph (the calibration variables eliminated last), from its own initial values
+    or from `initial` (Values with the same keys); with `robust.loss: gnc` inside GTSAM's
+    graduated non-convexity (`_optimize_gnc`, always LM)."""
+    ordering = _ordering(b)
     start = b.values if initial is None else initial
     if cfg.robust.loss == "gnc":
-        return _optimize_gnc(b, cfg, params, start)
-    opt = gtsam.LevenbergMarquardtOptimizer(b.graph, start, params)
+        return _optimize_gnc(b, cfg, _lm_params(cfg, ordering), start)
     t1 = time.perf_counter()
-    result = opt.optimize()
+    result, its, path = run_optimizer(b.graph, start, cfg, ordering)
     seconds = time.perf_counter() - t1
     return Optimized(
         result,
-        int(opt.iterations()),
+        its,
         float(b.graph.error(start)),
         float(b.graph.error(result)),
         seconds,
+        path=path,
     )
+
+
+def chunked_init(b: Built, cfg: GraphConfig) -> Built:
+    """The built graph with chunked initial values (`chunked.py`) when `cfg.init` is
+    "chunked" and the survey has more than `chunk_cycles` cycles; unchanged otherwise (and
+    for graphs with calibration variables, whose stage is bounded in length)."""
+    if cfg.init != "chunked" or b.ctx.calibrating or len(b.ctx.data.cycles) <= cfg.chunk_cycles:
+        return b
+    from .chunked import chunked_values
+
+    loose = cfg.model_copy(update={"relative_tolerance": cfg.chunk_tolerance})
+
+    def solve_chunk(graph: Any, start: Any) -> tuple[Any, int]:
+        result, its, _ = run_optimizer(graph, start, loose)
+        return result, its
+
+    values, record = chunked_values(
+        b.graph, b.values, b.kinds, b.ctx.frames, b.ctx.data.cycles, cfg.chunk_cycles, solve_chunk
+    )
+    log.info(
+        "graph: chunked initial values, %d chunks of %d cycles in %.1f s (%d iterations)",
+        record["chunks"],
+        cfg.chunk_cycles,
+        record["seconds"],
+        sum(record["iterations"]),
+    )
+    return replace(b, values=values, init=record)
 
 
 def gnc_known_inliers(kinds: list[str], reject: list[str]) -> list[int]:
@@ -209,12 +344,13 @@ def _optimize_gnc(b: Built, cfg: GraphConfig, lm: Any, start: Any) -> Optimized:
     opt = gtsam.GncLMOptimizer(b.graph, start, params)
     opt.setInlierCostThresholdsAtProbability(g.probability)
     t1 = time.perf_counter()
-    result = opt.optimize()
+    result = gtsam.Values(opt.optimize())
     seconds = time.perf_counter() - t1
     weights = np.asarray(opt.getWeights(), float)
+    del opt  # its Bayes tree, before the marginals build their own
     kept = _inlier_graph(b.graph, weights)
     return Optimized(
-        result, -1, float(kept.error(start)), float(kept.error(result)), seconds, weights
+        result, -1, float(kept.error(start)), float(kept.error(result)), seconds, weights, "gnc"
     )
 
 
@@ -281,14 +417,57 @@ def marginals(
 ) -> tuple[Array, Array]:
     """Marginal covariances (K, 6, 6) of X(frames): world <- P, right perturbation; also
     Q_1 <- P, since world = Q_1; and (M, 3, 3) of the Point3 variables `points` (m^2, world
-    axes), from the same factorisation (16 marker corners add ~nothing to its cost)."""
+    axes), from the same factorisation (16 marker corners add ~nothing to its cost).
+    RuntimeError when GTSAM's Cholesky finds the system indeterminant."""
     import gtsam
     from gtsam.symbol_shorthand import X as Xk
 
     marg = gtsam.Marginals(b.graph, o.result)
-    poses = np.stack([marg.marginalCovariance(Xk(int(i))) for i in frames])
+    poses = [marg.marginalCovariance(Xk(int(i))) for i in frames]
     pts = [marg.marginalCovariance(k) for k in points or []]
-    return poses, np.stack(pts) if pts else np.zeros((0, 3, 3))
+    del marg  # its Bayes tree, freed in this (large-stack) thread
+    return (
+        np.stack(poses) if poses else np.zeros((0, 6, 6)),
+        np.stack(pts) if pts else np.zeros((0, 3, 3)),
+    )
+
+
+def marginal_frames(
+    b: Built, cfg: GraphConfig, checkpoint_frames: NDArray[np.int64] | None = None
+) -> NDArray[np.int64]:
+    """The sections whose marginals `cfg.marginals` asks for (ascending, a subset of
+    `sections(b)`): all; keyframes = every `marginals_every`-th solved section of each cycle
+    plus its first and last; checkpoints = the sections among `checkpoint_frames` (the frames
+    in which a checkpoint marker was detected; none when not given); none = empty."""
+    sec = sections(b)
+    mode = cfg.marginals
+    if mode == "all":
+        return sec
+    if mode == "keyframes":
+        keep = []
+        for c in b.ctx.data.cycles:
+            s = b.ctx.in_cycle(c)
+            if s.size:
+                keep += [s[:: cfg.marginals_every], s[[0, -1]]]
+        return np.unique(np.concatenate(keep)).astype(np.int64) if keep else sec[:0]
+    if mode == "checkpoints":
+        if checkpoint_frames is None:
+            log.warning(
+                "marginals: checkpoints asked but no checkpoint detections given: no section "
+                "gets a marginal (the marker corners still do)"
+            )
+            return sec[:0]
+        return np.intersect1d(sec, np.asarray(checkpoint_frames, np.int64))
+    return sec[:0]
+
+
+def section_covariances(b: Built, picked: NDArray[np.int64], covs: Array) -> Array:
+    """(K, 6, 6) covariances of every section of `sections(b)`: `covs` at the `picked`
+    sections, NaN at the others (no marginal computed there)."""
+    sec = sections(b)
+    out = np.full((sec.size, 6, 6), np.nan)
+    out[np.searchsorted(sec, picked)] = covs
+    return out
 
 
 def landmark_estimate(values: Any, q1_w: Array, covs: Array | None) -> LandmarkEstimate | None:
@@ -354,7 +533,11 @@ def to_solution(
         "seconds_build": round(b.seconds, 3),
         "seconds_optimize": round(o.seconds, 3),
         "seconds_marginals": round(seconds_marginals, 3),
+        "optimizer": o.path,
+        "marginal_sections": 0 if covs is None else int(np.isfinite(covs[:, 0, 0]).sum()),
     }
+    if b.init:
+        info["init"] = b.init
     log.info(
         "graph: %d variables, %s; error %.4g -> %.4g in %d iterations (%.1f s build, %.1f s "
         "optimise, %.1f s marginals)",
@@ -504,10 +687,16 @@ def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
     return {k: round(float(v), 3) for k, v in out.items()}
 
 
-def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
-    """One graph: build, optimise, the noise model estimated (with `cfg.noise.estimate`, not
-    in the calibration stage), marginals (with `cfg.marginals`), solution."""
-    full = build(data, cfg, fps)
+def solve_stage(
+    data: GraphInput,
+    cfg: GraphConfig,
+    fps: float,
+    checkpoint_frames: NDArray[np.int64] | None = None,
+) -> Solution:
+    """One graph: build, initial values (`cfg.init`), optimise, the noise model estimated
+    (with `cfg.noise.estimate`, not in the calibration stage), marginals (`cfg.marginals`:
+    `marginal_frames`, NaN for the sections left out, None with none), solution."""
+    full = chunked_init(build(data, cfg, fps), cfg)
     o = optimize(full, cfg)
     gnc = gnc_record(full, o)
     b = inliers(full, o)
@@ -516,17 +705,9 @@ def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
     if cfg.noise.estimate and not b.ctx.calibrating:
         b, o, noise, stats = estimate_noise(data, cfg, fps, b, o)
     covs, corner_covs, t_marg = None, None, 0.0
-    if cfg.marginals:
+    if cfg.marginals != "none":
         t2 = time.perf_counter()
-        points = corner_keys(o.result)
-        try:
-            covs, corner_covs = marginals(b, o, sections(b), points)
-        except RuntimeError as exc:
-            if b is full:
-                raise
-            # GNC dropped every view of some variable: its marginal is the full graph's
-            log.warning("marginals of GNC's inliers failed (%s); from every factor instead", exc)
-            covs, corner_covs = marginals(full, o, sections(full), points)
+        covs, corner_covs = stage_marginals(full, b, o, cfg, checkpoint_frames)
         t_marg = time.perf_counter() - t2
     sol = to_solution(b, o, covs, t_marg, corner_covs)
     if o.weights is not None:
@@ -543,6 +724,33 @@ def solve_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> Solution:
         }
         sol = replace(sol, info=info)
     return sol
+
+
+def stage_marginals(
+    full: Built,
+    b: Built,
+    o: Optimized,
+    cfg: GraphConfig,
+    checkpoint_frames: NDArray[np.int64] | None,
+) -> tuple[Array | None, Array | None]:
+    """(section covariances (K, 6, 6) with NaN where not asked, corner covariances) of the
+    solution `o` on `b` (GNC's inliers of `full`, or `full` itself): when they fail on the
+    inliers (GNC dropped every view of some variable), from every factor; when they fail on
+    every factor (GTSAM's Cholesky finds the system indeterminant at the solution), None, None
+    with a warning: no sigma is written rather than the solve lost."""
+    points = corner_keys(o.result)
+    for g in (b, full) if b is not full else (full,):
+        picked = marginal_frames(g, cfg, checkpoint_frames)
+        try:
+            covs, corner_covs = marginals(g, o, picked, points)
+            return section_covariances(g, picked, covs), corner_covs
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+            if g is not full:
+                log.warning("marginals of GNC's inliers failed (%s); from every factor", first)
+            else:
+                log.warning("marginals failed (%s): no sigma is written", first)
+    return None, None
 
 
 def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
@@ -588,14 +796,67 @@ def screen_registrations(
     return replace(data, res=replace(data.res, qTp_cov=cov)), rejected
 
 
-def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 30.0) -> Solution:
+def stack_bytes(data: GraphInput) -> int:
+    """Stack size (bytes) of the solve thread for a survey: `STACK_BYTES_PER_VARIABLE` per
+    variable of the full-rate graph (two poses per frame, four corners per marker), at least
+    `STACK_MIN_BYTES`, in whole MiB."""
+    markers = 0 if data.landmarks is None else int(np.unique(data.landmarks.id).size)
+    variables = 2 * int(data.res.ok.size) + 4 * markers + 16
+    need = max(STACK_MIN_BYTES, STACK_BYTES_PER_VARIABLE * variables)
+    return int(-(-need // (1 << 20)) << 20)
+
+
+def with_stack(fn: Callable[[], T], size: int) -> T:
+    """fn() run in a new thread with a `size`-byte stack (its result returned, its exception
+    raised here): GTSAM recurses along the elimination tree, deeper than the main thread's
+    8 MB allow for long surveys."""
+    out: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # re-raised in the caller's thread
+            out["error"] = exc
+
+    old = threading.stack_size()
+    threading.stack_size(size)
+    try:
+        worker = threading.Thread(target=target, name="tunnelgraph-graph-solve")
+        worker.start()
+    finally:
+        threading.stack_size(old)
+    worker.join()
+    if "error" in out:
+        raise out["error"]
+    return out["value"]  # type: ignore[no-any-return]
+
+
+def solve_graph(
+    data: GraphInput,
+    cfg: GraphConfig | None = None,
+    fps: float = 30.0,
+    checkpoint_frames: NDArray[np.int64] | None = None,
+) -> Solution:
     """Build and solve the graph; poses of the cycles' sections in Q_1 (= the gauge frame),
-    in two stages when calibrating (module doc)."""
+    in two stages when calibrating (module doc), in a thread with a stack for the survey's
+    size (`with_stack`). checkpoint_frames: the frames in which a checkpoint marker was
+    detected (for `marginals: checkpoints`)."""
     cfg = cfg or GraphConfig()
+    return with_stack(lambda: _solve_graph(data, cfg, fps, checkpoint_frames), stack_bytes(data))
+
+
+def _solve_graph(
+    data: GraphInput,
+    cfg: GraphConfig,
+    fps: float,
+    checkpoint_frames: NDArray[np.int64] | None,
+) -> Solution:
     if not cfg.calibrating:
-        return solve_stage(data, cfg, fps)
+        return solve_stage(data, cfg, fps, checkpoint_frames)
     t0 = time.perf_counter()
-    stage1 = cfg.model_copy(update={"frame_stride": cfg.calibration.stride, "marginals": False})
+    stage1 = cfg.model_copy(
+        update={"frame_stride": cfg.calibration.stride, "marginals": "none", "init": "chain"}
+    )
     # the calibration is constant over a survey: estimate it on its first cycles, so this
     # stage's cost does not grow with the survey (measured: Python callbacks inside GTSAM's
     # optimiser cost superlinearly, 2.0 s for 5 cycles, 18.5 s for 15)
@@ -619,7 +880,7 @@ def solve_graph(data: GraphInput, cfg: GraphConfig | None = None, fps: float = 3
     stage2 = cfg
     for f in CALIBRATION_FAMILIES:
         stage2 = stage2.toggled(f, False)
-    sol = solve_stage(replace(data, res=fixed, odometry=odo), stage2, fps)
+    sol = solve_stage(replace(data, res=fixed, odometry=odo), stage2, fps, checkpoint_frames)
     info = dict(sol.info)
     info["calibration_seconds"] = round(t_cal, 3)
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
