@@ -466,6 +466,7 @@ class SolveInput:
     odometry: dict[str, Odometry] = field(default_factory=dict)  # telemetry priors per UAV
     gravity: dict[str, Gravity] = field(default_factory=dict)
     landmarks: LandmarkRays | None = None
+    checkpoint_frames: NDArray[np.int64] | None = None  # frames with a checkpoint detection
 
     def registrations(self, variant: str) -> FrontendResult:
         """The raw or the landmark-stabilised registrations ("raw" / "stab")."""

@@ -235,8 +235,17 @@ def load_solve_input(survey: Survey) -> SolveInput:
         float(survey.landmark_size),
         0.5 / float(cam.fx),  # ArUco sub-pixel corners: ~0.3 px measured, 0.5 px assumed
     )
+    ck = survey.checkpoints
     return SolveInput(
-        raw, stab, windows, survey.cycles, survey.frames.handoff, odometry, gravity, landmarks
+        raw,
+        stab,
+        windows,
+        survey.cycles,
+        survey.frames.handoff,
+        odometry,
+        gravity,
+        landmarks,
+        None if ck is None else np.unique(ck.frame).astype(np.int64),
     )
 
 

@@ -92,3 +92,29 @@ def test_the_result_folder_writes_what_the_mode_computed(data, tmp_path, mode):
         assert (f == ["nan"] * 6) == (not have[k]), (k, f)
     back = load_solution(tmp_path)
     assert np.array_equal(np.isnan(back.covariances), np.isnan(sol.covariances))
+
+
+@pytest.mark.slow  # the sample survey's front-end (sample_measured) and two graph solves
+@pytest.mark.parametrize("mode", ["checkpoints", "keyframes"])
+def test_modes_through_the_pipeline(sample_measured, tmp_path, mode):
+    """`solve` on the sample survey: with `checkpoints` the σ rows are exactly the sections in
+    whose frames a checkpoint marker was detected (frames.npz ck_frame); with `keyframes` a
+    subset; NEES and coverage in metrics.json come from the sections that have σ."""
+    import json
+
+    from tunnelgraph.cli import main
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"solve: {{graph: {{marginals: {mode}}}}}\n")
+    out = tmp_path / "graph"
+    argv = ["solve", str(cfg), "--survey", str(sample_measured), "--method", "graph", "-q"]
+    assert main([*argv, "--out", str(out)]) == 0
+    sol = load_solution(out)
+    has = finite_frames(sol)
+    if mode == "checkpoints":
+        ck = set(np.unique(np.load(sample_measured / "frames.npz")["ck_frame"]).tolist())
+        assert has == ck & set(sol.frames.tolist()) and has
+    else:
+        assert 0 < len(has) < 0.2 * sol.frames.size
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["nees"]["n"] == len(has) and m["nees"]["mean"] is not None

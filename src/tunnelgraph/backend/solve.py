@@ -46,7 +46,7 @@ def solve(
     elif method == "graph":
         handoff = data.handoff if data.handoff is not None else np.zeros(res.ok.size, bool)
         gi = GraphInput(res, data.cycles, handoff, data.odometry, data.gravity, data.landmarks)
-        sol = solve_graph(gi, graph_config, fps)
+        sol = solve_graph(gi, graph_config, fps, data.checkpoint_frames)
     else:
         sol = solve_sequential(res, data.windows.get(variant, ()), data.cycles, cfg)
     return sol, variant, time.perf_counter() - t0

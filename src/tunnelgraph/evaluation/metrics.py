@@ -527,9 +527,12 @@ def evaluate(
         "nees": {"mean": None, "median": None, "dof": 6, "n": 0, "position_mean": None},
         "solve_seconds": solve_seconds,
     }
-    if sol.covariances is not None and sol.frames.size:
-        xi = tangent_errors(est, truth.wTp[sol.frames])
-        full, pos = nees(xi, sol.covariances)
+    has = (
+        np.isfinite(sol.covariances).all(axis=(1, 2)) if sol.covariances is not None else None
+    )  # solve.graph.marginals keyframes / checkpoints: NaN where none was computed
+    if has is not None and has.any():
+        xi = tangent_errors(est[has], truth.wTp[sol.frames[has]])
+        full, pos = nees(xi, sol.covariances[has])
         metrics["nees"] = {
             "mean": float(full.mean()),
             "median": float(np.median(full)),
@@ -538,7 +541,7 @@ def evaluate(
             "position_mean": float(pos.mean()),
         }
         metrics["coverage"] = {
-            **coverage(xi, sol.covariances),
+            **coverage(xi, sol.covariances[has]),
             "expected": [0.683, 0.954, 0.997],
         }
     return metrics, pe
