@@ -527,12 +527,12 @@ def evaluate(
         "nees": {"mean": None, "median": None, "dof": 6, "n": 0, "position_mean": None},
         "solve_seconds": solve_seconds,
     }
-    has = (
-        np.isfinite(sol.covariances).all(axis=(1, 2)) if sol.covariances is not None else None
-    )  # solve.graph.marginals keyframes / checkpoints: NaN where none was computed
-    if has is not None and has.any():
+    cov = sol.covariances
+    # solve.graph.marginals keyframes / checkpoints: NaN where none was computed
+    has = np.isfinite(cov).all(axis=(1, 2)) if cov is not None else np.zeros(0, bool)
+    if cov is not None and has.any():
         xi = tangent_errors(est[has], truth.wTp[sol.frames[has]])
-        full, pos = nees(xi, sol.covariances[has])
+        full, pos = nees(xi, cov[has])
         metrics["nees"] = {
             "mean": float(full.mean()),
             "median": float(np.median(full)),
@@ -541,7 +541,7 @@ def evaluate(
             "position_mean": float(pos.mean()),
         }
         metrics["coverage"] = {
-            **coverage(xi, sol.covariances[has]),
+            **coverage(xi, cov[has]),
             "expected": [0.683, 0.954, 0.997],
         }
     return metrics, pe
