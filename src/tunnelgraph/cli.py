@@ -297,6 +297,38 @@ def _cmd_dump_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_survey_init(args: argparse.Namespace) -> int:
+    from .config import SurveyInitConfig
+    from .survey_init.build import InitRequest, check_inputs, init_survey, summary_lines
+
+    cfg = SurveyInitConfig()
+    if args.sync_search is not None:
+        cfg = cfg.model_copy(update={"sync_search_s": tuple(args.sync_search)})
+    out = Path(args.out)
+    logs = {
+        k: Path(v)
+        for k, v in (("measurement", args.measurement_log), ("registration", args.registration_log))
+        if v is not None
+    }
+    req = InitRequest(
+        media={"measurement": Path(args.measurement), "registration": Path(args.registration)},
+        calibration={
+            "measurement": Path(args.measurement_calibration),
+            "registration": Path(args.registration_calibration),
+        },
+        rig=Path(args.rig),
+        out=out,
+        logs=logs,
+        boundaries=None if args.boundaries is None else Path(args.boundaries),
+        fps=args.fps,
+        link_media=not args.copy_media,
+        force=args.force,
+    )
+    result = init_survey(req, cfg, check_inputs(req))
+    print("\n".join(summary_lines(result)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="tunnelgraph",
@@ -444,6 +476,63 @@ def build_parser() -> argparse.ArgumentParser:
     df.add_argument("--out", required=True, help="folder to write")
     df.add_argument("--threshold-mm", type=float, default=10.0, help="change regions beyond")
     df.set_defaults(func=_cmd_diff)
+
+    sv = sub.add_parser(
+        "survey",
+        parents=[common],
+        help="build a survey folder from your own recordings (survey init)",
+        description="Survey folders from a surveyor's recordings.",
+    )
+    svs = sv.add_subparsers(dest="survey_verb", required=True, metavar="SUBVERB")
+    si = svs.add_parser(
+        "init",
+        parents=[common],
+        help="a survey folder from two cameras' frames, calibrations, a rig file and logs",
+        description="Pair the two cameras' frames (the laser blink both see gives their "
+        "offset), segment the survey into cycles, sections and hand-offs from the registration "
+        "UAV's motion (its flight log, else its frames' image motion) and the measurement "
+        "UAV's stillness, print what was found and write OUT (survey.yaml, frames.npz, the "
+        "frames linked or copied, calibrations and logs copied). --boundaries replaces the "
+        "automatic segmentation (datasets/README.md, 'Boundaries override').",
+    )
+    si.add_argument(
+        "--measurement",
+        required=True,
+        help="measurement camera: video, chapter folder or image folder",
+    )
+    si.add_argument("--registration", required=True, help="registration camera: likewise")
+    si.add_argument(
+        "--measurement-calibration", required=True, help="OpenCV calibration file (opencv_fisheye)"
+    )
+    si.add_argument(
+        "--registration-calibration", required=True, help="OpenCV calibration file (opencv_pinhole)"
+    )
+    si.add_argument(
+        "--rig", required=True, help="YAML: laser_plane, extrinsics, landmarks (datasets/README.md)"
+    )
+    si.add_argument("--measurement-log", help="measurement UAV flight log (.tlog, .bin, .ulg)")
+    si.add_argument("--registration-log", help="registration UAV flight log")
+    si.add_argument(
+        "--boundaries", help="YAML cycles and hand-offs overriding the automatic segmentation"
+    )
+    si.add_argument(
+        "--fps", type=float, help="frame rate (default: the videos'; needed for image folders)"
+    )
+    si.add_argument(
+        "--sync-search",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="registration clock offsets searched in the blink sync (s)",
+    )
+    si.add_argument(
+        "--copy-media",
+        action="store_true",
+        help="copy the frames into OUT (default: symbolic links)",
+    )
+    si.add_argument("--out", required=True, help="survey folder to write")
+    si.add_argument("--force", action="store_true", help="replace an existing folder")
+    si.set_defaults(func=_cmd_survey_init)
 
     return p
 

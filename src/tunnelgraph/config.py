@@ -1206,3 +1206,86 @@ def config_to_yaml(config: BaseModel) -> str:
     """The resolved config (defaults filled in) as YAML text, in declaration order."""
     data = config.model_dump(mode="json")
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
+
+
+# --- survey init (`tunnelgraph survey init`, survey_init/) ----------------------------------------
+
+
+class SurveyInitConfig(Model):
+    """Building a survey folder from two cameras' recordings: the per-frame signals read from
+    the frames (`survey_init/signals.py`) and the automatic segmentation into cycles, sections
+    and hand-offs (`survey_init/segment.py`). Defaults chosen on the tiny rendered survey
+    (configs/sim/tiny_rendered.yaml) with the tuning seeds 7, 8, 9."""
+
+    laser_min_score_dn: Pos = Field(
+        12.0, description="a pixel is laser when its colour score G - max(R, B) reaches this (DN)"
+    )
+    laser_on_fraction: float = Field(
+        0.6,
+        gt=0,
+        lt=1,
+        description="laser on in a frame with at least this fraction of the running median "
+        "laser pixel count (tuning seeds: off frames hold 0.15 (measurement camera) and 0.28 "
+        "(registration camera) of the lit count)",
+    )
+    blink_window_s: Pos = Field(
+        2.0, description="window of that running median (s); keep above twice the blink's off time"
+    )
+    sync_search_s: tuple[float, float] | None = Field(
+        None,
+        description="registration-camera clock offsets searched in the blink sync (s); null: "
+        "+-0.45 of the blink period measured in the measurement camera (a periodic blink is "
+        "ambiguous beyond half a period)",
+    )
+    thumbnail_px: int = Field(
+        8, ge=1, description="frames are averaged over blocks of this many pixels per side"
+    )
+    motion_lag_s: Pos = Field(
+        0.2,
+        description="image motion of frame i: mean absolute difference of the red and blue "
+        "channels' thumbnails of frames i - lag/2 and i + lag/2 (DN; the green laser left out)",
+    )
+    smooth_s: Pos = Field(
+        0.3, description="running median of each motion signal over this window (s)"
+    )
+    core_fraction: float = Field(
+        0.4,
+        gt=0,
+        lt=1,
+        description="a registration UAV move is where its motion signal exceeds the still "
+        "level (median) by this fraction of its range (still level to 99.5th percentile)",
+    )
+    edge_fraction: float = Field(
+        0.05,
+        gt=0,
+        lt=1,
+        description="each move extends to where its motion falls below the still level plus "
+        "this fraction of the range: the hand-off's boundaries (0.02-0.15 on the tuning seeds: "
+        "max error 4-9 frames, lower is closer; 0.05 keeps a margin over the still level's "
+        "noise)",
+    )
+    walk_to_foot: bool = Field(
+        True,
+        description="then walk each boundary on outwards while the signal keeps falling and "
+        "stays above the still level plus 2 robust standard deviations (the foot of the move's "
+        "slope; a slow start is otherwise cut by edge_fraction of its duration)",
+    )
+    min_contrast: Pos = Field(
+        8.0,
+        description="no move at all when the signal's range is below this many robust "
+        "standard deviations (1.4826 MAD) of the signal",
+    )
+    min_handoff_s: Pos = Field(0.5, description="shorter moves are not hand-offs (s)")
+    merge_gap_s: NonNeg = Field(0.5, description="moves closer than this are one (s)")
+    still_fraction: float = Field(
+        0.3,
+        gt=0,
+        lt=1,
+        description="the measurement UAV holds still through a hand-off when its motion's "
+        "median there is below its 5th percentile plus this fraction of the 5th-95th range",
+    )
+    telemetry_motion: bool = Field(
+        True,
+        description="with a flight log, segment on its horizontal speed (aligned to the frames "
+        "by correlation with the image motion) instead of the image motion",
+    )
