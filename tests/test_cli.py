@@ -20,6 +20,7 @@ VERBS = [
     "run",
     "calibrate",
     "plan",
+    "survey",
 ]
 
 
