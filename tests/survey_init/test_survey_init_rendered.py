@@ -42,12 +42,13 @@ def _args(sim, rig, out, logs: bool):
 
 
 @pytest.mark.parametrize("logs", [True, False], ids=["with logs", "frames only"])
-def test_segmentation_matches_the_simulators_labels(rendered, tmp_path, logs, capsys):
+def test_segmentation_matches_the_simulators_labels(rendered, tmp_path, logs, caplog):
     sim, rig = rendered
     out = tmp_path / "survey"
-    assert main(_args(sim, rig, out, logs)) == 0
+    with caplog.at_level("INFO", logger="tunnelgraph"):
+        assert main(_args(sim, rig, out, logs)) == 0
     truth, got = load_survey(sim), load_survey(out)
-    printed = capsys.readouterr().out
+    printed = caplog.text
     assert f"{len(truth.cycles)} cycles, {len(truth.cycles) - 1} hand-offs" in printed
     # every hand-off found, every cycle and hand-off boundary within 1 s of the labels
     assert boundary_errors(got.cycles, truth.cycles).max() <= truth.fps
