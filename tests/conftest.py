@@ -89,6 +89,18 @@ def tiny_sim(tiny_config):
 
 
 SAMPLE = ROOT / "datasets" / "sample_tiny"
+TINY_RENDERED = ROOT / "configs" / "sim" / "tiny_rendered.yaml"
+
+
+@pytest.fixture(scope="session")
+def rendered_tiny(tmp_path_factory):
+    """The tiny survey with both cameras' frames rendered (configs/sim/tiny_rendered.yaml, its
+    own seed; ~35 s), simulated once per session through the CLI; treat it as read-only."""
+    from tunnelgraph.cli import main
+
+    sim = tmp_path_factory.mktemp("rendered_tiny") / "sim"
+    assert main(["simulate", str(TINY_RENDERED), "--out", str(sim), "--workers", "1", "-q"]) == 0
+    return sim
 
 
 @pytest.fixture(scope="session")

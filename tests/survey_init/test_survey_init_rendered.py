@@ -21,10 +21,9 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
+def rendered(rendered_tiny, tmp_path_factory):
     root = tmp_path_factory.mktemp("rendered")
-    sim = root / "sim"
-    assert main(["simulate", str(CONFIG), "--out", str(sim), "--workers", "1", "-q"]) == 0
+    sim = rendered_tiny
     m = yaml.safe_load((sim / "survey.yaml").read_text())
     rig = root / "rig.yaml"
     rig.write_text(yaml.safe_dump({k: m[k] for k in ("laser_plane", "extrinsics", "landmarks")}))

@@ -16,7 +16,9 @@ them for the line.
 Then one plane through every image's points by total least squares, points farther than
 4 robust σ dropped and the fit repeated. σ of the plane's tilts and offset by the jackknife
 over images (leave one image out), which carries the board-pose errors each image's points
-share, not only the scatter of the points.
+share, not only the scatter of the points; it does not carry the camera calibration's error,
+which every image shares (measured: on the quarter-resolution walkthrough the offset error was
+0.29 mm against a jackknife σ of 0.06 mm).
 
 The plane is written as the survey format's `laser_plane` (`{x : normal · x = offset}` in the
 measurement-camera frame) and as the tilts of the config's calibration model
