@@ -427,13 +427,15 @@ def checkpoint_arrays(det: CheckpointDetections) -> dict[str, np.ndarray]:
     }
 
 
-def _read_yaml(path: Path) -> Any:
+def read_yaml_file(path: Path, what: str = "file") -> Any:
+    """A YAML file's content; a missing, unreadable or malformed file (repeated keys too) is a
+    SurveyFormatError naming it and `what` it is."""
     try:
         return load_yaml(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise SurveyFormatError(f"{path}: file not found") from None
+        raise SurveyFormatError(f"{path}: {what} not found") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise SurveyFormatError(f"{path}: cannot read ({exc})") from None
+        raise SurveyFormatError(f"{path}: cannot read the {what} ({exc})") from None
     except DuplicateKeyError as exc:
         raise SurveyFormatError(f"{path}: {yaml_error_text(exc)}") from None
     except yaml.YAMLError as exc:
@@ -460,7 +462,7 @@ def load_survey(root: str | Path) -> Survey:
     if not root.is_dir():
         raise SurveyFormatError(f"{root}: survey folder not found")
     mpath = root / MANIFEST
-    data = _read_yaml(mpath)
+    data = read_yaml_file(mpath)
     if not isinstance(data, dict):
         raise SurveyFormatError(f"{mpath}: expected a mapping at the top level")
     r = _Reader(str(mpath), data)
@@ -610,7 +612,7 @@ def load_truth(root: str | Path) -> Truth:
     """Load a survey's ground truth (evaluation only)."""
     root = Path(root)
     ypath = root / TRUTH_YAML
-    data = _read_yaml(ypath)
+    data = read_yaml_file(ypath)
     r = _Reader(str(ypath), data)
     arrays = _read_npz(root / TRUTH_NPZ)
     missing = [k for k in TRUTH_ARRAYS if k not in arrays]

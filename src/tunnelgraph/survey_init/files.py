@@ -22,14 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from ..config import Model, Pos, aruco_dictionary_size, format_validation_error
 from ..errors import SurveyFormatError
 from ..geometry import rpy_to_matrix
-from ..io.yamlfile import DuplicateKeyError, load_yaml, yaml_error_text
+from ..io.survey import read_yaml_file
 from ..records import CycleInfo, LaserPlane
 
 F64 = NDArray[np.float64]
@@ -139,16 +138,7 @@ def _pose(v: MountSpec | Matrix4) -> F64:
 
 
 def _read(path: Path, what: str) -> Any:
-    try:
-        data = load_yaml(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SurveyFormatError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SurveyFormatError(f"{path}: cannot read the {what} ({exc})") from None
-    except DuplicateKeyError as exc:
-        raise SurveyFormatError(f"{path}: {yaml_error_text(exc)}") from None
-    except yaml.YAMLError as exc:
-        raise SurveyFormatError(f"{path}: not valid YAML ({yaml_error_text(exc)})") from None
+    data = read_yaml_file(path, what)
     if not isinstance(data, dict):
         raise SurveyFormatError(f"{path}: expected a mapping at the top level")
     return data
