@@ -142,3 +142,16 @@ def test_auto_flight_is_the_plans_and_has_no_warnings():
         SimulationConfig.model_validate(bad)
     # numbers stay numbers: no plan is run
     assert SimulationConfig.model_validate({}).flight.registration.standoff_m == 7.0
+
+
+def test_a_curve_turns_the_ring_and_the_landmarks():
+    """On a horizontal curve the section ahead turns with the alignment: the ring's centre
+    shifts sideways by about s^2 / (2 R)."""
+    from tunnelgraph.plan import ring_points
+
+    straight = _round_tunnel()
+    curve = PlanInputs(straight.profile, straight.camera, 0.0, camera_height_m=4.0, radius_m=100.0)
+    s = 10.0
+    shift = ring_points(curve, s).mean(axis=0) - ring_points(straight, s).mean(axis=0)
+    # camera x is right: a left curve moves the ring left (negative x), by ~ s^2 / (2 R)
+    assert shift[0] == pytest.approx(-(s**2) / (2 * 100.0), rel=0.05)

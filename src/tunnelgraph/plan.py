@@ -3,10 +3,11 @@ registration camera, the standoff range in which the laser ring is seen whole an
 precisely enough, the cycle length that range allows, and where landmarks must stand to be
 seen from both hover points of a hand-off.
 
-Geometry (straight tunnel, the hover frame): x along the tunnel axis, y left, z up, origin on
-the axis at invert level below the registration camera's hover point; the camera at height
+Geometry (the hover frame): x along the tunnel axis at the hover point, y left, z up, origin
+on the axis at invert level below the registration camera's hover point; the camera at height
 `camera_height_m`, `camera_lateral_m` left of the axis, looking along +x and pitched up by
-`pitch_deg`; the ring at distance s ahead is the design profile at chainage s.
+`pitch_deg`; the ring at distance s ahead is the design profile at chainage s, turned with the
+alignment's heading on a horizontal curve and lifted by its grade (`to_hover`).
 
 1. **Seen whole**: the nearest standoff `s_min` at which every point of the ring projects
    inside the image, `margin_px` in from its edges (the ring only shrinks as it recedes).
@@ -22,7 +23,8 @@ the axis at invert level below the registration camera's hover point; the camera
 4. **Landmarks**: a marker of side a on the lining at polar angle φ, `ahead` metres beyond the
    next hover point, is seen from this hover point (distance L + ahead) and the next (ahead)
    when it projects inside the image with a side of at least `min_side_px` from both; the
-   plan gives, per angle, the range of `ahead` where that holds.
+   plan gives, per angle, the range of `ahead` where that holds. Not modelled: the lining
+   hiding the far inner wall on a tight curve (the simulator does test the line of sight).
 
 Every input is what a user knows before flying: the design profile, the camera (as calibrated,
 with the calibration's focal σ), the heights they will fly, their laser-centre noise and their
@@ -50,7 +52,8 @@ class PlanInputs:
     its pitch (deg, up) and hover position (m); the number of laser centres per ring and their
     noise (px); the camera calibration's relative focal σ; the depth tolerance (m); the
     landmarks' side (m), polar angles (deg) and smallest decodable side (px); the image margin
-    (px); the slack (m of `ahead`) a landmark's placement needs."""
+    (px); the slack (m of `ahead`) a landmark's placement needs; the alignment's horizontal
+    radius (m, positive turning left, None straight) and grade (rise per metre)."""
 
     profile: Profile
     camera: PinholeCamera
@@ -66,6 +69,8 @@ class PlanInputs:
     min_side_px: float = 20.0
     margin_px: float = 10.0
     zone_width_m: float = 1.0
+    radius_m: float | None = None
+    grade: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -101,10 +106,23 @@ def camera_rotation(pitch_deg: float) -> Array:
     return np.column_stack([x, np.cross(z, x), z])
 
 
+def to_hover(inputs: PlanInputs, s: Array, u: Array, v: Array) -> Array:
+    """Hover-frame points (N, 3) of section coordinates: chainage s (m) ahead of the hover
+    point along the alignment, lateral u (m, left) and height v (m) in that section; on a curve
+    the section turns with the alignment's heading, a grade lifts it by grade * s."""
+    s, u, v = (np.asarray(x, float) for x in np.broadcast_arrays(s, u, v))
+    if inputs.radius_m is None:
+        x, y, yaw = s, np.zeros_like(s), np.zeros_like(s)
+    else:
+        yaw = s / inputs.radius_m
+        x, y = inputs.radius_m * np.sin(yaw), inputs.radius_m * (1.0 - np.cos(yaw))
+    return np.stack([x - u * np.sin(yaw), y + u * np.cos(yaw), v + inputs.grade * s], axis=-1)
+
+
 def ring_points(inputs: PlanInputs, s: float) -> Array:
     """The ring at standoff s (m) in the camera frame (N, 3)."""
     uv = inputs.profile.polyline()[:: max(1, inputs.profile.n // 720)]
-    h = np.column_stack([np.full(len(uv), s), uv[:, 0], uv[:, 1]])
+    h = to_hover(inputs, np.full(len(uv), s), uv[:, 0], uv[:, 1])
     eye = np.array([0.0, inputs.camera_lateral_m, inputs.camera_height_m])
     return (h - eye) @ camera_rotation(inputs.pitch_deg)
 
@@ -147,15 +165,16 @@ def landmark_zone(inputs: PlanInputs, angle_deg: float, cycle_m: float) -> Landm
     u, v = prof.center_u + rho * np.cos(th), prof.center_v + rho * np.sin(th)
     eye = np.array([0.0, inputs.camera_lateral_m, inputs.camera_height_m])
     hTc = camera_rotation(inputs.pitch_deg)
-    tangent = np.array([0.0, -np.sin(th), np.cos(th)])
     a = 0.5 * inputs.marker_side_m
-    corners = np.array([[-a, -a], [a, -a], [a, a], [-a, a]])
-    local = corners[:, :1] * [1.0, 0.0, 0.0] + corners[:, 1:] * tangent  # (4, 3)
+    corners = np.array([[-a, -a], [a, -a], [a, a], [-a, a]])  # along the tunnel, the profile
     aheads = np.arange(0.5, 60.0, 0.05)
     ok = np.ones(len(aheads), bool)
     for extra in (0.0, cycle_m):  # seen from the next hover point and from this one
-        c = np.column_stack([aheads + extra, np.full(len(aheads), u), np.full(len(aheads), v)])
-        pts = (c[:, None, :] + local[None, :, :]).reshape(-1, 3)
+        # corners in section coordinates, flat on the lining (profile tangent -sin, cos)
+        cs = (aheads + extra)[:, None] + corners[None, :, 0]
+        cu = u - np.sin(th) * corners[None, :, 1] + 0 * cs
+        cv = v + np.cos(th) * corners[None, :, 1] + 0 * cs
+        pts = to_hover(inputs, cs.ravel(), cu.ravel(), cv.ravel())
         uv, inside = inputs.camera.project((pts - eye) @ hTc)
         uv, inside = uv.reshape(-1, 4, 2), inside.reshape(-1, 4)
         side = np.linalg.norm(uv - np.roll(uv, 1, axis=1), axis=2).min(axis=1)
@@ -306,6 +325,8 @@ def inputs_from_config(
         marker_side_m=sim.landmarks.size_m,
         marker_angles_deg=tuple(sim.landmarks.angles_deg),
         min_side_px=sim.landmarks.min_side_px,
+        radius_m=sim.tunnel.alignment.radius,
+        grade=sim.tunnel.alignment.grade,
     )
 
 
