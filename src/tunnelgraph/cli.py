@@ -173,6 +173,8 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     from .config import load_config
     from .stages import check_deliver_inputs, load_inputs, solve_survey
 
+    if args.incremental and args.method != "graph":
+        raise TunnelgraphError(f"--incremental is a mode of --method graph, not of {args.method}")
     cfg = load_config(args.config)
     check_deliver_inputs(cfg)
     root = _survey_root(args, cfg.survey)
@@ -182,7 +184,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     check_output_dir(out, "--out")
     inputs = load_inputs(root)
     with folder_lock(out, "--out"):
-        r = solve_survey(cfg, inputs, args.method, out)
+        r = solve_survey(cfg, inputs, args.method, out, args.incremental)
     if r.metrics:
         log.info("%s", _summary_line(r.metrics))
     return 0
@@ -515,6 +517,12 @@ def build_parser() -> argparse.ArgumentParser:
     so.add_argument("--method", required=True, choices=("none", "sequential", "graph"))
     so.add_argument("--out", required=True, help="result folder to write")
     so.add_argument("--force", action="store_true", help="replace an existing result")
+    so.add_argument(
+        "--incremental",
+        action="store_true",
+        help="live mode of --method graph: iSAM2 one cycle at a time (solve.graph.incremental), "
+        "the survey so far after each cycle in OUT/incremental.npz / .yaml",
+    )
     so.set_defaults(func=_cmd_solve)
 
     co = sub.add_parser(

@@ -952,6 +952,36 @@ class RobustConfig(Model):
     gnc: GncConfig = Field(default_factory=GncConfig, description="loss gnc: its settings")
 
 
+class IncrementalConfig(Model):
+    """Live mode (`solve --method graph --incremental`, `backend/graph/incremental.py`): iSAM2
+    one cycle at a time."""
+
+    relinearize_rotation: Pos = Field(
+        1e-3,
+        description="iSAM2 relinearises a pose whose Gauss-Newton step turns it by more than "
+        "this (rad, per tangent component; checked at every update, relinearizeSkip 1)",
+    )
+    relinearize_translation: Pos = Field(
+        3e-4,
+        description="... or moves it (or a marker corner) by more than this (m, per component). "
+        "Chosen on the paper survey (seed 7), 4 updates per cycle: 1e-3 rad / 3e-4 m: max 1.4 s "
+        "per cycle, iSAM2's final cost 3.6e-4 above the optimum; 1e-3 / 1e-3: 3e-3 above; "
+        "3e-4 / 1e-4: 2e-4 above, but max 2.0-2.4 s per cycle",
+    )
+    updates: int = Field(
+        4,
+        ge=1,
+        description="most iSAM2 update() calls per cycle: the first adds the cycle's factors, "
+        "the others relinearise and step again until one relinearises no variable (on the "
+        "paper survey every cycle uses them all)",
+    )
+    final_pass: bool = Field(
+        True,
+        description="after the last cycle, the batch optimiser (`optimizer`) on the whole graph "
+        "from iSAM2's estimate: the final result is the batch one; false: iSAM2's own",
+    )
+
+
 class GraphConfig(Model):
     """The joint factor graph: one model per factor family (`enabled` plus its sigmas), in the
     order the graph builds them (`backend/graph/families.py`)."""
@@ -1014,6 +1044,10 @@ class GraphConfig(Model):
     )
     marginals_every: int = Field(
         10, ge=1, description="section step of marginals: keyframes (sections ~3 mm apart)"
+    )
+    incremental: IncrementalConfig = Field(
+        default_factory=IncrementalConfig,
+        description="live mode (solve --incremental): iSAM2 one cycle at a time",
     )
 
     @field_validator("marginals", mode="before")

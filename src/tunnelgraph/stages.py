@@ -26,6 +26,7 @@ from .io.measurements import direction_windows, load_measurement_arrays, results
 from .io.results import load_solution, write_metrics, write_solution
 from .io.survey import TRUTH_NPZ, load_survey, load_truth
 from .records import (
+    CycleInfo,
     FrontendResult,
     LandmarkRays,
     MethodResult,
@@ -315,8 +316,12 @@ def load_inputs(root: str | Path, survey: Survey | None = None) -> SurveyInputs:
     return SurveyInputs(survey, data, truth)
 
 
-def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path) -> MethodResult:
-    """Solve one method and write its result folder (+ metrics with ground truth).
+def solve_survey(
+    cfg: Config, inputs: SurveyInputs, method: str, out: str | Path, incremental: bool = False
+) -> MethodResult:
+    """Solve one method and write its result folder (+ metrics with ground truth); with
+    `incremental` (method graph) by iSAM2 cycle by cycle, plus OUT/incremental.npz / .yaml
+    (`write_incremental`).
 
     Returns the method's result record (metrics None without ground truth)."""
     from .report.html import method_result
@@ -324,7 +329,16 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
     t0 = time.perf_counter()
     survey, data = inputs.survey, inputs.data
     seq = sequential_settings(cfg)
-    sol, variant, seconds = solve(method, data, seq, cfg.solve.graph, survey.fps)
+    partial: list[Solution] = []
+    sol, variant, seconds = solve(
+        method,
+        data,
+        seq,
+        cfg.solve.graph,
+        survey.fps,
+        incremental=incremental,
+        on_cycle=(lambda k, p, s: partial.append(p)) if incremental else None,
+    )
     sections = solution_sections(data, sol, variant)  # once, for the cloud and the metrics
     cloud = None
     cyc, sec = frame_labels(survey)
@@ -360,6 +374,7 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
         eTq=d.export_T,
     )
     write_deliverables(cfg, d, method, Path(out))
+    write_incremental(Path(out), partial, data.cycles)
     metrics: dict[str, Any] | None = None
     pe: dict[str, np.ndarray] | None = None
     if inputs.truth is not None:
@@ -379,6 +394,35 @@ def solve_survey(cfg: Config, inputs: SurveyInputs, method: str, out: str | Path
         out,
     )
     return method_result(method, sol, metrics, pe, cloud[0] if cloud is not None else None)
+
+
+def write_incremental(out: Path, partial: list[Solution], cycles: tuple[CycleInfo, ...]) -> None:
+    """The live mode's survey after every cycle: OUT/incremental.npz (`cycle` (N,) the cycle
+    index after which, `frames` (N,), `poses` (N, 4, 4) Q_1 <- P, concatenated over cycles)
+    and OUT/incremental.yaml (per cycle: sections, new factors / variables, iSAM2 updates,
+    variables relinearised, error, seconds). Without partial solutions (a batch solve) both
+    are removed (an earlier run's would be stale)."""
+    import yaml
+
+    from .io.atomic import write_npz_atomic, write_text_atomic
+
+    if not partial:
+        for stale in ("incremental.npz", "incremental.yaml"):
+            (out / stale).unlink(missing_ok=True)
+        return
+    idx = [cycles[k].index for k in range(len(partial))]
+    write_npz_atomic(
+        out / "incremental.npz",
+        {
+            "cycle": np.concatenate(
+                [np.full(p.frames.size, i, np.int64) for i, p in zip(idx, partial, strict=True)]
+            ),
+            "frames": np.concatenate([p.frames for p in partial]).astype(np.int64),
+            "poses": np.concatenate([p.poses for p in partial]),
+        },
+    )
+    rows = [p.info.get("incremental_cycle", {}) for p in partial]
+    write_text_atomic(out / "incremental.yaml", yaml.safe_dump({"cycles": rows}, sort_keys=False))
 
 
 def evaluate_folder(cfg: Config, root: str | Path, result: str | Path) -> dict[str, Any]:

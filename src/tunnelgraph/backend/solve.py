@@ -10,6 +10,7 @@ itself).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -33,11 +34,17 @@ def solve(
     settings: SequentialSettings | None = None,
     graph_config: GraphConfig | None = None,
     fps: float = 30.0,
+    incremental: bool = False,
+    on_cycle: Callable[[int, Solution, float], None] | None = None,
 ) -> tuple[Solution, str, float]:
-    """(solution, registration variant used, seconds)."""
+    """(solution, registration variant used, seconds). incremental: the graph solved by iSAM2
+    one cycle at a time (`graph/incremental.py`), `on_cycle(k, survey so far, seconds)` after
+    each cycle; only with method graph."""
     cfg = settings or SequentialSettings()
     if method not in METHODS:
         raise TunnelgraphError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+    if incremental and method != "graph":
+        raise TunnelgraphError(f"--incremental is a mode of --method graph, not of {method!r}")
     variant = variant_of(method, cfg)
     res = data.registrations(variant)
     t0 = time.perf_counter()
@@ -46,7 +53,13 @@ def solve(
     elif method == "graph":
         handoff = data.handoff if data.handoff is not None else np.zeros(res.ok.size, bool)
         gi = GraphInput(res, data.cycles, handoff, data.odometry, data.gravity, data.landmarks)
-        sol = solve_graph(gi, graph_config, fps, data.checkpoint_frames)
+        if incremental:
+            from .graph.incremental import solve_incremental
+
+            inc = solve_incremental(gi, graph_config, fps, data.checkpoint_frames, on_cycle)
+            sol = inc.solution
+        else:
+            sol = solve_graph(gi, graph_config, fps, data.checkpoint_frames)
     else:
         sol = solve_sequential(res, data.windows.get(variant, ()), data.cycles, cfg)
     return sol, variant, time.perf_counter() - t0
