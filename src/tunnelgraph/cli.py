@@ -12,11 +12,14 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from . import __version__
 from .errors import TunnelgraphError
 from .io.atomic import check_output_dir, folder_lock
+
+if TYPE_CHECKING:
+    from .config import Config
 
 log = logging.getLogger("tunnelgraph")
 LINE_EVERY_S = 10.0  # progress line interval when stderr is not a terminal
@@ -115,12 +118,32 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_scheduler(cfg: Config, scheduler: str | None) -> Config:
+    """`cfg` with --scheduler (if given) as frontend.scheduler, the scheduler reached (a Dask
+    scheduler that does not answer fails here, before any expensive work)."""
+    from .frontend.distributed import check_scheduler, executor_settings
+
+    if scheduler is not None:
+        from .config import FrontendConfig
+
+        data = cfg.frontend.model_dump() | {"scheduler": scheduler, "executor": "dask"}
+        try:
+            fe = FrontendConfig.model_validate(data)
+        except ValueError as exc:
+            raise TunnelgraphError(
+                f"--scheduler {scheduler!r}: not a scheduler address like tcp://HOST:PORT"
+            ) from exc
+        cfg = cfg.model_copy(update={"frontend": fe})
+    check_scheduler(executor_settings(cfg.frontend))
+    return cfg
+
+
 def _cmd_frontend(args: argparse.Namespace) -> int:
     from .config import load_config
     from .io.survey import load_survey
     from .stages import frontend_survey
 
-    cfg = load_config(args.config)
+    cfg = _with_scheduler(load_config(args.config), args.scheduler)
     root = Path(args.survey) if args.survey else cfg.survey
     if root is None:
         raise TunnelgraphError(f"{args.config}: survey: no survey folder (give --survey DIR)")
@@ -206,7 +229,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .config import load_config
     from .run import run, summary_table
 
-    cfg = load_config(args.config)
+    cfg = _with_scheduler(load_config(args.config), args.scheduler)
     bars: list[Any] = []
 
     def progress(label: str, total: int):  # type: ignore[no-untyped-def]
@@ -499,6 +522,11 @@ def build_parser() -> argparse.ArgumentParser:
     fe.add_argument("--survey", help="survey folder (default: the config's `survey`)")
     fe.add_argument("--force", action="store_true", help="recompute existing measurements")
     fe.add_argument("--workers", type=int, help="override frontend.workers")
+    fe.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="run the per-frame work on this running Dask scheduler (frontend.scheduler)",
+    )
     fe.set_defaults(func=_cmd_frontend)
 
     so = sub.add_parser(
@@ -547,6 +575,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("config", help="YAML config file")
     r.add_argument("--out", required=True, help="run folder")
     r.add_argument("--force", action="store_true", help="recompute every stage")
+    r.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="run the front-end's per-frame work on this running Dask scheduler",
+    )
     r.set_defaults(func=_cmd_run)
 
     ev = sub.add_parser(

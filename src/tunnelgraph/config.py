@@ -703,6 +703,21 @@ class FrontendConfig(Model):
     telemetry: FrontendTelemetryConfig = Field(default_factory=FrontendTelemetryConfig)
     media: MediaConfig = Field(default_factory=MediaConfig)
     workers: int = Field(2, ge=1, le=64, description="processes for the per-frame work")
+    executor: Literal["processes", "dask"] = Field(
+        "processes",
+        description="where the per-chunk work runs (same bytes either way): processes (a local "
+        "process pool of `workers`) or dask (a Dask LocalCluster of `workers` processes, or the "
+        "cluster of `scheduler`)",
+    )
+    scheduler: str | None = Field(
+        None,
+        pattern=r"^[a-z][a-z0-9+]*://\S+$",
+        description="address of a running Dask scheduler, e.g. tcp://HOST:PORT (implies "
+        "executor dask; its workers, not `workers`, do the work); null = none",
+    )
+    scheduler_timeout_s: float = Field(
+        10.0, gt=0, description="seconds to try reaching `scheduler` before giving up"
+    )
 
 
 # --- back-ends and evaluation ---------------------------------------------------------------------

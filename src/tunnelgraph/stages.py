@@ -134,9 +134,16 @@ def _frontend_locked(
         )
     record = None
     if survey.media and src != "pixels":
+        from .frontend.distributed import executor_settings
         from .frontend.media import extract_media
 
-        ex = extract_media(survey, cfg.frontend.media, cfg.frontend.workers, media_progress)
+        ex = extract_media(
+            survey,
+            cfg.frontend.media,
+            cfg.frontend.workers,
+            media_progress,
+            executor_settings(cfg.frontend),
+        )
         survey = dataclasses.replace(survey, frames=ex.frames)
         record = media_record(ex)
     sections = int(np.count_nonzero((survey.frames.section > 0) & survey.frames.laser_on))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from typing import cast
 
@@ -21,6 +20,7 @@ from ..config import MediaConfig
 from ..errors import TunnelgraphError
 from ..io import media as mio
 from ..records import Frames, Survey, csr
+from .distributed import ExecutorSettings, run_ordered
 from .laserline import LineSettings, centres_from_score, laser_score
 from .sync import SyncResult, estimate_offset
 
@@ -143,8 +143,12 @@ def extract_media(
     m: MediaConfig,
     workers: int,
     progress: Callable[[int], None] | None = None,
+    parallel: ExecutorSettings | None = None,
 ) -> MediaExtraction:
-    """Pixel lists of both cameras from the survey's media, paired in time (see module doc)."""
+    """Pixel lists of both cameras from the survey's media, paired in time (see module doc).
+
+    The per-part extraction runs on the executor `parallel` (serial, processes or Dask; see
+    `distributed.py`), by default a process pool of `workers`; the same bytes on every one."""
     if not survey.media:
         raise TunnelgraphError(f"{survey.root}: the survey has no media (files.media)")
     index = {c: mio.index_media(survey.media[c]) for c in CAMERAS}
@@ -196,18 +200,14 @@ def extract_media(
         )
         for a, b in _units(index["registration"], 128)
     ]
-    results: list[ExtractResult] = []
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            for job, res in zip(jobs, ex.map(extract_part, jobs), strict=True):
-                results.append(res)
-                if progress:
-                    progress(job.stop - job.start)
-    else:
-        for job in jobs:
-            results.append(extract_part(job))
-            if progress:
-                progress(job.stop - job.start)
+
+    def tick(job: ExtractJob) -> None:
+        if progress:
+            progress(job.stop - job.start)
+
+    results = run_ordered(
+        parallel or ExecutorSettings("processes", workers), extract_part, jobs, tick
+    )
     cent = {c: [x for r in results if r.camera == c for x in r.centres] for c in CAMERAS}
     counts = {c: np.array([len(x) for x in cent[c]], np.int64) for c in CAMERAS}
     on = {c: laser_states(counts[c], m.laser_on_fraction) for c in CAMERAS}

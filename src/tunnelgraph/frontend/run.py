@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -36,6 +35,7 @@ from ..records import (
 )
 from ..rings import knn_inliers, mean_direction
 from .direction import DirectionSettings, cycle_directions, window_sections
+from .distributed import Executor, ExecutorSettings, executor, executor_settings, run_ordered
 from .landmarks import (
     StabilizeAbout,
     choose_landmark_pair,
@@ -63,6 +63,11 @@ class TrackingSettings:
     max_jump_deg: float = 5.0
     reinit_after: int = 15  # frames without a good pose before a global initialisation
     workers: int = 2
+    executor: ExecutorSettings | None = None  # where chunks run; None: `workers` processes
+
+    def run_on(self) -> ExecutorSettings:
+        """The executor of the chunks (`executor`, else a process pool of `workers`)."""
+        return self.executor or ExecutorSettings("processes", self.workers)
 
 
 @dataclass(frozen=True)
@@ -143,15 +148,15 @@ def nominal_qRp(survey: Survey) -> Array:
     return survey.bTq[:3, :3].T @ survey.bTp[:3, :3]
 
 
-def run_tracking(
+def tracking_jobs(
     survey: Survey,
     q_rays: list[NDArray],
     lightsection: LightSectionSettings,
     registration: RegistrationSettings,
     tracking: TrackingSettings,
-    progress: Callable[[int], None] | None = None,
-) -> FrontendResult:
-    """Stages 1-2 over the whole survey, in parallel chunks, on the given per-frame rays."""
+) -> list[ChunkInput]:
+    """The survey's frames cut into the fixed work units of `tracking.chunk_frames` frames
+    (the same cut on every executor and for every worker count, so the same results)."""
     from dataclasses import replace
 
     f = survey.frames
@@ -173,18 +178,30 @@ def run_tracking(
                 tracking,
             )
         )
-    results: list[FrameResult] = []
-    if tracking.workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=tracking.workers) as ex:
-            for job, res in zip(jobs, ex.map(track_chunk, jobs), strict=True):
-                results += res
-                if progress:
-                    progress(len(job.p_px))
-    else:
-        for job in jobs:
-            results += track_chunk(job)
-            if progress:
-                progress(len(job.p_px))
+    return jobs
+
+
+def run_tracking(
+    survey: Survey,
+    q_rays: list[NDArray],
+    lightsection: LightSectionSettings,
+    registration: RegistrationSettings,
+    tracking: TrackingSettings,
+    progress: Callable[[int], None] | None = None,
+    pool: Executor | None = None,
+) -> FrontendResult:
+    """Stages 1-2 over the whole survey, in parallel chunks, on the given per-frame rays.
+
+    The chunks run on `pool` when given (an open `distributed.executor`), else on the executor
+    of `tracking.run_on()`; the result is the same bytes on every executor."""
+    jobs = tracking_jobs(survey, q_rays, lightsection, registration, tracking)
+
+    def tick(job: ChunkInput) -> None:
+        if progress:
+            progress(len(job.p_px))
+
+    chunks = run_ordered(tracking.run_on(), track_chunk, jobs, tick, pool)
+    results: list[FrameResult] = [r for c in chunks for r in c]
     n = len(results)
     offs = np.concatenate([[0], np.cumsum([r.p_y.shape[0] for r in results])]).astype(np.int64)
     p_y = np.zeros((0, 3), np.float32)
@@ -448,24 +465,41 @@ def run_frontend(
     f = survey.frames
     logs = _read_logs(survey, settings)  # a bad log fails here, not after the registrations
     rays = registration_rays(survey)
-    raw = run_tracking(
-        survey, rays, settings.lightsection, settings.registration, settings.tracking, progress
-    )
-    secs["registration_raw"] = time.perf_counter() - t0
-    obs = observations_from_survey(f.lm_frame, f.lm_id, f.lm_corners, f.time)
-    lm_rays = (
-        marker_rays(obs.corners, survey.registration_camera) if len(obs.id) else np.zeros((0, 2))
-    )
-    stab = None
-    stab_ok = np.zeros(f.n, dtype=bool)
-    s_r, t_r = np.full(f.n, np.nan), np.full((f.n, 2), np.nan)
-    if settings.stabilize:
-        t1 = time.perf_counter()
-        srays, stab_ok, s_r, t_r = _stabilization(survey, rays, obs, settings)
-        stab = run_tracking(
-            survey, srays, settings.lightsection, settings.registration, settings.tracking, progress
+    n_chunks = -(-f.n // settings.tracking.chunk_frames)
+    # one executor (one Dask cluster) for both registration passes
+    with executor(settings.tracking.run_on(), n_chunks) as pool:
+        raw = run_tracking(
+            survey,
+            rays,
+            settings.lightsection,
+            settings.registration,
+            settings.tracking,
+            progress,
+            pool,
         )
-        secs["registration_stabilized"] = time.perf_counter() - t1
+        secs["registration_raw"] = time.perf_counter() - t0
+        obs = observations_from_survey(f.lm_frame, f.lm_id, f.lm_corners, f.time)
+        lm_rays = (
+            marker_rays(obs.corners, survey.registration_camera)
+            if len(obs.id)
+            else np.zeros((0, 2))
+        )
+        stab = None
+        stab_ok = np.zeros(f.n, dtype=bool)
+        s_r, t_r = np.full(f.n, np.nan), np.full((f.n, 2), np.nan)
+        if settings.stabilize:
+            t1 = time.perf_counter()
+            srays, stab_ok, s_r, t_r = _stabilization(survey, rays, obs, settings)
+            stab = run_tracking(
+                survey,
+                srays,
+                settings.lightsection,
+                settings.registration,
+                settings.tracking,
+                progress,
+                pool,
+            )
+            secs["registration_stabilized"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     directions = {"raw": _windows(survey, raw, settings)}
     if stab is not None:
@@ -502,7 +536,9 @@ def settings_from_config(cfg: FrontendConfig) -> FrontendSettings:
     return FrontendSettings(
         lightsection=pick(LightSectionSettings, cfg.lightsection),
         registration=pick(RegistrationSettings, cfg.registration),
-        tracking=TrackingSettings(**cfg.tracking.model_dump(), workers=cfg.workers),
+        tracking=TrackingSettings(
+            **cfg.tracking.model_dump(), workers=cfg.workers, executor=executor_settings(cfg)
+        ),
         direction=pick(DirectionSettings, d),
         stabilize=cfg.stabilization.enabled,
         stabilize_about=cfg.stabilization.about,
