@@ -29,6 +29,9 @@ frontend:
     sync_search_s: [-4.0, 4.0]
     registration_offset_s: null
   workers: 2
+  executor: processes
+  scheduler: null
+  scheduler_timeout_s: 10.0
 solve:
   methods: [none, sequential, graph]
   sequential: {stabilization: true, pose_adjustment: true, joint_translation: cpd, joint_direction: mean}
@@ -60,7 +63,13 @@ solve:
     frame_stride: 1
     max_iterations: 100
     relative_tolerance: 0.0001
-    marginals: true
+    optimizer: lm
+    init: chunked
+    chunk_cycles: 5
+    chunk_tolerance: 0.01
+    marginals: all
+    marginals_every: 10
+    incremental: {relinearize_rotation: 0.001, relinearize_translation: 0.0003, updates: 4, final_pass: true}
   output: {cloud: true, cloud_every: 1, las: true}
 evaluation: {relative_length_m: 6.0, max_checkpoint_distance_m: 0.05, cloud_points: 200000}
 deliver:
