@@ -112,6 +112,8 @@ def test_cli_writes_the_plan(tmp_path, caplog):
         fp["registration_standoff_m"]["max"] - fp["registration_standoff_m"]["min"], abs=2e-3
     )
     assert len(doc["configured_flight_warnings"]) == 1
+    around = doc["flight_plan"]["landmark_places_all_angles"]
+    assert around and all(z["ahead_m"][0] <= z["ahead_m"][1] for z in around)
     assert main(["plan", str(ROOT / "configs/sim/tiny.yaml"), "--depth-sigma-mm", "0"]) == 2
 
 

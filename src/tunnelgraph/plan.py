@@ -337,8 +337,17 @@ def configured_flight_warnings(sim: SimulationConfig, inputs: PlanInputs) -> lis
     return check_flight(inputs, fl.registration.standoff_m, fl.cycle_length_m, marks)
 
 
+def zones_around(inputs: PlanInputs, cycle_m: float, step_deg: float = 15.0) -> list[LandmarkZone]:
+    """Landmark zones at every `step_deg` of polar angle (those with a place only), for
+    choosing where markers go on a profile or a curve."""
+    zones = [landmark_zone(inputs, a, cycle_m) for a in np.arange(-180.0, 180.0, step_deg)]
+    return [z for z in zones if np.isfinite(z.ahead_min_m)]
+
+
 def plan_document(plan: FlightPlan, inputs: PlanInputs, configured: list[str]) -> dict:
-    """The flight-plan file's content (YAML-ready)."""
+    """The flight-plan file's content (YAML-ready), with the zones at every 15 deg of polar
+    angle for the plan's cycle (`zones_around`)."""
+    around = zones_around(inputs, plan.cycle_length_m) if plan.cycle_length_m > 0 else []
     return {
         "flight_plan": {
             "registration_standoff_m": {
@@ -360,6 +369,13 @@ def plan_document(plan: FlightPlan, inputs: PlanInputs, configured: list[str]) -
                 for z in plan.landmarks
             ],
             "warnings": list(plan.warnings),
+            "landmark_places_all_angles": [
+                {
+                    "angle_deg": float(z.angle_deg),
+                    "ahead_m": [round(z.ahead_min_m, 2), round(z.ahead_max_m, 2)],
+                }
+                for z in around
+            ],
         },
         "assumptions": {
             "depth_sigma_tolerance_mm": 1e3 * inputs.depth_sigma_m,
