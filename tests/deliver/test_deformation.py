@@ -22,6 +22,7 @@ def _true_sections(tunnel, wTq, q):
     return tunnel.alignment.world_to_section(geo.transform_points(wTq, q))
 
 
+@pytest.mark.slow  # > 10 s on 2 cores: out of make test-fast
 def test_bumps_found_with_their_amplitude_and_place():
     rng = np.random.default_rng(4)
     tunnel, wTq, q, *_ = lining(rng, bumps=BUMPS, rings=1500, per_ring=600)
@@ -57,6 +58,7 @@ def test_undeformed_lining_has_no_anomaly_and_no_violation():
         assert st.ovality < 0.002
 
 
+@pytest.mark.slow  # > 10 s on 2 cores: out of make test-fast
 def test_clearance_violation_and_convergence_at_a_squeezed_ring():
     rng = np.random.default_rng(6)
     squeeze = (

@@ -52,6 +52,7 @@ def test_no_registered_frame_is_one_line_and_writes_nothing(tmp_path, capsys):
     assert not (root / "frontend").exists()
 
 
+@pytest.mark.slow  # > 10 s on 2 cores: out of make test-fast
 def test_one_cycle_solves_and_lists_the_checkpoints_no_ring_covers(tmp_path, caplog):
     """A survey cut inside its first cycle: every method solves it; the checkpoint sections
     beyond its last ring are listed as uncovered in metrics.json, not dropped silently."""
@@ -178,6 +179,7 @@ def test_version_and_verbosity_after_the_verb(tmp_path, capsys):
     assert main(["-v", "dump-config", str(cfg), "-q"]) == 0
 
 
+@pytest.mark.slow  # > 10 s on 2 cores: out of make test-fast
 def test_progress_on_a_non_terminal_stderr_is_a_line_per_interval(tmp_path):
     """On a non-terminal stderr (logs, CI, nohup) the front-end prints progress lines, not a
     bar and not silence."""
