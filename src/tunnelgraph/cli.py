@@ -655,7 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
     ca = sub.add_parser(
         "calibrate",
         parents=[common],
-        help="calibrate a camera from board images (the survey's calibration files)",
+        help="calibrate a camera or the laser plane from board images (the survey's files)",
         description="Calibrate a sensor from your own recordings.",
     )
     ca_sub = ca.add_subparsers(dest="what", required=True, metavar="WHAT")
