@@ -49,16 +49,14 @@ from ...errors import TunnelgraphError
 from ...records import Calibration, CycleInfo, Solution
 from ..sequential import unadjusted_joints
 from .chunked import _CHR_SHIFT, _INDEX_MASK, LANDMARK_CHAR, POSE_CHARS, factor_spans
-from .families import CALIBRATION_FAMILIES, GraphInput
+from .families import GraphInput
 from .solve import (
     Built,
     Optimized,
-    apply_calibration,
     build,
-    calibrated_sections,
+    calibrated_input,
     calibration_pulls,
     optimize,
-    scale_odometry,
     self_check,
     solve_stage,
     stack_bytes,
@@ -317,20 +315,13 @@ def calibrate_first(
     est = solve_stage(replace(data, cycles=data.cycles[: cfg.calibration.cycles]), stage1, fps)
     cal = est.calibration
     assert cal is not None
-    res = data.res
-    fixed = calibrated_sections(
-        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
-    )
-    odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
-    stage2 = cfg
-    for f in CALIBRATION_FAMILIES:
-        stage2 = stage2.toggled(f, False)
+    data2, stage2 = calibrated_input(data, cal, cfg)
     info: dict[str, object] = {
         "calibration_seconds": round(time.perf_counter() - t0, 3),
         "calibration_iterations": est.info["iterations"],
         "calibration_pulls": calibration_pulls(cal, cfg),
     }
-    return replace(data, res=fixed, odometry=odo), stage2, cal, info
+    return data2, stage2, cal, info
 
 
 def solve_incremental(

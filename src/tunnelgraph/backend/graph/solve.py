@@ -768,6 +768,23 @@ def scale_odometry(od: Odometry, k: float) -> Odometry:
     return Odometry(T, J @ od.cov @ J, od.valid)
 
 
+def calibrated_input(
+    data: GraphInput, cal: Calibration, cfg: GraphConfig
+) -> tuple[GraphInput, GraphConfig]:
+    """The second stage's input and config: the registrations corrected by the calibration's
+    section bias and scale, each UAV's odometry by its scale, and the config without the
+    calibration families."""
+    res = data.res
+    fixed = calibrated_sections(
+        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
+    )
+    odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
+    stage2 = cfg
+    for f in CALIBRATION_FAMILIES:
+        stage2 = stage2.toggled(f, False)
+    return replace(data, res=fixed, odometry=odo), stage2
+
+
 def calibrated_sections(res: FrontendResult, cal: Calibration | None) -> FrontendResult:
     """The cross-section points corrected with a solution's estimated calibration (B, s):
     the registration saw the ring as p = s B^-1 p_true, so p_true = B (p / s). Unchanged when
@@ -872,15 +889,8 @@ def _solve_graph(
     t_cal = time.perf_counter() - t0
     cal = est.calibration
     assert cal is not None
-    res = data.res
-    fixed = calibrated_sections(
-        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
-    )
-    odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
-    stage2 = cfg
-    for f in CALIBRATION_FAMILIES:
-        stage2 = stage2.toggled(f, False)
-    sol = solve_stage(replace(data, res=fixed, odometry=odo), stage2, fps, checkpoint_frames)
+    data2, stage2 = calibrated_input(data, cal, cfg)
+    sol = solve_stage(data2, stage2, fps, checkpoint_frames)
     info = dict(sol.info)
     info["calibration_seconds"] = round(t_cal, 3)
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
