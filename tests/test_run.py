@@ -9,6 +9,7 @@ import struct
 
 import numpy as np
 import pytest
+import yaml
 
 from tunnelgraph.cli import main
 from tunnelgraph.io.deliverables import read_frame
@@ -166,6 +167,17 @@ def test_rerun_reuses_finished_stages_and_recomputes_what_changed(ran, caplog):
     assert caplog.text.count("reusing the finished stage") == 4  # simulate, 3 solves
     assert "frontend: reusing the survey's measurements" in caplog.text
     assert all((out / m / "poses.npz").stat().st_mtime_ns == t for m, t in before.items())
+    # worker counts change how stages run, not what they write: everything is reused
+    workers = cfg.parent / "workers.yaml"
+    doc = yaml.safe_load((ROOT / "configs/sim/tiny.yaml").read_text())
+    doc["simulation"]["workers"] = 1
+    doc.setdefault("frontend", {})["workers"] = 1
+    workers.write_text(yaml.safe_dump(doc))
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="tunnelgraph"):
+        assert main(["run", str(workers), "--out", str(out), "-q"]) == 0
+    assert caplog.text.count("reusing the finished stage") == 4
+    assert "frontend: reusing the survey's measurements" in caplog.text
     # a graph setting changes only the solves
     changed = cfg.parent / "changed.yaml"
     changed.write_text(TINY + "solve: {graph: {robust: {k: 2.0}}}\n")

@@ -68,6 +68,22 @@ def _dump(model: Any) -> Any:
     return model.model_dump(mode="json")
 
 
+# settings that change how a stage runs, never what it writes (same bytes whatever their value:
+# fixed chunks, tested), left out when deciding whether a finished stage can be reused
+EXECUTION_ONLY = {
+    "simulation": ("workers",),
+    "frontend": ("workers", "executor", "scheduler", "scheduler_timeout_s"),
+}
+
+
+def _result_settings(section: str, model: Any) -> Any:
+    """A config section's dump without its execution-only keys (EXECUTION_ONLY)."""
+    d = _dump(model)
+    for k in EXECUTION_ONLY.get(section, ()):
+        d.pop(k, None)
+    return d
+
+
 def _fingerprint(path: Path) -> list[int] | None:
     """(size, mtime ns) of a file, None when missing: changes whenever it is rewritten."""
     try:
@@ -92,7 +108,9 @@ def _frontend_matches(root: Path, cfg: Config) -> bool:
         old = parse_config(yaml.safe_load(used.read_text()) or {}, str(used))
     except (TunnelgraphError, yaml.YAMLError, OSError):  # unreadable record: recompute
         return False
-    return bool(_dump(old.frontend) == _dump(cfg.frontend))
+    return bool(
+        _result_settings("frontend", old.frontend) == _result_settings("frontend", cfg.frontend)
+    )
 
 
 def _no_progress(label: str, total: int) -> Callable[[int], None]:
@@ -250,7 +268,7 @@ def _survey_stage(
         result.stages.append(["survey", f"read {root}", "0.0"])
     else:
         root = out / "survey"
-        k_sim = _key("simulate", _dump(cfg.simulation))
+        k_sim = _key("simulate", _result_settings("simulation", cfg.simulation))
         if cache.fresh("simulate", k_sim):
             result.stages.append(["simulate", "reused", "0.0"])
         else:
