@@ -129,7 +129,8 @@ def points_on_board(cam: Camera, uv: Array, cTb: Array, spec: BoardSpec) -> Arra
     # only where the printed board is white all around: at the edges of black squares and
     # marker bits the line's brightness steps along its length and its centre is biased
     reach = WHITE_REACH_PX * np.linalg.norm(p_c, axis=1) / min(cam.fx, cam.fy)
-    p_c, b = p_c[_all_white(spec, b, reach)], b[_all_white(spec, b, reach)]
+    white = _all_white(spec, b, reach)
+    p_c, b = p_c[white], b[white]
     if len(b) < 3:
         return p_c
     # the sheet cuts the board along a straight line: keep the points on it (robust TLS)

@@ -53,6 +53,15 @@ class CameraCalibrationJob:
     every: int = 1
 
 
+def _check_output(out: Path, every: int) -> None:
+    """The checks both calibrations share: a frame step >= 1 and a writable .yaml output."""
+    if every < 1:
+        raise CalibrationError(f"--every: expected >= 1, got {every}")
+    if out.suffix.lower() not in (".yaml", ".yml"):
+        raise CalibrationError(f"{out}: --out must be a .yaml / .yml file (OpenCV FileStorage)")
+    check_output_dir(out.parent if str(out.parent) else Path("."), "--out's folder")
+
+
 def check_job(job: CameraCalibrationJob) -> CalibrationImages:
     """Every check that needs no image decoded; returns the indexed inputs."""
     if job.model == "fisheye" and job.fov_deg is None:
@@ -61,16 +70,12 @@ def check_job(job: CameraCalibrationJob) -> CalibrationImages:
         raise CalibrationError(f"--fov-deg: expected 0 < fov <= 360, got {job.fov_deg}")
     if job.focal_px is not None and not (np.isfinite(job.focal_px) and job.focal_px > 0):
         raise CalibrationError(f"--focal-px: expected > 0, got {job.focal_px}")
-    if job.every < 1:
-        raise CalibrationError(f"--every: expected >= 1, got {job.every}")
     bad = [n for n in job.fix if n not in NAMES[job.model]]
     if bad:
         raise CalibrationError(
             f"--fix: {bad[0]!r} is not a {job.model} parameter {NAMES[job.model]}"
         )
-    if job.out.suffix.lower() not in (".yaml", ".yml"):
-        raise CalibrationError(f"{job.out}: --out must be a .yaml / .yml file (OpenCV FileStorage)")
-    check_output_dir(job.out.parent if str(job.out.parent) else Path("."), "--out's folder")
+    _check_output(job.out, job.every)
     return calibration_images(job.inputs, job.every)
 
 
@@ -203,11 +208,7 @@ def check_laser_job(job: LaserCalibrationJob) -> tuple[CalibrationImages, Fishey
     """Every check that needs no image decoded; returns the indexed inputs and the camera."""
     from ..io.media import read_calibration
 
-    if job.every < 1:
-        raise CalibrationError(f"--every: expected >= 1, got {job.every}")
-    if job.out.suffix.lower() not in (".yaml", ".yml"):
-        raise CalibrationError(f"{job.out}: --out must be a .yaml / .yml file")
-    check_output_dir(job.out.parent if str(job.out.parent) else Path("."), "--out's folder")
+    _check_output(job.out, job.every)
     cam = read_calibration(job.camera, "opencv_fisheye")
     assert isinstance(cam, FisheyeCamera)
     return calibration_images(job.inputs, job.every), cam

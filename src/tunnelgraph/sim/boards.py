@@ -13,6 +13,7 @@ corners come from OpenCV's detector run on these images.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -169,6 +170,7 @@ def _sheet_coords(
     return fine[..., 0].astype(np.float32), fine[..., 1].astype(np.float32), dist
 
 
+@lru_cache(maxsize=4)
 def _image_circle(cam: FisheyeCamera) -> NDArray[np.bool_]:
     """Pixels inside the fisheye's field of view."""
     edge = float(cam.distort_theta(cam.max_theta))
