@@ -30,7 +30,10 @@ def test_defaults_match_the_paper_setup():
     assert (sim.tunnel.profile.width, sim.tunnel.profile.height) == (8.8, 6.4)
     assert (sim.measurement_camera.width, sim.measurement_camera.height) == (2880, 2880)
     assert (sim.registration_camera.width, sim.registration_camera.height) == (2720, 1530)
-    assert sim.flight.cycle_length_m == 6.0
+    # the flight is not the paper's by default but the plan's for the profile (test_plan.py);
+    # configs/sim/paper_model_tunnel.yaml gives the paper's 6 m cycles
+    paper = load_config(ROOT / "configs/sim/paper_model_tunnel.yaml").simulation
+    assert paper.flight.cycle_length_m == 6.0
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -86,9 +89,19 @@ def test_empty_file_gives_defaults(tmp_path):
 def test_relative_paths_resolve_against_the_config_folder(tmp_path):
     (tmp_path / "sub").mkdir()
     p = tmp_path / "sub" / "c.yaml"
-    p.write_text("simulation: {tunnel: {profile: {kind: polyline, path: ../prof.txt}}}\n")
+    flight = (
+        "flight: {cycle_length_m: 6.0, registration: {standoff_m: 7.0}}, "
+        "landmarks: {ahead_m: 6.5, angles_deg: [-15.0, 195.0]}"
+    )
+    p.write_text(
+        "simulation: {tunnel: {profile: {kind: polyline, path: ../prof.txt}}, " + flight + "}\n"
+    )
     cfg = load_config(p)
     assert cfg.simulation.tunnel.profile.path == (tmp_path / "prof.txt").resolve()
+    # without a flight the plan reads the profile: a missing file is a config error
+    p.write_text("simulation: {tunnel: {profile: {kind: polyline, path: ../prof.txt}}}\n")
+    with pytest.raises(ConfigError, match=r"tunnel\.profile\.path: .*prof\.txt: cannot read"):
+        load_config(p)
 
 
 def test_config_is_immutable():

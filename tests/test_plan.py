@@ -84,17 +84,27 @@ def test_paper_flight_the_plan_warns_about_the_invert():
     assert ok == []
 
 
-def test_wide_profile_at_the_default_standoff_warns_and_its_own_plan_does_not():
-    sim = SimulationConfig.model_validate(
-        {
-            "tunnel": {"profile": {"kind": "polyline", "path": str(MAOLILING)}},
-            "flight": {"measurement": {"height_m": 4.5}, "registration": {"height_m": 4.5}},
-        }
-    )
+def test_wide_profile_at_the_paper_flight_warns_and_its_own_plan_does_not():
+    raw = {
+        "tunnel": {"profile": {"kind": "polyline", "path": str(MAOLILING)}},
+        "flight": {"measurement": {"height_m": 4.5}, "registration": {"height_m": 4.5}},
+    }
+    paper = {
+        **raw,
+        "flight": {
+            "measurement": {"height_m": 4.5},
+            "registration": {"height_m": 4.5, "standoff_m": 7.0},
+            "cycle_length_m": 6.0,
+        },
+        "landmarks": {"ahead_m": 6.5, "angles_deg": [-15.0, 195.0]},
+    }
+    sim = SimulationConfig.model_validate(paper)
     inp = inputs_from_config(sim)
     warns = configured_flight_warnings(sim, inp)
     assert any("% of the ring" in w for w in warns)
     assert any("not seen from both hover points" in w for w in warns)
+    own = SimulationConfig.model_validate(raw)  # no flight given: the plan's
+    assert configured_flight_warnings(own, inputs_from_config(own)) == []
     plan = plan_flight(inp)
     assert 10.0 < plan.standoff_min_m < 12.0  # walls at +-8.2 m, invert and crown
     zone = max(plan.landmarks, key=lambda z: z.ahead_max_m - z.ahead_min_m)
@@ -142,8 +152,54 @@ def test_auto_flight_is_the_plans_and_has_no_warnings():
     bad = {**raw, "registration_camera": {"pitch_deg": 40.0}}
     with pytest.raises(ValueError, match="finds no flight"):
         SimulationConfig.model_validate(bad)
-    # numbers stay numbers: no plan is run
-    assert SimulationConfig.model_validate({}).flight.registration.standoff_m == 7.0
+    # numbers stay numbers
+    given = {"flight": {"registration": {"standoff_m": 7.0}, "cycle_length_m": 6.0}}
+    pinned = SimulationConfig.model_validate(
+        {**given, "landmarks": {"ahead_m": 6.5, "angles_deg": [-15.0, 195.0]}}
+    )
+    assert (pinned.flight.registration.standoff_m, pinned.flight.cycle_length_m) == (7.0, 6.0)
+    assert (pinned.landmarks.ahead_m, pinned.landmarks.angles_deg) == (6.5, [-15.0, 195.0])
+
+
+def test_the_default_flight_is_the_plans():
+    """With no flight given, the simulator flies the plan's flight for its profile (issue 18
+    item 0): the standoff where the ring is first seen whole, a cycle within the depth
+    tolerance, two wall landmarks seen from both hover points; a given number stays, and the
+    planned keys depend on what is given (a given cycle moves the landmarks' place)."""
+    sim = SimulationConfig.model_validate({})
+    inp = inputs_from_config(sim)
+    plan = plan_flight(inp)
+    assert sim.flight.registration.standoff_m == pytest.approx(
+        np.ceil(plan.standoff_min_m * 10) / 10
+    )
+    assert 0 < sim.flight.cycle_length_m <= plan.cycle_length_m
+    assert len(sim.landmarks.angles_deg) == 2
+    assert all(
+        min(abs(a), abs(a - 180.0)) <= 30.0 for a in sim.landmarks.angles_deg
+    )  # on the walls
+    assert configured_flight_warnings(sim, inputs_from_config(sim)) == []
+    # the given cycle is flown and the landmarks are placed for it
+    long = SimulationConfig.model_validate({"flight": {"cycle_length_m": 4.0}})
+    assert long.flight.cycle_length_m == 4.0
+    assert configured_flight_warnings(long, inputs_from_config(long)) == []
+    # a resolved config (every key a number) is not re-planned: a round trip is the identity
+    again = SimulationConfig.model_validate(sim.model_dump())
+    assert again == sim
+
+
+def test_landmark_angles_follow_a_curve():
+    """On a 150 m curve the inner wall ahead leaves the image: both planned landmarks stand
+    where the plan sees them from both hover points, which `check_flight` confirms; on the
+    straight tunnel they stand on opposite walls."""
+    from tunnelgraph.plan import landmark_angles
+
+    straight = SimulationConfig.model_validate({})
+    a, b = straight.landmarks.angles_deg
+    assert abs((b - a + 180.0) % 360.0 - 180.0) >= 150.0  # opposite walls
+    curve = SimulationConfig.model_validate({"tunnel": {"alignment": {"radius": 150.0}}})
+    inp = inputs_from_config(curve)
+    assert landmark_angles(inp, curve.flight.cycle_length_m) == tuple(curve.landmarks.angles_deg)
+    assert configured_flight_warnings(curve, inp) == []
 
 
 def test_a_curve_turns_the_ring_and_the_landmarks():

@@ -20,11 +20,14 @@ simulation:
     alignment: {radius: null, grade: 0.0}
     length: 30.0
   flight:
+    # pinned: the flight this config's numbers were measured with (absent, the hover
+    # standoff, cycle and landmark places would be `tunnelgraph plan`'s)
+    registration: {standoff_m: 7.0}
     cycle_length_m: 6.0
     mean_speed_mps: 0.1
     handoff_s: 8.0
     settle_s: 1.0
-  landmarks: {per_cycle: 2, dictionary: DICT_4X4_50, size_m: 0.4}
+  landmarks: {per_cycle: 2, dictionary: DICT_4X4_50, size_m: 0.4, ahead_m: 6.5, angles_deg: [-15.0, 195.0]}
   checkpoints: {start_m: 0.0, spacing_m: 5.0, count: 7}
   # The error budget, every entry written out (those equal to the simulator's default say so).
   # Pixel noise (0.3 px fisheye, 0.5 px registration camera), the measurement UAV's manual-flight

@@ -18,10 +18,13 @@ simulation:
   calibration_error:
     residual: {fisheye_edge_px: 0.5, fisheye_principal_point_px: 0.25, registration_edge_px: 0.5}
   flight:
+    # pinned: the flight this config's numbers were measured with (absent, the hover
+    # standoff, cycle and landmark places would be `tunnelgraph plan`'s)
+    registration: {standoff_m: 7.0}
     cycle_length_m: 6.0
     mean_speed_mps: 0.1
     handoff_s: 8.0
     settle_s: 1.0
-  landmarks: {per_cycle: 2, dictionary: DICT_4X4_50, size_m: 0.4, min_side_px: 10.0}
+  landmarks: {per_cycle: 2, dictionary: DICT_4X4_50, size_m: 0.4, min_side_px: 10.0, ahead_m: 6.5, angles_deg: [-15.0, 195.0]}
   checkpoints: {start_m: 0.0, spacing_m: 5.0, count: 7}
   render: {enabled: true, registration_delay_s: 0.35}

@@ -14,11 +14,14 @@ simulation:
     residual: {fisheye_edge_px: 0.25, fisheye_principal_point_px: 0.125, registration_edge_px: 0.25}
   laser: {points_per_ring: 240, blink: {period_s: 4.0, off_s: 0.2}}
   flight:
+    # pinned: the flight this config's numbers were measured with (absent, the hover
+    # standoff, cycle and landmark places would be `tunnelgraph plan`'s)
+    registration: {standoff_m: 7.0}
     cycle_length_m: 1.5
     mean_speed_mps: 0.5
     handoff_s: 2.0
     settle_s: 0.5
-  landmarks: {min_side_px: 10.0}
+  landmarks: {min_side_px: 10.0, ahead_m: 6.5, angles_deg: [-15.0, 195.0]}
   checkpoints: {spacing_m: 1.5}
   render: {enabled: true, registration_delay_s: 0.35}
 frontend:

@@ -18,6 +18,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -285,9 +286,10 @@ class MeasurementUavConfig(Model):
 class RegistrationUavConfig(Model):
     standoff_m: Pos = Field(
         7.0,
-        description="hover distance behind the ring at the start of each cycle (m), or `auto`: "
-        "where `tunnelgraph plan` sees the ring whole; at 80 deg HFOV the walls of an 8.8 m "
-        "tunnel enter the image from about 5.5 m, its invert (3 deg pitch, 3.2 m up) from 7.8 m",
+        description="hover distance behind the ring at the start of each cycle (m); absent or "
+        "`auto` in a simulation config: where `tunnelgraph plan` sees the ring whole (7.8 m for "
+        "the 8.8 m horseshoe at 80 deg HFOV, 3 deg pitch, 3.2 m up: its walls enter the image "
+        "from about 5.5 m, its invert from 7.8 m)",
     )
     height_m: Pos = Field(3.2, description="hover height above the invert (m)")
     lateral_m: float = Field(0.0, description="lateral offset, left positive (m)")
@@ -307,7 +309,9 @@ class RegistrationUavConfig(Model):
 
 class FlightConfig(Model):
     cycle_length_m: Pos = Field(
-        6.0, description="distance flown per measurement cycle (m), or `auto` (tunnelgraph plan)"
+        6.0,
+        description="distance flown per measurement cycle (m); absent or `auto` in a simulation "
+        "config: the longest the plan's depth tolerance and landmarks allow (tunnelgraph plan)",
     )
     start_chainage_m: float = Field(0.0, description="ring chainage at the first frame (m)")
     mean_speed_mps: Pos = Field(0.1, description="mean speed of the measurement UAV (m/s)")
@@ -346,12 +350,15 @@ class LandmarkConfig(Model):
     per_cycle: int = Field(2, ge=0, le=8, description="markers per cycle")
     ahead_m: Pos = Field(
         6.5,
-        description="chainage ahead of each registration hover point (m), or `auto`: the middle "
-        "of the places `tunnelgraph plan` finds seen from both hover points of a hand-off",
+        description="chainage ahead of each registration hover point (m); absent or `auto` in a "
+        "simulation config: the middle of the places `tunnelgraph plan` finds seen from both "
+        "hover points of a hand-off",
     )
     angles_deg: list[float] = Field(
         default_factory=lambda: [-15.0, 195.0],
-        description="polar angles about the profile centre, cycled over the markers (deg)",
+        description="polar angles about the profile centre, cycled over the markers (deg); "
+        "absent or `auto` in a simulation config: two wall angles seen from both hover points "
+        "of a hand-off, farthest apart (tunnelgraph plan)",
     )
     corner_noise_px: NonNeg = Field(0.3, description="corner detection noise (px, 1 sigma)")
     min_side_px: Pos = Field(20.0, description="smallest detectable projected side (px)")
@@ -505,21 +512,15 @@ class SimulationConfig(Model):
 
     @model_validator(mode="before")
     @classmethod
-    def _planned_flight(cls, data: Any) -> Any:
-        """`auto` for flight.registration.standoff_m, flight.cycle_length_m or
-        landmarks.ahead_m: the value `tunnelgraph plan` gives for this profile and camera
-        (`plan.planned_flight`), resolved here so that every stage sees numbers."""
-        if not isinstance(data, dict):
+    def _planned_flight(cls, data: Any, info: ValidationInfo) -> Any:
+        """flight.registration.standoff_m, flight.cycle_length_m, landmarks.angles_deg and
+        landmarks.ahead_m when absent or `auto`: the values `tunnelgraph plan` gives for this
+        profile and camera (`plan.planned_flight`), resolved here so that every stage sees
+        numbers (a resolved config holds them)."""
+        if not isinstance(data, dict) or (info.context or {}).get("planning"):
             return data
-        from .plan import AUTO_KEYS, planned_flight
+        from .plan import planned_flight
 
-        def get(d: Any, path: tuple[str, ...]) -> Any:
-            for k in path:
-                d = d.get(k) if isinstance(d, dict) else None
-            return d
-
-        if not any(get(data, k) == "auto" for k in AUTO_KEYS):
-            return data
         return planned_flight(data)
 
     @model_validator(mode="after")

@@ -394,33 +394,122 @@ def plan_document(plan: FlightPlan, inputs: PlanInputs, configured: list[str]) -
 AUTO_KEYS: tuple[tuple[str, ...], ...] = (
     ("flight", "registration", "standoff_m"),
     ("flight", "cycle_length_m"),
+    ("landmarks", "angles_deg"),
     ("landmarks", "ahead_m"),
+)
+# the sections of a `simulation` mapping the plan reads (`inputs_from_config`)
+PLAN_SECTIONS = ("tunnel", "registration_camera", "laser", "landmarks", "flight")
+# where landmarks may stand when the plan chooses: the walls, within 30 deg of the profile
+# centre's horizontal (the invert is driven over, the crown is out of reach)
+WALL_ANGLES_DEG: tuple[float, ...] = (
+    -30.0,
+    -15.0,
+    0.0,
+    15.0,
+    30.0,
+    150.0,
+    165.0,
+    180.0,
+    195.0,
+    210.0,
 )
 
 
-def planned_flight(data: dict) -> dict:  # type: ignore[type-arg]
-    """A raw `simulation` mapping with every `auto` of AUTO_KEYS replaced by the plan's value:
-    the standoff where the ring is first seen whole (rounded up to 0.1 m), the longest cycle the
-    depth tolerance and the landmarks allow from that standoff (rounded down to 0.1 m), the
-    landmarks' `ahead` in the middle of the places every configured angle is seen from both
-    hover points (0.1 m). Raises ValueError when the plan has no such flight."""
-    import copy
+def landmark_angles(inputs: PlanInputs, cycle_m: float) -> tuple[float, float] | None:
+    """Two wall angles (WALL_ANGLES_DEG) for the landmarks of cycles of `cycle_m`: among the
+    pairs whose places seen from both hover points overlap by at least `zone_width_m`, the
+    pair farthest apart around the ring (the stabilization's scale comes from the distance
+    between the two landmarks' rays), then the widest overlap; None when no pair overlaps."""
+    zones = {a: landmark_zone(inputs, a, cycle_m) for a in WALL_ANGLES_DEG}
+    best: tuple[float, float, tuple[float, float]] | None = None
+    for i, a in enumerate(WALL_ANGLES_DEG):
+        for b in WALL_ANGLES_DEG[i + 1 :]:
+            za, zb = zones[a], zones[b]
+            if not (np.isfinite(za.ahead_min_m) and np.isfinite(zb.ahead_min_m)):
+                continue  # no place at one of them
+            common = min(za.ahead_max_m, zb.ahead_max_m) - max(za.ahead_min_m, zb.ahead_min_m)
+            if common < inputs.zone_width_m:
+                continue
+            sep = abs((b - a + 180.0) % 360.0 - 180.0)
+            key = (sep, common, (a, b))
+            if best is None or key[:2] > best[:2]:
+                best = key
+    return None if best is None else best[2]
 
-    raw = copy.deepcopy(data)
-    auto = []
+
+def _planned_paths(data: dict) -> list[tuple[str, ...]]:  # type: ignore[type-arg]
+    """The AUTO_KEYS a raw `simulation` mapping leaves to the plan: absent or `auto`."""
+    out = []
     for path in AUTO_KEYS:
-        d: Any = raw
+        d: Any = data
         for k in path[:-1]:
-            d = d.get(k) if isinstance(d, dict) else None
-        if isinstance(d, dict) and d.get(path[-1]) == "auto":
-            auto.append(path)
-            del d[path[-1]]  # the placeholder: the field's default (not used by the plan)
-    sim = SimulationConfig.model_validate(raw)
+            d = d.get(k, {}) if isinstance(d, dict) else None
+        if isinstance(d, dict) and d.get(path[-1], "auto") == "auto":
+            out.append(path)
+    return out
+
+
+_PLANNED: dict[str, dict[tuple[str, ...], Any]] = {}
+
+
+def planned_flight(data: dict) -> dict:  # type: ignore[type-arg]
+    """A raw `simulation` mapping with every AUTO_KEYS entry that is absent or `auto` filled
+    with the plan's value (the simulator's default flight is the plan's, issue 18 item 0):
+    - the standoff where the ring is first seen whole (rounded up to 0.1 m);
+    - the longest cycle the depth tolerance and the landmarks allow from that standoff
+      (rounded down to 0.1 m);
+    - two wall angles for the landmarks (`landmark_angles`);
+    - the landmarks' `ahead` in the middle of the places every angle is seen from both hover
+      points (0.1 m).
+    Numbers given stay. Raises ValueError when the plan has no such flight. The plan depends
+    on PLAN_SECTIONS only and is cached on them."""
+    import copy
+    import json
+
+    from pydantic import ValidationError
+
+    auto = _planned_paths(data)
+    if not auto:
+        return data
+    key = json.dumps({k: data.get(k) for k in PLAN_SECTIONS}, sort_keys=True, default=str)
+    if key not in _PLANNED:
+        from .errors import TunnelgraphError
+
+        raw = copy.deepcopy(data)
+        for path in auto:  # placeholders: the fields' defaults (not used by the plan)
+            d: Any = raw
+            for k in path[:-1]:
+                d = d.get(k, {}) if isinstance(d, dict) else {}
+            if isinstance(d, dict):
+                d.pop(path[-1], None)
+        try:
+            sim = SimulationConfig.model_validate(raw, context={"planning": True})
+        except ValidationError:
+            return data  # the config is invalid anyway: its own validation says where
+        try:
+            _PLANNED[key] = _plan_values(sim, auto)
+        except TunnelgraphError as exc:  # the profile file (the plan reads it)
+            raise ValueError(f"tunnel.profile.path: {exc}") from None
+    out = copy.deepcopy(data)
+    for path, value in _PLANNED[key].items():
+        d = out
+        for k in path[:-1]:
+            d = d.setdefault(k, {})
+        d[path[-1]] = copy.deepcopy(value)
+    return out
+
+
+def _plan_values(sim: SimulationConfig, auto: list[tuple[str, ...]]) -> dict[tuple[str, ...], Any]:
+    """The planned value of each of `auto` for a config (see `planned_flight`)."""
     inputs = inputs_from_config(sim)
     plan = plan_flight(inputs)
+    named = ", ".join(".".join(p) for p in auto)
     if not np.isfinite(plan.standoff_min_m) or plan.cycle_length_m <= 0.1:
         why = "; ".join(plan.warnings) or "no cycle fits"
-        raise ValueError(f"flight `auto`: tunnelgraph plan finds no flight ({why})")
+        raise ValueError(
+            f"flight ({named} from `tunnelgraph plan`): the plan finds no flight ({why}); "
+            "give these keys numbers"
+        )
     fl = sim.flight
     standoff = fl.registration.standoff_m
     if ("flight", "registration", "standoff_m") in auto:
@@ -430,30 +519,34 @@ def planned_flight(data: dict) -> dict:  # type: ignore[type-arg]
         cycle = np.floor(min(plan.cycle_length_m, plan.standoff_max_m - standoff) * 10) / 10
         if cycle < 0.1:
             raise ValueError(
-                f"flight.cycle_length_m `auto`: a standoff of {standoff:.1f} m leaves no cycle "
-                f"within the plan's range {plan.standoff_min_m:.1f}-{plan.standoff_max_m:.1f} m"
+                f"flight.cycle_length_m from `tunnelgraph plan`: a standoff of {standoff:.1f} m "
+                f"leaves no cycle within the plan's range {plan.standoff_min_m:.1f}-"
+                f"{plan.standoff_max_m:.1f} m"
             )
+    angles = [float(a) for a in sim.landmarks.angles_deg]
+    if ("landmarks", "angles_deg") in auto:
+        pair = landmark_angles(inputs, cycle)
+        if pair is None:
+            raise ValueError(
+                "landmarks.angles_deg from `tunnelgraph plan`: no two wall angles are seen from "
+                f"both hover points of {cycle:.1f} m cycles (larger markers, or give the angles)"
+            )
+        angles = [float(a) for a in pair]
     ahead = sim.landmarks.ahead_m
     if ("landmarks", "ahead_m") in auto:
-        zones = [landmark_zone(inputs, a, cycle) for a in inputs.marker_angles_deg]
+        zones = [landmark_zone(inputs, a, cycle) for a in angles]
         lo = max(z.ahead_min_m for z in zones)
         hi = min(z.ahead_max_m for z in zones)
-        if not (lo <= hi):
+        if not (all(np.isfinite(z.ahead_min_m) for z in zones) and lo <= hi):
             raise ValueError(
-                "landmarks.ahead_m `auto`: no place is seen from both hover points at every "
-                f"angle of landmarks.angles_deg with {cycle:.1f} m cycles"
+                "landmarks.ahead_m from `tunnelgraph plan`: no place is seen from both hover "
+                f"points at every angle of landmarks.angles_deg {angles} with {cycle:.1f} m cycles"
             )
         ahead = round(0.5 * (lo + hi), 1)
-    out = copy.deepcopy(data)
-    out.setdefault("flight", {})
-    for path, value in (
-        (("flight", "registration", "standoff_m"), float(standoff)),
-        (("flight", "cycle_length_m"), float(cycle)),
-        (("landmarks", "ahead_m"), float(ahead)),
-    ):
-        if path in auto:
-            d = out
-            for k in path[:-1]:
-                d = d.setdefault(k, {})
-            d[path[-1]] = value
-    return out
+    values: dict[tuple[str, ...], Any] = {
+        ("flight", "registration", "standoff_m"): float(standoff),
+        ("flight", "cycle_length_m"): float(cycle),
+        ("landmarks", "angles_deg"): angles,
+        ("landmarks", "ahead_m"): float(ahead),
+    }
+    return {p: values[p] for p in auto}

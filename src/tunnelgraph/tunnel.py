@@ -18,7 +18,7 @@ design sections).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -199,7 +199,42 @@ def design_profile(
     samples: int = 7200,
 ) -> Profile:
     """A design cross-section: "horseshoe" (width x height, m), "circular" (diameter, m) or
-    "polyline" (read from `path`, `read_profile_file`), as a `samples`-point polar Profile."""
+    "polyline" (read from `path`, `read_profile_file`), as a `samples`-point polar Profile.
+    Cached (the exact ray intersection is O(samples x vertices)); a file's profile is cached
+    on its path, size and modification time; the returned radii are read-only."""
+    stamp = None
+    if kind == "polyline" and path is not None and Path(path).is_file():
+        st = Path(path).stat()
+        stamp = (st.st_size, st.st_mtime_ns)
+    return _design_profile(
+        kind,
+        float(width),
+        float(height),
+        float(diameter),
+        None if path is None else str(path),
+        stamp,
+        int(samples),
+    )
+
+
+@lru_cache(maxsize=16)
+def _design_profile(
+    kind: str,
+    width: float,
+    height: float,
+    diameter: float,
+    path: str | None,
+    stamp: tuple[int, int] | None,
+    samples: int,
+) -> Profile:
+    prof = _build_design_profile(kind, width, height, diameter, path, samples)
+    prof.rho.flags.writeable = False
+    return prof
+
+
+def _build_design_profile(
+    kind: str, width: float, height: float, diameter: float, path: str | None, samples: int
+) -> Profile:
     if kind == "horseshoe":
         return profile_from_polyline(
             horseshoe_points(width, height, samples),
