@@ -684,6 +684,12 @@ class MediaConfig(Model):
         description="ArUco corners: from the four fitted edges (unbiased under blur) or "
         "OpenCV's cornerSubPix (pulls blurred small markers' corners inward, ~2 % of the size)",
     )
+    marker_search: Literal["frame", "track"] = Field(
+        "frame",
+        description="ArUco markers: each frame alone, or also searched at 2x where a marker was "
+        "seen in the last second and on the whole frame at 2x every 15 frames (the small, far "
+        "views a single frame's detector misses; frontend/landmarks.py MarkerTracker)",
+    )
     laser_on_fraction: float = Field(
         0.3, gt=0, lt=1, description="laser on when a frame has this fraction of the median count"
     )

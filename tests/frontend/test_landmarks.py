@@ -322,6 +322,63 @@ def test_synthetic_marker_subpixel_accuracy():
 # --- observations -----------------------------------------------------------------------------
 
 
+def _foreshortened_marker(quad, seed: int, size=(400, 600)) -> np.ndarray:
+    """A grey frame: DICT_4X4_50 id 7 with a two-module quiet zone, its black square warped to
+    `quad` (4, 2) px (ArUco order), a 0.8 px blur and 2 DN of noise, on a dim background."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    sheet = np.pad(cv2.aruco.generateImageMarker(d, 7, 60), 20, constant_values=255)
+    sheet = sheet.astype(np.float32) * 0.6 + 20
+    src = np.array([[20, 20], [80, 20], [80, 80], [20, 80]], np.float32) - 0.5
+    H = cv2.getPerspectiveTransform(src, np.asarray(quad, np.float32))
+    img = cv2.warpPerspective(sheet, H, (size[1], size[0]), flags=cv2.INTER_AREA)
+    cover = cv2.warpPerspective(np.ones_like(sheet), H, (size[1], size[0]))
+    img = img * cover + 70.0 * (1 - cover)
+    img = cv2.GaussianBlur(img, (0, 0), 0.8) + np.random.default_rng(seed).normal(0, 2, size)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_zoomed_detection_maps_corners_back():
+    """A marker the plain detector finds: the zoomed detection (whole frame and a box) gives
+    the same corners in the frame's pixels (pixel-centre convention of the upsampling)."""
+    from tunnelgraph.frontend.landmarks import detect_markers_zoomed
+
+    quad = np.array([[300, 200], [340, 204], [340, 250], [300, 246]], float)
+    img = _foreshortened_marker(quad, 0)
+    plain = detect_markers(img, "DICT_4X4_50", refine="edges")
+    for box in (None, (250, 150, 400, 300)):
+        z = detect_markers_zoomed(img, "DICT_4X4_50", 2.0, "edges", box)
+        assert list(z.ids) == list(plain.ids) == [7]
+        assert np.abs(z.corners[0] - plain.corners[0]).max() < 0.15
+        assert np.abs(z.corners[0] - quad).max() < 0.3
+
+
+def test_tracker_finds_small_views_a_single_frame_misses():
+    """A 10 px-wide foreshortened marker over 12 noisy frames: the single-frame detector
+    decodes some; the tracker (a zoomed pass on the first frame, then zoomed boxes where the
+    marker was last seen) finds it in every frame the single-frame detector does and more, at
+    the true corners; a tracked box never reports another marker's id."""
+    from tunnelgraph.frontend.landmarks import MarkerTracker
+
+    quad = np.array([[300, 200], [310, 205], [310, 253], [300, 248]], float)
+    frames = [_foreshortened_marker(quad, s) for s in range(12)]
+    plain = [7 in detect_markers(f, "DICT_4X4_50", refine="edges").ids for f in frames]
+    trk = MarkerTracker("DICT_4X4_50")
+    found = []
+    for f in frames:
+        d = trk.detect(f)
+        assert set(d.ids.tolist()) <= {7}
+        found.append(len(d) == 1)
+        if found[-1]:
+            assert np.abs(d.corners[0] - quad).max() < 1.0
+    assert all(f for f, p in zip(found, plain, strict=True) if p)
+    assert sum(found) >= sum(plain) + 2
+    # a frame without the marker ends the track after keep_frames frames
+    blank = np.full((400, 600), 70, np.uint8)
+    for _ in range(trk.keep_frames + 2):
+        assert len(trk.detect(blank)) == 0
+    assert trk._last == {}
+
+
 def test_observations_sorted_by_frame_then_id():
     c = [_square_px((100.0 + 10 * k, 100.0)) for k in range(4)]
     obs = observations_from_survey(

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal, cast
 
 import numpy as np
@@ -328,6 +328,101 @@ def detect_markers(
         corners=_readonly(corners_arr, np.float32),
         rejected_count=int(n_rej),
     )
+
+
+def detect_markers_zoomed(
+    grey: NDArray[np.uint8],
+    dictionary: str,
+    zoom: float,
+    refine: RefineMethod = "edges",
+    box: tuple[int, int, int, int] | None = None,
+    params: DetectorSettings | None = None,
+) -> MarkerDetections:
+    """`detect_markers` on a copy of `grey` (or of its region `box` = (u0, v0, u1, v1), pixel
+    bounds, end exclusive) upsampled by `zoom` (bicubic), corners mapped back to `grey`'s
+    pixels. Upsampling adds no information, but OpenCV's candidate stage (contour polygons with
+    minimum corner distances and a border margin in whole pixels) and its bit sampling
+    (4 px per cell) lose markers whose short side is ~15 px; at 2x they decode
+    (`MarkerTracker`). On the whole image the smallest perimeter (a fraction of the image's
+    larger side) is divided by `zoom`, so the limit stays the same in `grey`'s pixels."""
+    import cv2
+
+    u0, v0, u1, v1 = box if box is not None else (0, 0, grey.shape[1], grey.shape[0])
+    roi = grey[v0:v1, u0:u1]
+    if roi.shape[0] < 4 or roi.shape[1] < 4:
+        return MarkerDetections(
+            _readonly(np.zeros(0), np.int32), _readonly(np.zeros((0, 4, 2)), np.float32), 0
+        )
+    big = cv2.resize(roi, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_CUBIC)
+    if box is None:
+        s = params if params is not None else DetectorSettings()
+        params = replace(s, min_marker_perimeter_rate=s.min_marker_perimeter_rate / zoom)
+    det = detect_markers(big, dictionary, refine=refine, params=params)
+    # pixel centres: x_big = (x + 0.5) * zoom - 0.5
+    corners = (det.corners.astype(np.float64) + 0.5) / zoom - 0.5 + np.array([u0, v0], float)
+    return MarkerDetections(det.ids, _readonly(corners, np.float32), det.rejected_count)
+
+
+@dataclass
+class MarkerTracker:
+    """Marker detection along a video (issue 18 item 5): the small, far views of a marker that
+    one frame's detector misses are searched where the marker was last seen.
+
+    Per frame (`detect`, frames in time order): `detect_markers` on the frame; every `every`
+    frames also `detect_markers_zoomed` on the whole frame at `zoom` (the markers no frame
+    decodes at 1x); then, for every marker seen in the last `keep_frames` frames and not found
+    in this one, a zoomed search of the box around its last corners, padded by `pad` times the
+    box's size, keeping only that marker's id. A hovering registration camera sees each marker
+    at nearly the same pixels from frame to frame, so the box holds it. The values are chosen,
+    not tuned: 2x decodes the 14 px views that 1x misses and 4x loses them again (the adaptive
+    threshold's window is too small); every 15 frames (0.5 s) and 30 frames of memory (1 s)
+    bound the search's cost and a hover's drift in between."""
+
+    dictionary: str
+    refine: RefineMethod = "edges"
+    zoom: float = 2.0
+    every: int = 15
+    keep_frames: int = 30
+    pad: float = 0.75
+    _last: dict[int, tuple[int, NDArray[np.float32]]] = field(default_factory=dict)
+    _k: int = 0
+
+    def detect(self, image: np.ndarray) -> MarkerDetections:
+        grey = _grey_uint8(image)
+        h, w = grey.shape
+        det = detect_markers(grey, self.dictionary, refine=self.refine)
+        found: dict[int, NDArray[np.float32]] = {
+            int(i): c for i, c in zip(det.ids, det.corners, strict=True)
+        }
+        rejected = det.rejected_count
+        if self._k % self.every == 0:
+            z = detect_markers_zoomed(grey, self.dictionary, self.zoom, self.refine)
+            for i, c in zip(z.ids, z.corners, strict=True):
+                found.setdefault(int(i), c)
+        for mid, (seen_at, quad) in list(self._last.items()):
+            if mid in found:
+                continue
+            if self._k - seen_at > self.keep_frames:
+                del self._last[mid]
+                continue
+            lo, hi = quad.min(axis=0), quad.max(axis=0)
+            m = self.pad * float(np.max(hi - lo)) + 4.0
+            box = (
+                max(0, int(np.floor(lo[0] - m))),
+                max(0, int(np.floor(lo[1] - m))),
+                min(w, int(np.ceil(hi[0] + m)) + 1),
+                min(h, int(np.ceil(hi[1] + m)) + 1),
+            )
+            z = detect_markers_zoomed(grey, self.dictionary, self.zoom, self.refine, box)
+            hit = np.flatnonzero(z.ids == mid)
+            if hit.size:
+                found[mid] = z.corners[hit[0]]
+        for mid, c in found.items():
+            self._last[mid] = (self._k, c)
+        self._k += 1
+        ids = np.array(sorted(found), np.int32)
+        corners = np.array([found[int(i)] for i in ids], np.float32).reshape(-1, 4, 2)
+        return MarkerDetections(_readonly(ids, np.int32), _readonly(corners, np.float32), rejected)
 
 
 # --- 2. observations --------------------------------------------------------------------------

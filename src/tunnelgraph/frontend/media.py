@@ -52,6 +52,7 @@ class ExtractJob:
     size: tuple[int, int]  # (height, width) of the camera; video may pad an odd size by one
     background_frames: int = 0  # blink background: laser-off frames at most this old
     marker_refine: str = "edges"
+    marker_search: str = "frame"  # or "track": landmarks.MarkerTracker along the part
 
 
 @dataclass(frozen=True)
@@ -68,9 +69,14 @@ def extract_part(job: ExtractJob) -> ExtractResult:
     """Laser centres (and marker corners) of every frame of a work unit."""
     import cv2
 
-    from .landmarks import detect_markers
+    from .landmarks import MarkerTracker, detect_markers
 
     centres, lf, li, lc = [], [], [], []
+    tracker = (
+        MarkerTracker(job.dictionary, refine=job.marker_refine)  # type: ignore[arg-type]
+        if job.dictionary is not None and job.marker_search == "track"
+        else None
+    )
     h, w = job.size
     bg: NDArray[np.uint8] | None = None  # the last laser-off frame's score (blink background)
     bg_at = -(10**9)
@@ -88,7 +94,11 @@ def extract_part(job: ExtractJob) -> ExtractResult:
             bg, bg_at = score, k  # the laser is off: this is the background
         centres.append(res.uv.astype(np.float32))
         if job.dictionary is not None:
-            det = detect_markers(img, job.dictionary, refine=job.marker_refine)  # type: ignore[arg-type]
+            det = (
+                tracker.detect(img)
+                if tracker is not None
+                else detect_markers(img, job.dictionary, refine=job.marker_refine)  # type: ignore[arg-type]
+            )
             lf += [job.start + k] * len(det)
             li += list(det.ids)
             lc += list(det.corners)
@@ -197,6 +207,7 @@ def extract_media(
             (q.height, q.width),
             _background_frames(m, survey.fps),
             m.marker_refine,
+            m.marker_search,
         )
         for a, b in _units(index["registration"], 128)
     ]
