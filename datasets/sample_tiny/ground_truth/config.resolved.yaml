@@ -25,6 +25,7 @@ frontend:
     max_width_px: 12.0
     blink_background_s: 0.0
     marker_refine: edges
+    marker_search: frame
     laser_on_fraction: 0.3
     sync_search_s: [-4.0, 4.0]
     registration_offset_s: null
