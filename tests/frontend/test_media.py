@@ -142,6 +142,37 @@ def test_sync_recovers_the_registration_delay(rendered):
     assert np.array_equal(on, s.frames.laser_on) or np.mean(on != s.frames.laser_on) < 0.02
 
 
+def test_tracked_marker_search_finds_more_true_views(rendered):
+    """frontend.media.marker_search: track on the rendered frames: every view the single-frame
+    search finds and more of the renderer's true (frame, id) views, no id the frame does not
+    show, the extra views' corners on the true ones (the small, far views are what it adds)."""
+    s = load_survey(rendered)
+    tr = _truth(rendered)
+    base = load_config(CONFIG).frontend.media
+    got = {}
+    for mode in ("frame", "track"):
+        ex = extract_media(s, base.model_copy(update={"marker_search": mode}), workers=2)
+        f = ex.frames
+        got[mode] = {
+            (int(a) + ex.offset_frames, int(i)): c
+            for a, i, c in zip(f.lm_frame, f.lm_id, f.lm_corners, strict=True)
+        }  # keyed by the registration camera's frame, as the truth
+    truth = {
+        (int(a), int(i)): c
+        for a, i, c in zip(tr["lm_frame"], tr["lm_id"], tr["lm_corners"], strict=True)
+    }
+    assert set(got["frame"]) <= set(got["track"])
+    assert set(got["track"]) <= set(truth)  # every view is one the renderer drew
+    extra = set(got["track"]) - set(got["frame"])
+    assert len(extra) > 0.1 * len(got["frame"]), (len(extra), len(got["frame"]))
+    err = np.concatenate([np.linalg.norm(got["track"][k] - truth[k], axis=1) for k in extra])
+    assert np.sqrt(np.mean(err**2)) < 1.5
+    small = [
+        k for k in extra if np.linalg.norm(truth[k] - np.roll(truth[k], -1, 0), axis=1).min() < 17
+    ]
+    assert len(small) > 0.5 * len(extra)
+
+
 def test_frontend_on_media_matches_the_pixel_list_path(rendered, tmp_path):
     """`tunnelgraph frontend` on the frames writes the same measurements as on the pixel lists,
     with a registration rate within a few points of it."""
