@@ -102,6 +102,10 @@ def main() -> None:
             truth["lm_frame"], truth["lm_id"], sides(truth["lm_corners"]), strict=True
         )
     }
+    t_corners_q = {
+        (int(f), int(i)): c
+        for f, i, c in zip(truth["lm_frame"], truth["lm_id"], truth["lm_corners"], strict=True)
+    }
     rows = []
     for v in args.variants:
         d = args.work / v
@@ -140,6 +144,12 @@ def main() -> None:
             shift = -int(np.floor(float(truth["registration_delay_s"]) * fps + 0.5))
         t_side = {(f - shift, i): c for (f, i), c in t_side_q.items()}
         t_views = set(t_side)
+        err = [
+            np.linalg.norm(c - t_corners_q[(int(f) + shift, int(i))], axis=1)
+            for f, i, c in zip(m["lm_frame"], m["lm_id"], m["lm_corners"], strict=True)
+            if (int(f) + shift, int(i)) in t_corners_q
+        ]
+        corner_rms = float(np.sqrt(np.mean(np.concatenate(err) ** 2))) if err else float("nan")
         by_bin = []
         for lo, hi in SIDE_BINS:
             want = {k for k, s in t_side.items() if lo <= s < hi}
@@ -154,6 +164,7 @@ def main() -> None:
                 "views": len(got),
                 "views_true": len(got & t_views),
                 "recall_by_side": by_bin,
+                "corner_rms_px": corner_rms,
                 "frontend_s": t_fe,
                 "graph_s": t_gr,
             }
@@ -166,9 +177,10 @@ def main() -> None:
     print(f"\nSurvey `{args.survey}`; truth: {len(t_side_q)} marker views (frame, id)\n")
     print(
         "| start | checkpoint error mm (lat / vert / axial) | pose RMS mm (lat / vert / axial) "
-        f"| marker views (true) | recall by shortest side ({bins}) | front-end s | graph s |"
+        f"| marker views (true) | recall by shortest side ({bins}) | corner error RMS px "
+        "| front-end s | graph s |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         ck = " / ".join(f"{x:.0f}" for x in r["checkpoint_mm"])
         po = " / ".join(f"{x:.0f}" for x in r["pose_rms_mm"])
@@ -177,8 +189,7 @@ def main() -> None:
         )
         print(
             f"| {r['variant']} | {ck} | {po} | {r['views']} ({r['views_true']}) | {rc} | "
-            f"{r['frontend_s']:.0f} | "
-            f"{r['graph_s']:.0f} |"
+            f"{r['corner_rms_px']:.2f} | {r['frontend_s']:.0f} | {r['graph_s']:.0f} |"
         )
 
 
