@@ -141,7 +141,7 @@ def main() -> None:
         if media_yaml.is_file():
             shift = int(yaml.safe_load(media_yaml.read_text())["registration_offset_frames"])
         else:
-            shift = -int(np.floor(float(truth["registration_delay_s"]) * fps + 0.5))
+            shift = -int(np.floor(float(np.ravel(truth["registration_delay_s"])[0]) * fps + 0.5))
         t_side = {(f - shift, i): c for (f, i), c in t_side_q.items()}
         t_views = set(t_side)
         err = [
