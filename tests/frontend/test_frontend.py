@@ -120,3 +120,34 @@ def test_missing_survey_is_a_clear_error(tmp_path):
     cfg.write_text("{}\n")
     assert main(["frontend", str(cfg), "--survey", str(tmp_path / "nope"), "-q"]) == 2
     assert main(["frontend", str(cfg), "-q"]) == 2
+
+
+def test_section_1_is_the_registration_cameras_first_recorded_frame():
+    """A registration camera that starts recording late (real recordings; the media path's
+    first measurement frames then have no registration frame): each cycle's landmark reference
+    is the first frame that camera recorded, so the cycle is still stabilised from there
+    (before, no pair in the cycle's first frame left the whole cycle unstabilised)."""
+    from tunnelgraph.frontend.landmarks import observations_from_survey
+    from tunnelgraph.frontend.run import _stabilization, registration_rays
+    from tunnelgraph.records import LandmarkObservations
+
+    from conftest import ROOT
+
+    survey = load_survey(ROOT / "datasets" / "sample_tiny")
+    settings = settings_from_config(Config().frontend)
+    f = survey.frames
+    rays = registration_rays(survey)
+    obs = observations_from_survey(f.lm_frame, f.lm_id, f.lm_corners, f.time)
+    c1 = survey.cycles[0]
+    _, ok_all, _, _ = _stabilization(survey, rays, obs, settings)
+    assert ok_all[c1.first_frame : c1.last_frame + 1].mean() > 0.8
+    late = 10  # frames the registration camera misses at the start
+    cut = [np.zeros((0, 2)) if i < late else r for i, r in enumerate(rays)]
+    keep = np.asarray(obs.frame) >= late
+    obs_late = LandmarkObservations(
+        obs.frame[keep], obs.id[keep], obs.corners[keep], obs.time[keep]
+    )
+    _, ok, s_r, _ = _stabilization(survey, cut, obs_late, settings)
+    assert not ok[:late].any()
+    assert ok[late : c1.last_frame + 1].mean() > 0.8
+    assert s_r[late] == pytest.approx(1.0)  # the new reference

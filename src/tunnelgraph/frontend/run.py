@@ -307,26 +307,40 @@ def _stabilization(
     ok = np.zeros(f.n, dtype=bool)
     s_r = np.full(f.n, np.nan)
     t_r = np.full((f.n, 2), np.nan)
+    seen = np.array([len(r) > 0 for r in rays]) if rays else np.zeros(f.n, bool)
+    seen[np.asarray(obs.frame, np.int64)] = True
     for c in survey.cycles:
-        pair = choose_landmark_pair(obs, c.first_frame, c.last_frame, settings.max_ref_delay)
+        # section 1 as the registration camera recorded it: frames before its first laser
+        # pixel or marker view were not recorded by it (a camera started later, as real
+        # recordings are; the pixel lists start together), so they cannot be the reference
+        rec = np.flatnonzero(seen[c.first_frame : c.last_frame + 1])
+        first = c.first_frame + (int(rec[0]) if rec.size else 0)
+        if first > c.first_frame:
+            log.info(
+                "cycle %d: the registration camera's first frame is %d frames after the "
+                "cycle's start; its section 1 is there",
+                c.index,
+                first - c.first_frame,
+            )
+        pair = choose_landmark_pair(obs, first, c.last_frame, settings.max_ref_delay)
         if pair is None:
             log.warning(
                 "cycle %d: fewer than two landmarks in section 1; rays not stabilised", c.index
             )
-        idx = range(c.first_frame, c.last_frame + 1)
+        idx = range(first, c.last_frame + 1)
         st = stabilize_cycle(
             [rays[i] for i in idx],
             obs,
             pair,
             survey.registration_camera,
-            c.first_frame,
+            first,
             settings.stabilize_about,
         )
         for k, i in enumerate(idx):
             out[i] = st.rays[k]
-        ok[c.first_frame : c.last_frame + 1] = st.stabilized
-        s_r[c.first_frame : c.last_frame + 1] = st.s_r
-        t_r[c.first_frame : c.last_frame + 1] = st.t_r
+        ok[first : c.last_frame + 1] = st.stabilized
+        s_r[first : c.last_frame + 1] = st.s_r
+        t_r[first : c.last_frame + 1] = st.t_r
     return out, ok, s_r, t_r
 
 
