@@ -352,6 +352,22 @@ def test_zoomed_detection_maps_corners_back():
         assert np.abs(z.corners[0] - quad).max() < 0.3
 
 
+@pytest.mark.parametrize("short", [20, 28])
+def test_edge_corners_of_a_foreshortened_marker(short):
+    """A wall marker seen from afar: sides along the tunnel 3-4x shorter than the others. The
+    edge profiles are sized by the marker's width across each edge, so the short sides measure
+    their true length (sizing them by each side's own length sampled the long sides across
+    neighbouring modules: 3-5 % errors on the short sides, measured)."""
+    for s in range(4):
+        quad = np.array([[300, 120], [300 + short, 126], [300 + short, 206], [300, 206]], float)
+        quad += [0.3 * s, 0.17 * s]
+        d = detect_markers(_foreshortened_marker(quad, s), "DICT_4X4_50", refine="edges")
+        assert list(d.ids) == [7]
+        side = np.linalg.norm(d.corners[0] - np.roll(d.corners[0], -1, axis=0), axis=1)
+        true = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)
+        assert np.abs(side / true - 1).max() < 0.01, side / true - 1
+
+
 def test_tracker_finds_small_views_a_single_frame_misses():
     """A 10 px-wide foreshortened marker over 12 noisy frames: the single-frame detector
     decodes some; the tracker (a zoomed pass on the first frame, then zoomed boxes where the

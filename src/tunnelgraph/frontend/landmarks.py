@@ -214,7 +214,11 @@ def _grey_uint8(image: object) -> NDArray[np.uint8]:
 def edge_corners(grey: NDArray[np.uint8], quad: ArrayLike, modules: int) -> Array | None:
     """Corners (4, 2) of a marker's black square refined from its four edges: along each side
     (its middle 60 %), the grey profile across the edge is sampled between the middles of the
-    black border module and the white quiet-zone module; the edge point is where it crosses
+    black border module and the white quiet-zone module (the module across an edge is the
+    marker's width across it over `modules`: on a foreshortened wall marker seen from afar the
+    sides along the tunnel are 4x shorter than the others, and sizing the module by the side's
+    own length sampled the long sides' profiles across neighbouring modules, ±7 % on the short
+    sides at 20 px; now < 1 %, tools/bench_frames_only.py note); the edge point is where it crosses
     halfway between the two levels (unbiased for a symmetric blur, unlike a corner detector on
     a blurred L-corner, which pulls into the dark square); a line fitted to each side's points
     and the intersections of neighbouring lines give the corners. `quad` (4, 2): the detector's
@@ -235,7 +239,10 @@ def edge_corners(grey: NDArray[np.uint8], quad: ArrayLike, modules: int) -> Arra
         n = np.array([t[1], -t[0]])
         if np.dot(n, (a + b) / 2 - centre) < 0:
             n = -n  # outwards
-        m = length / modules  # module size (px)
+        # module size across this edge (px): the marker's width across it (from the opposite
+        # side's middle), not this side's length, which differs on a foreshortened marker
+        opposite = 0.5 * (q[(i + 2) % 4] + q[(i + 3) % 4])
+        m = abs(float(np.dot(opposite - a, n))) / modules
         k = max(5, int(length / 1.5))
         s = np.linspace(0.2, 0.8, k) * length
         o = np.linspace(-0.5 * m, 0.5 * m, max(9, int(m / 0.1)))
