@@ -224,10 +224,18 @@ def edge_corners(grey: NDArray[np.uint8], quad: ArrayLike, modules: int) -> Arra
     and the intersections of neighbouring lines give the corners. `quad` (4, 2): the detector's
     corners in ArUco order; `modules`: the marker's width in modules (data bits + 2). None when
     a side has too few usable profiles."""
-    from scipy.ndimage import map_coordinates
+    from scipy.ndimage import map_coordinates, spline_filter
 
     q = np.asarray(quad, float).reshape(4, 2)
-    g = np.asarray(grey, float)
+    # the marker's neighbourhood as cubic-spline coefficients (a bilinear profile of a blurred
+    # edge a few px wide is biased by the interpolation itself)
+    pad = 0.5 * float(np.max(np.ptp(q, axis=0))) + 6.0
+    lo = np.maximum(np.floor(q.min(axis=0) - pad).astype(int), 0)
+    hi = np.minimum(np.ceil(q.max(axis=0) + pad).astype(int) + 1, [grey.shape[1], grey.shape[0]])
+    if np.any(hi - lo < 4):
+        return None
+    g = spline_filter(np.asarray(grey[lo[1] : hi[1], lo[0] : hi[0]], float), order=3)
+    q = q - lo
     centre = q.mean(axis=0)
     lines = []
     for i in range(4):
@@ -247,7 +255,9 @@ def edge_corners(grey: NDArray[np.uint8], quad: ArrayLike, modules: int) -> Arra
         s = np.linspace(0.2, 0.8, k) * length
         o = np.linspace(-0.5 * m, 0.5 * m, max(9, int(m / 0.1)))
         pts = a[None, None, :] + s[:, None, None] * t + o[None, :, None] * n
-        prof = map_coordinates(g, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1)
+        prof = map_coordinates(
+            g, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=3, prefilter=False, mode="nearest"
+        )
         prof = prof.reshape(k, len(o))
         dark, bright = prof[:, 0], prof[:, -1]
         ok = bright - dark > 4.0
@@ -277,7 +287,7 @@ def edge_corners(grey: NDArray[np.uint8], quad: ArrayLike, modules: int) -> Arra
         out[i] = p1 + u[0] * d1
     if np.max(np.linalg.norm(out - q, axis=1)) > 0.25 * float(np.linalg.norm(q[1] - q[0])):
         return None  # not the square the detector found
-    return out
+    return out + lo
 
 
 def detect_markers(
