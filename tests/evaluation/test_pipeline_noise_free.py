@@ -59,9 +59,15 @@ NOISE_FREE = {
             "handoff_s": 2.0,
             "settle_s": 0.5,
             "measurement": {"wander": QUIET},
-            "registration": {"drift": {**QUIET, "oscillation_m": 0.0}},
+            # the flight this test was written for (tiny.yaml's; absent, it is the plan's)
+            "registration": {"drift": {**QUIET, "oscillation_m": 0.0}, "standoff_m": 7.0},
         },
-        "landmarks": {"min_side_px": 10.0, "corner_noise_px": 0.0},
+        "landmarks": {
+            "min_side_px": 10.0,
+            "corner_noise_px": 0.0,
+            "ahead_m": 6.5,
+            "angles_deg": [-15.0, 195.0],
+        },
         "checkpoints": {"spacing_m": 1.5},
         "telemetry": {
             "yaw_drift_deg_per_min": 0.0,
