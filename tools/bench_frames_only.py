@@ -96,16 +96,11 @@ def main() -> None:
     base = yaml.safe_load(args.config.read_text()) if args.config else {}
     truth = np.load(args.survey / "ground_truth" / "pixels.npz")
     fps = float(yaml.safe_load((args.survey / "survey.yaml").read_text())["fps"])
-    t_side_q = {  # registration-camera frame index: the truth is the renderer's
-        (int(f), int(i)): float(c)
-        for f, i, c in zip(
-            truth["lm_frame"], truth["lm_id"], sides(truth["lm_corners"]), strict=True
-        )
-    }
     t_corners_q = {
         (int(f), int(i)): c
         for f, i, c in zip(truth["lm_frame"], truth["lm_id"], truth["lm_corners"], strict=True)
     }
+    t_side_q = {key: float(sides(c)[0]) for key, c in t_corners_q.items()}
     rows = []
     for v in args.variants:
         d = args.work / v

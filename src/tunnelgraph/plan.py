@@ -437,13 +437,22 @@ def landmark_angles(inputs: PlanInputs, cycle_m: float) -> tuple[float, float] |
     return None if best is None else best[2]
 
 
+def _parent(data: Any, path: tuple[str, ...], create: bool = False) -> Any:
+    """The mapping holding `path`'s last key in a raw mapping (made when `create`), or a
+    non-mapping when a section on the way is not one."""
+    d = data
+    for k in path[:-1]:
+        if not isinstance(d, dict):
+            return None
+        d = d.setdefault(k, {}) if create else d.get(k, {})
+    return d
+
+
 def _planned_paths(data: dict) -> list[tuple[str, ...]]:  # type: ignore[type-arg]
     """The AUTO_KEYS a raw `simulation` mapping leaves to the plan: absent or `auto`."""
     out = []
     for path in AUTO_KEYS:
-        d: Any = data
-        for k in path[:-1]:
-            d = d.get(k, {}) if isinstance(d, dict) else None
+        d = _parent(data, path)
         if isinstance(d, dict) and d.get(path[-1], "auto") == "auto":
             out.append(path)
     return out
@@ -477,9 +486,7 @@ def planned_flight(data: dict) -> dict:  # type: ignore[type-arg]
 
         raw = copy.deepcopy(data)
         for path in auto:  # placeholders: the fields' defaults (not used by the plan)
-            d: Any = raw
-            for k in path[:-1]:
-                d = d.get(k, {}) if isinstance(d, dict) else {}
+            d = _parent(raw, path)
             if isinstance(d, dict):
                 d.pop(path[-1], None)
         try:
@@ -492,10 +499,7 @@ def planned_flight(data: dict) -> dict:  # type: ignore[type-arg]
             raise ValueError(f"tunnel.profile.path: {exc}") from None
     out = copy.deepcopy(data)
     for path, value in _PLANNED[key].items():
-        d = out
-        for k in path[:-1]:
-            d = d.setdefault(k, {})
-        d[path[-1]] = copy.deepcopy(value)
+        _parent(out, path, create=True)[path[-1]] = copy.deepcopy(value)
     return out
 
 

@@ -307,7 +307,7 @@ def _stabilization(
     ok = np.zeros(f.n, dtype=bool)
     s_r = np.full(f.n, np.nan)
     t_r = np.full((f.n, 2), np.nan)
-    seen = np.array([len(r) > 0 for r in rays]) if rays else np.zeros(f.n, bool)
+    seen = np.array([len(r) > 0 for r in rays], bool)  # rays: one entry per frame
     seen[np.asarray(obs.frame, np.int64)] = True
     for c in survey.cycles:
         # section 1 as the registration camera recorded it: frames before its first laser
