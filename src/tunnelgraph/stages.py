@@ -17,7 +17,7 @@ import numpy as np
 from .backend.graph import calibrated_sections, gravity_in_camera
 from .backend.sequential import SequentialSettings
 from .backend.solve import solve
-from .config import Config, config_to_yaml
+from .config import Config, SimulationConfig, config_to_yaml
 from .deliver.deformation import DeformationSettings, analyse
 from .deliver.frame import TunnelFrame, down_in_q1, tunnel_frame
 from .errors import SurveyFormatError, TunnelgraphError
@@ -55,10 +55,10 @@ def simulate_survey(
     render_progress: Callable[[int], None] | None = None,
 ) -> SimulatedSurvey:
     """Simulate `cfg.simulation` into the survey folder `out` (with the resolved config); with
-    `simulation.render.enabled` also render both cameras' frames into out/media/."""
+    `simulation.render.enabled` also render both cameras' frames into out/media/ (in
+    `render_stage`, so that an interrupted render resumes)."""
     import dataclasses
     import shutil
-    import tempfile
 
     from .io.survey import write_survey
     from .sim.simulate import simulate
@@ -73,23 +73,50 @@ def simulate_survey(
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.render.", dir=out.parent))
+    stage = render_stage(out, cfg.simulation)
+    (stage / "media").mkdir(exist_ok=True)
+    t = sim.truth
     try:
-        (tmp / "media").mkdir()
-        t = sim.truth
-        extra |= render_media(cfg.simulation, sim, tmp, render_progress)
-        media = tmp / "media"
-        survey = dataclasses.replace(
-            sim.survey,
-            media={c: Path("media") / c for c in ("measurement", "registration")},
-            calibration_files={
-                c: Path("media") / f"{c}.yaml" for c in ("measurement", "registration")
-            },
+        extra |= render_media(cfg.simulation, sim, stage, render_progress)
+    except BaseException:
+        kept = len(list((stage / "chapters").glob("*.npz")))
+        log.warning(
+            "%s: render stopped; %d chapters kept in %s: the same command resumes", out, kept, stage
         )
-        write_survey(out, survey, t, extra_files=extra, force=force, extra_dirs={"media": media})
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    media = stage / "media"
+    survey = dataclasses.replace(
+        sim.survey,
+        media={c: Path("media") / c for c in ("measurement", "registration")},
+        calibration_files={c: Path("media") / f"{c}.yaml" for c in ("measurement", "registration")},
+    )
+    write_survey(out, survey, t, extra_files=extra, force=force, extra_dirs={"media": media})
+    shutil.rmtree(stage, ignore_errors=True)
     return dataclasses.replace(sim, survey=survey)
+
+
+def render_stage(out: Path, sim_cfg: SimulationConfig) -> Path:
+    """The folder beside `out` that a render of `sim_cfg` into `out` works in: kept when the
+    render stops (an error, Ctrl-C, a killed job), so that the same command resumes it with
+    the chapters already rendered; replaced when the simulation config (seed included, the
+    worker count not) or the tunnelgraph version differ; removed once the survey is written."""
+    import hashlib
+    import json
+    import shutil
+
+    from . import __version__
+
+    data = sim_cfg.model_dump(mode="json", exclude={"workers"})
+    key = hashlib.sha256(json.dumps([__version__, data], sort_keys=True).encode()).hexdigest()
+    stage = out.parent / f".{out.name}.render"
+    stamp = stage / "config.sha256"
+    if stage.exists() and (not stamp.is_file() or stamp.read_text().strip() != key):
+        log.info("%s: an unfinished render of another config; starting afresh", stage)
+        shutil.rmtree(stage)
+    stage.mkdir(exist_ok=True)
+    if not stamp.is_file():
+        stamp.write_text(key + "\n")
+    return stage
 
 
 MIN_SECTIONS = 2  # cross-section frames a survey needs (one section has no travel direction)

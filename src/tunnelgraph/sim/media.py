@@ -118,6 +118,7 @@ class RenderJob:
     codec: str
     fps: float
     jpeg_quality: int
+    truth: Path  # the chapter's pixel-level truth, written last: the chapter is done
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,44 @@ class ChapterTruth:
     lm_frame: NDArray[np.int32]
     lm_id: NDArray[np.int32]
     lm_corners: NDArray[np.float32]
+
+    def to_npz(self) -> bytes:
+        from ..io.atomic import npz_bytes
+
+        p, po = csr(self.p_line)
+        q, qo = csr(self.q_line)
+        return npz_bytes(
+            {
+                "p_line": p,
+                "p_offsets": po,
+                "q_line": q,
+                "q_offsets": qo,
+                "lm_frame": self.lm_frame,
+                "lm_id": self.lm_id,
+                "lm_corners": self.lm_corners,
+            }
+        )
+
+    @classmethod
+    def from_npz(cls, path: Path) -> ChapterTruth:
+        with np.load(path) as z:
+            a = {k: z[k] for k in z.files}
+
+        def rows(x: np.ndarray, off: np.ndarray) -> list[NDArray[np.float32]]:
+            return [x[off[i] : off[i + 1]] for i in range(len(off) - 1)]
+
+        return cls(
+            rows(a["p_line"], a["p_offsets"]),
+            rows(a["q_line"], a["q_offsets"]),
+            a["lm_frame"],
+            a["lm_id"],
+            a["lm_corners"],
+        )
+
+
+def chapter_done(job: RenderJob) -> bool:
+    """Whether an earlier run rendered this chapter (its truth file is written last)."""
+    return job.truth.is_file()
 
 
 def laser_view(
@@ -210,13 +249,17 @@ def render_chapter(job: RenderJob) -> ChapterTruth:
                 job.codec,
                 job.jpeg_quality,
             )
-    return ChapterTruth(
+    res = ChapterTruth(
         p_line,
         q_line,
         np.array(lm_f, np.int32),
         np.array(lm_i, np.int32),
         np.array(lm_c, np.float32).reshape(-1, 4, 2),
     )
+    from ..io.atomic import write_bytes_atomic
+
+    write_bytes_atomic(job.truth, res.to_npz())
+    return res
 
 
 def render_media(
@@ -228,7 +271,10 @@ def render_media(
     """Render both cameras of the simulated survey `sim` (its world: tunnel, true sensors,
     motion) into root/media/ (which must exist) and return the files to add to the survey:
     calibration files are written here too; the returned mapping holds the pixel-level truth
-    (ground_truth/pixels.npz)."""
+    (ground_truth/pixels.npz). Each chapter's truth is kept in root/chapters/ once its frames
+    are written; chapters found there (an interrupted render of the same survey into the same
+    root) are not rendered again. Every frame's noise is seeded by the survey seed and the
+    frame's index, so a resumed render is the uninterrupted one, byte for byte."""
     from ..io.atomic import npz_bytes
 
     r = cfg.render
@@ -289,21 +335,28 @@ def render_media(
             r.codec,
             float(mc.fps),
             r.jpeg_quality,
+            root / "chapters" / f"chapter_{k:04d}.npz",
         )
         for k, a in enumerate(range(0, len(times), step))
     ]
-    results: list[ChapterTruth] = []
-    if cfg.workers > 1 and len(jobs) > 1:
+    done = {job.index: ChapterTruth.from_npz(job.truth) for job in jobs if chapter_done(job)}
+    if done:
+        log.info("render: resuming, %d of %d chapters already rendered", len(done), len(jobs))
+        if progress:
+            progress(sum(jobs[k].wTp.shape[0] for k in done))
+    todo = [job for job in jobs if job.index not in done]
+    if cfg.workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(max_workers=cfg.workers) as ex:
-            for job, res in zip(jobs, ex.map(render_chapter, jobs), strict=True):
-                results.append(res)
+            for job, res in zip(todo, ex.map(render_chapter, todo), strict=True):
+                done[job.index] = res
                 if progress:
                     progress(job.wTp.shape[0])
     else:
-        for job in jobs:
-            results.append(render_chapter(job))
+        for job in todo:
+            done[job.index] = render_chapter(job)
             if progress:
                 progress(job.wTp.shape[0])
+    results = [done[job.index] for job in jobs]
 
     p_px, p_off = csr([x for res in results for x in res.p_line])
     q_px, q_off = csr([x for res in results for x in res.q_line])
