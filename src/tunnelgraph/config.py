@@ -887,6 +887,13 @@ class CalibrationStageConfig(Model):
         description="the calibration stage uses the survey's first n cycles (the calibration is "
         "constant; its custom factors cost superlinearly inside GTSAM, so the stage is bounded)",
     )
+    propagate: bool = Field(
+        False,
+        description="add the calibration's uncertainty to every section's marginal: the "
+        "stage's joint covariance of the calibration through the second stage's first-order "
+        "sensitivity (backend/graph/propagate.py; one rebuilt linear solve per calibration "
+        "parameter)",
+    )
 
 
 class NoiseModelConfig(Model):

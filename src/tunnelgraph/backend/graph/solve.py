@@ -696,6 +696,22 @@ def solve_stage(
     """One graph: build, initial values (`cfg.init`), optimise, the noise model estimated
     (with `cfg.noise.estimate`, not in the calibration stage), marginals (`cfg.marginals`:
     `marginal_frames`, NaN for the sections left out, None with none), solution."""
+    return _stage(data, cfg, fps, checkpoint_frames)[0]
+
+
+ExtraCovariance = Callable[[Built, Optimized, NDArray[np.int64]], Array]
+
+
+def _stage(
+    data: GraphInput,
+    cfg: GraphConfig,
+    fps: float,
+    checkpoint_frames: NDArray[np.int64] | None = None,
+    extra_covariance: ExtraCovariance | None = None,
+) -> tuple[Solution, Built, Optimized]:
+    """`solve_stage`, also returning the graph and its solution; `extra_covariance(b, o,
+    frames)` (K, 6, 6) is added to the sections' marginals (the calibration's propagated
+    uncertainty)."""
     full = chunked_init(build(data, cfg, fps), cfg)
     o = optimize(full, cfg)
     gnc = gnc_record(full, o)
@@ -708,6 +724,10 @@ def solve_stage(
     if cfg.marginals != "none":
         t2 = time.perf_counter()
         covs, corner_covs = stage_marginals(full, b, o, cfg, checkpoint_frames)
+        if covs is not None and extra_covariance is not None:
+            ok = np.isfinite(covs).all(axis=(1, 2))
+            covs = covs.copy()
+            covs[ok] += extra_covariance(b, o, sections(b)[ok])
         t_marg = time.perf_counter() - t2
     sol = to_solution(b, o, covs, t_marg, corner_covs)
     if o.weights is not None:
@@ -723,7 +743,7 @@ def solve_stage(
             "seconds_model_test": round(time.perf_counter() - t3, 3),
         }
         sol = replace(sol, info=info)
-    return sol
+    return sol, b, o
 
 
 def stage_marginals(
@@ -753,6 +773,17 @@ def stage_marginals(
     return None, None
 
 
+def calibration_sigma(cov: Array, units: list[str]) -> dict[str, object]:
+    """The calibration stage's standard deviations, as written to solution.yaml."""
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return {
+        "section_bias_rotation_deg": [float(x) for x in np.degrees(sd[:3])],
+        "section_bias_translation_m": [float(x) for x in sd[3:6]],
+        "section_scale": float(sd[6]),
+        "odometry_scale": {u: float(sd[7 + j]) for j, u in enumerate(units)},
+    }
+
+
 def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
     """Registrations corrected for the calibration: R^-1 X = S_s^-1(qTp) B^-1."""
     out = np.array(qTp, float, copy=True)
@@ -769,15 +800,16 @@ def scale_odometry(od: Odometry, k: float) -> Odometry:
 
 
 def calibrated_input(
-    data: GraphInput, cal: Calibration, cfg: GraphConfig
+    data: GraphInput, cal: Calibration, cfg: GraphConfig, sections: bool = True
 ) -> tuple[GraphInput, GraphConfig]:
     """The second stage's input and config: the registrations corrected by the calibration's
     section bias and scale, each UAV's odometry by its scale, and the config without the
-    calibration families."""
+    calibration families; `sections`: also the cross-section points (only the travel
+    directions read them)."""
     res = data.res
-    fixed = calibrated_sections(
-        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
-    )
+    fixed = replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale))
+    if sections:
+        fixed = calibrated_sections(fixed, cal)
     odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = cfg
     for f in CALIBRATION_FAMILIES:
@@ -885,13 +917,30 @@ def _solve_graph(
             data1, screened = screen_registrations(data1, stage1, fps)
             loss = "huber"
         stage1 = stage1.model_copy(update={"robust": cfg.robust.model_copy(update={"loss": loss})})
-    est = solve_stage(data1, stage1, fps)
-    t_cal = time.perf_counter() - t0
+    est, b1, o1 = _stage(data1, stage1, fps)
     cal = est.calibration
     assert cal is not None
+    extra: ExtraCovariance | None = None
+    cal_sigma: dict[str, object] = {}
+    if cfg.calibration.propagate and cfg.marginals != "none":
+        from .propagate import calibration_covariance, propagated_covariances
+
+        try:
+            cal_cov = calibration_covariance(b1, o1)
+        except RuntimeError as exc:  # GTSAM's Cholesky: the stage's system is indeterminant
+            log.warning("calibration covariance failed (%s): not propagated", exc)
+        else:
+            cal_sigma = calibration_sigma(cal_cov, sorted(cal.odometry_scale))
+
+            def extra(b: Built, o: Optimized, frames: NDArray[np.int64]) -> Array:
+                return propagated_covariances(data, cal, cal_cov, cfg, b, o, frames)
+
+    t_cal = time.perf_counter() - t0
     data2, stage2 = calibrated_input(data, cal, cfg)
-    sol = solve_stage(data2, stage2, fps, checkpoint_frames)
+    sol = _stage(data2, stage2, fps, checkpoint_frames, extra)[0]
     info = dict(sol.info)
+    if cal_sigma:
+        info["calibration_sigma"] = cal_sigma
     info["calibration_seconds"] = round(t_cal, 3)
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
     info["calibration_iterations"] = est.info["iterations"]

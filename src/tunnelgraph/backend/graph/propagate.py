@@ -1,0 +1,144 @@
+"""The calibration's uncertainty carried into the sections' marginals (`solve.graph.calibration.
+propagate`).
+
+The graph solves in two stages (`solve.py`): the calibration c (section bias B, section scale
+s, the odometry scales k) is estimated on a thinned graph of the first cycles, then held fixed
+while the full-rate graph solves every pose. Held fixed, its error reaches every pose while
+its uncertainty reaches none of the marginals: the axial error of a section is mostly the
+section scale's error times the registered depth, and a marginal that leaves it out is
+overconfident by an order of magnitude there.
+
+First-order propagation, as a two-step adjustment does it: with Σ_c the calibration stage's
+joint marginal covariance of c (tangent space: B's rotation and translation, then s, then each
+k) and S = ∂x̂/∂c the sensitivity of the second stage's solution, each section's covariance
+becomes Σ_x + S Σ_c Sᵀ. S is taken along the eigenvectors of Σ_c: the calibration moved by
+one standard deviation along eigenvector j (`perturbed`), the factors that read it rebuilt
+(registrations, odometry, travel directions; the others are the same objects), and one
+Gauss-Newton step from the second stage's optimum gives the solution's first-order move D_j;
+then S Σ_c Sᵀ = Σ_j D_j D_jᵀ. The stage-2 information about c itself is not counted again:
+the calibration's σ is the calibration stage's.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ...records import Calibration
+from .families import FAMILIES, Factors
+
+if TYPE_CHECKING:
+    from ...config import GraphConfig
+    from .families import GraphInput
+    from .solve import Built, Optimized
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+# the families whose factors read the calibrated registrations, sections or odometry
+READS_CALIBRATION = ("registration", "telemetry_odometry", "travel")
+
+
+def calibration_keys(b: Built) -> list[int]:
+    """The calibration variables of a calibrating graph, in tangent order: B, s, k (by UAV)."""
+    k = b.ctx.keys
+    return [k.bias, k.scale] + [k.odometry_scale[u] for u in sorted(k.odometry_scale)]
+
+
+def calibration_covariance(b: Built, o: Optimized) -> Array:
+    """(6 + 1 + U, 6 + 1 + U) joint marginal covariance of the calibration at the calibration
+    stage's solution: B (right perturbation [rotation rad, translation m]), s, each UAV's k
+    (sorted by UAV)."""
+    import gtsam
+
+    keys = calibration_keys(b)
+    marg = gtsam.Marginals(b.graph, o.result)
+    kv = gtsam.KeyVector()
+    for key in keys:
+        kv.append(key)
+    joint = marg.jointMarginalCovariance(kv)
+    dims = [6] + [1] * (len(keys) - 1)
+    off = np.r_[0, np.cumsum(dims)]
+    cov = np.zeros((off[-1], off[-1]))
+    for a, ka in enumerate(keys):
+        for c, kc in enumerate(keys):
+            cov[off[a] : off[a + 1], off[c] : off[c + 1]] = joint.at(ka, kc)
+    return 0.5 * (cov + cov.T)
+
+
+def perturbed(cal: Calibration, d: Array) -> Calibration:
+    """The calibration moved by tangent vector d (`calibration_covariance`'s order)."""
+    import gtsam
+
+    B = gtsam.Pose3(cal.section_bias).retract(np.asarray(d[:6], float)).matrix()
+    units = sorted(cal.odometry_scale)
+    odo = {u: cal.odometry_scale[u] + float(d[7 + j]) for j, u in enumerate(units)}
+    return Calibration(np.ascontiguousarray(B), cal.section_scale + float(d[6]), odo)
+
+
+def _rebuilt(b: Built, data: GraphInput, cfg: GraphConfig) -> Any:
+    """b's graph with the factors of `READS_CALIBRATION` rebuilt from `data` (same frames,
+    keys, initial values and sigma multipliers)."""
+    import gtsam
+
+    ctx = replace(b.ctx, data=data)
+    fresh = Factors()
+    scratch = gtsam.Values()
+    for name in READS_CALIBRATION:
+        if getattr(cfg, name).enabled:
+            FAMILIES[name](fresh, scratch, ctx, cfg)
+    renewed = set(fresh.kinds)
+    graph = gtsam.NonlinearFactorGraph()
+    for i, kind in enumerate(b.kinds):
+        if kind not in renewed:
+            graph.add(b.graph.at(i))
+    graph.push_back(fresh.graph)
+    return graph
+
+
+def propagated_covariances(
+    data: GraphInput,
+    cal: Calibration,
+    cal_cov: Array,
+    cfg: GraphConfig,
+    b: Built,
+    o: Optimized,
+    frames: NDArray[np.int64],
+) -> Array:
+    """(K, 6, 6) S Σ_c Sᵀ for the sections X(frames) of the second stage (`b`, solved in `o`,
+    built from the survey's input `data` calibrated with `cal`; `cfg` the whole graph config):
+    the covariance the calibration's uncertainty `cal_cov` adds to each section's marginal
+    (module doc)."""
+    from gtsam.symbol_shorthand import X as Xk
+
+    from .solve import calibrated_input
+
+    t0 = time.perf_counter()
+    w, U = np.linalg.eigh(0.5 * (cal_cov + cal_cov.T))
+    x_hat = o.result
+    poses = [x_hat.atPose3(Xk(int(i))) for i in frames]
+    add = np.zeros((len(frames), 6, 6))
+    used = 0
+    for j in np.flatnonzero(w > 0):
+        d = np.sqrt(w[j]) * U[:, j]
+        data_j, stage2 = calibrated_input(data, perturbed(cal, d), cfg, cfg.travel.enabled)
+        graph = _rebuilt(b, data_j, stage2)
+        step = graph.linearize(x_hat).optimize()
+        moved = x_hat.retract(step)
+        pairs = zip(poses, frames, strict=True)
+        D = np.stack([p.localCoordinates(moved.atPose3(Xk(int(i)))) for p, i in pairs])
+        add += D[:, :, None] * D[:, None, :]
+        used += 1
+    log.info(
+        "graph: calibration uncertainty propagated into %d sections' marginals along %d "
+        "directions (%.1f s)",
+        len(frames),
+        used,
+        time.perf_counter() - t0,
+    )
+    return add
