@@ -94,9 +94,8 @@ def test_propagation_widens_the_marginals_and_leaves_the_poses():
 def test_the_propagated_covariance_is_the_resolved_one_along_every_direction():
     """S Σ_c Sᵀ from the one-step moves equals Σ_j D_j D_jᵀ with D_j from solving the second
     stage again with the calibration moved along each eigenvector of Σ_c (the bias's rotation
-    and translation included: its prior is loosened so that it is free). Compared at a tenth
-    of Σ_c's sigmas, where the problem is linear (at one sigma, a third of a degree of bias
-    rotation here, the re-solved covariance differs from the first-order one by up to 2 %)."""
+    and translation included: its prior is loosened so that it is free): within 1 % per
+    section (0.24 % on this case, a third of a degree of bias rotation per sigma)."""
     data, _ = scaled_survey(4)
     cfg = config(True).model_copy(
         update={
@@ -106,7 +105,6 @@ def test_the_propagated_covariance_is_the_resolved_one_along_every_direction():
         }
     )
     cal, cov = stage_one(data, cfg)
-    cov = 0.01 * cov
     data2, stage2 = calibrated_input(data, cal, cfg)
     sol2, b2, o2 = _stage(data2, stage2, 30.0)
     add = propagated_covariances(data, cal, cov, cfg, b2, o2, sections(b2))
