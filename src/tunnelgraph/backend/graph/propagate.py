@@ -12,8 +12,9 @@ First-order propagation, as a two-step adjustment does it: with Σ_c the calibra
 joint marginal covariance of c (tangent space: B's rotation and translation, then s, then each
 k) and S = ∂x̂/∂c the sensitivity of the second stage's solution, each section's covariance
 becomes Σ_x + S Σ_c Sᵀ. S is taken along the eigenvectors of Σ_c: the calibration moved by
-one standard deviation along eigenvector j (`perturbed`), the factors that read it rebuilt
-(registrations, odometry, travel directions; the others are the same objects), and one
+one standard deviation along eigenvector j (`perturbed`), the factors that read it remade
+(`_Mover`: registrations, odometry, travel directions; the others are the same
+objects), and one
 Gauss-Newton step from the second stage's optimum gives the solution's first-order move D_j;
 then S Σ_c Sᵀ = Σ_j D_j D_jᵀ. The stage-2 information about c itself is not counted again:
 the calibration's σ is the calibration stage's.
@@ -39,9 +40,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
-
-# the families whose factors read the calibrated registrations, sections or odometry
-READS_CALIBRATION = ("registration", "telemetry_odometry", "travel")
 
 
 def calibration_keys(b: Built) -> list[int]:
@@ -81,24 +79,61 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
     return Calibration(np.ascontiguousarray(B), cal.section_scale + float(d[6]), odo)
 
 
-def _rebuilt(b: Built, data: GraphInput, cfg: GraphConfig) -> Any:
-    """b's graph with the factors of `READS_CALIBRATION` rebuilt from `data` (same frames,
-    keys, initial values and sigma multipliers)."""
-    import gtsam
+MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")
 
-    ctx = replace(b.ctx, data=data)
-    fresh = Factors()
-    scratch = gtsam.Values()
-    for name in READS_CALIBRATION:
-        if getattr(cfg, name).enabled:
-            FAMILIES[name](fresh, scratch, ctx, cfg)
-    renewed = set(fresh.kinds)
-    graph = gtsam.NonlinearFactorGraph()
-    for i, kind in enumerate(b.kinds):
-        if kind not in renewed:
-            graph.add(b.graph.at(i))
-    graph.push_back(fresh.graph)
-    return graph
+
+class _Mover:
+    """b's graph (built from `data` calibrated with `cal0`), linearised at `x_hat`, as another
+    calibration would have built it (`linear`): the factors that do not read the calibration
+    are linearised once; each registration factor's measurement is recalibrated, each odometry
+    factor's translation rescaled (a composed relative motion's translation scales with every
+    step's), every factor keeping its noise model (the odometry covariance's 1/k scaling, a
+    fraction of a percent, is left); the travel directions, which read the sections, are
+    rebuilt from the recalibrated input (`cfg` the whole graph config)."""
+
+    def __init__(
+        self, b: Built, data: GraphInput, cal0: Calibration, cfg: GraphConfig, x_hat: Any
+    ) -> None:
+        import gtsam
+
+        self.b, self.data, self.cal0, self.cfg, self.x_hat = b, data, cal0, cfg, x_hat
+        fixed = gtsam.NonlinearFactorGraph()
+        self.moved: list[tuple[str, int, int, int, Array, Any]] = []
+        for i, kind in enumerate(b.kinds):
+            f = b.graph.at(i)
+            if kind not in MOVED:
+                fixed.add(f)
+            elif kind != "travel":
+                ka, kb = f.keys()
+                frame = gtsam.Symbol(kb).index()
+                self.moved.append((kind, ka, kb, frame, f.measured().matrix(), f.noiseModel()))
+        self.fixed = fixed.linearize(x_hat)
+
+    def linear(self, cal: Calibration) -> Any:
+        import gtsam
+
+        from .solve import apply_calibration, calibrated_input
+
+        qTp = apply_calibration(self.data.res.qTp, cal.section_bias, cal.section_scale)
+        k0 = self.cal0.odometry_scale
+        ratio = {f"odometry_{u}": k0[u] / cal.odometry_scale.get(u, 1.0) for u in k0}
+        graph = gtsam.NonlinearFactorGraph()
+        for kind, ka, kb, frame, z, n in self.moved:
+            if kind == "registration":
+                z = qTp[frame]
+            else:
+                z = z.copy()
+                z[:3, 3] *= ratio[kind]
+            graph.add(gtsam.BetweenFactorPose3(ka, kb, gtsam.Pose3(z), n))
+        if self.cfg.travel.enabled:
+            data_j, stage2 = calibrated_input(self.data, cal, self.cfg)
+            fresh = Factors()
+            ctx = replace(self.b.ctx, data=data_j)
+            FAMILIES["travel"](fresh, gtsam.Values(), ctx, stage2)
+            graph.push_back(fresh.graph)
+        lin = self.fixed.clone()
+        lin.push_back(graph.linearize(self.x_hat))
+        return lin
 
 
 def propagated_covariances(
@@ -116,19 +151,16 @@ def propagated_covariances(
     (module doc)."""
     from gtsam.symbol_shorthand import X as Xk
 
-    from .solve import calibrated_input
-
     t0 = time.perf_counter()
     w, U = np.linalg.eigh(0.5 * (cal_cov + cal_cov.T))
     x_hat = o.result
     poses = [x_hat.atPose3(Xk(int(i))) for i in frames]
     add = np.zeros((len(frames), 6, 6))
     used = 0
+    mover = _Mover(b, data, cal, cfg, x_hat)
     for j in np.flatnonzero(w > 0):
         d = np.sqrt(w[j]) * U[:, j]
-        data_j, stage2 = calibrated_input(data, perturbed(cal, d), cfg, cfg.travel.enabled)
-        graph = _rebuilt(b, data_j, stage2)
-        step = graph.linearize(x_hat).optimize()
+        step = mover.linear(perturbed(cal, d)).optimize()
         moved = x_hat.retract(step)
         pairs = zip(poses, frames, strict=True)
         D = np.stack([p.localCoordinates(moved.atPose3(Xk(int(i)))) for p, i in pairs])
