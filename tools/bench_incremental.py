@@ -54,7 +54,7 @@ def optimum(data: SolveInput, g: GraphConfig, fps: float) -> Solution:
     gi = GraphInput(res, data.cycles, handoff, data.odometry, data.gravity, data.landmarks)
 
     def work() -> Solution:
-        d2, g2, _, _ = calibrate_first(gi, g, fps)
+        d2, g2, _, _, _ = calibrate_first(gi, g, fps)
         b = build(d2, g2, fps)
         o = optimize(b, g2.model_copy(update={"relative_tolerance": 1e-9, "max_iterations": 200}))
         return to_solution(b, o, None, 0.0)

@@ -15,7 +15,7 @@ from tunnelgraph.backend.graph.propagate import (
     perturbed,
     propagated_covariances,
 )
-from tunnelgraph.backend.graph.solve import _stage, calibrated_input, sections
+from tunnelgraph.backend.graph.solve import calibrated_input, run_stage, sections
 from tunnelgraph.config import GraphConfig
 
 gtsam = pytest.importorskip("gtsam")
@@ -47,7 +47,7 @@ def stage_one(data, cfg):
         update={"frame_stride": cfg.calibration.stride, "marginals": "none", "init": "chain"}
     )
     d1 = replace(data, cycles=data.cycles[: cfg.calibration.cycles])
-    sol, b, o = _stage(d1, s1, 30.0)
+    sol, b, o = run_stage(d1, s1, 30.0)
     return sol.calibration, calibration_covariance(b, o)
 
 
@@ -61,12 +61,12 @@ def test_the_first_order_move_is_the_resolved_one():
     sd_scale = float(np.sqrt(cov[6, 6]))
     assert 1e-4 < sd_scale < 0.05  # observed by the data, not just its 5 % prior
     data2, stage2 = calibrated_input(data, cal, cfg)
-    sol2, b2, o2 = _stage(data2, stage2, 30.0)
+    sol2, b2, o2 = run_stage(data2, stage2, 30.0)
     frames = sections(b2)
     d = np.zeros(9)
     d[6] = sd_scale  # the scale alone, one sigma
     add = propagated_covariances(data, cal, np.diag(d**2), cfg, b2, o2, frames)
-    moved, _, _ = _stage(*calibrated_input(data, perturbed(cal, d), cfg), 30.0)
+    moved, _, _ = run_stage(*calibrated_input(data, perturbed(cal, d), cfg), 30.0)
     diff = geo.invert_pose(sol2.poses) @ moved.poses
     want = np.linalg.norm(diff[:, :3, 3], axis=1)
     got = np.sqrt(np.trace(add[:, 3:, 3:], axis1=1, axis2=2))
@@ -106,13 +106,13 @@ def test_the_propagated_covariance_is_the_resolved_one_along_every_direction():
     )
     cal, cov = stage_one(data, cfg)
     data2, stage2 = calibrated_input(data, cal, cfg)
-    sol2, b2, o2 = _stage(data2, stage2, 30.0)
+    sol2, b2, o2 = run_stage(data2, stage2, 30.0)
     add = propagated_covariances(data, cal, cov, cfg, b2, o2, sections(b2))
     w, U = np.linalg.eigh(cov)
     want = np.zeros_like(add)
     for j in np.flatnonzero(w > 0):
         d = np.sqrt(w[j]) * U[:, j]
-        moved, _, _ = _stage(*calibrated_input(data, perturbed(cal, d), cfg), 30.0)
+        moved, _, _ = run_stage(*calibrated_input(data, perturbed(cal, d), cfg), 30.0)
         pairs = zip(sol2.poses, moved.poses, strict=True)
         D = np.stack([gtsam.Pose3(a).localCoordinates(gtsam.Pose3(b)) for a, b in pairs])
         want += D[:, :, None] * D[:, None, :]

@@ -52,13 +52,16 @@ from .chunked import _CHR_SHIFT, _INDEX_MASK, LANDMARK_CHAR, POSE_CHARS, factor_
 from .families import GraphInput
 from .solve import (
     Built,
+    ExtraCovariance,
     Optimized,
     build,
     calibrated_input,
     calibration_pulls,
+    calibration_uncertainty,
     optimize,
+    run_stage,
+    sections,
     self_check,
-    solve_stage,
     stack_bytes,
     stage_marginals,
     to_solution,
@@ -302,26 +305,31 @@ def _check(cfg: GraphConfig) -> None:
 
 def calibrate_first(
     data: GraphInput, cfg: GraphConfig, fps: float
-) -> tuple[GraphInput, GraphConfig, Calibration | None, dict[str, object]]:
+) -> tuple[GraphInput, GraphConfig, Calibration | None, dict[str, object], ExtraCovariance | None]:
     """The batch path's calibration stage (`solve._solve_graph`): (input with corrected
     registrations and odometry, the config without calibration families, the calibration, its
-    record); unchanged input, config, None and {} when no calibration family is on."""
+    record, its uncertainty for the marginals (`solve.calibration_uncertainty`)); unchanged
+    input, config, None, {} and None when no calibration family is on."""
     if not cfg.calibrating:
-        return data, cfg, None, {}
+        return data, cfg, None, {}, None
     t0 = time.perf_counter()
     stage1 = cfg.model_copy(
         update={"frame_stride": cfg.calibration.stride, "marginals": "none", "init": "chain"}
     )
-    est = solve_stage(replace(data, cycles=data.cycles[: cfg.calibration.cycles]), stage1, fps)
+    first = replace(data, cycles=data.cycles[: cfg.calibration.cycles])
+    est, b1, o1 = run_stage(first, stage1, fps)
     cal = est.calibration
     assert cal is not None
+    extra, cal_sigma = calibration_uncertainty(data, cal, b1, o1, cfg)
     data2, stage2 = calibrated_input(data, cal, cfg)
     info: dict[str, object] = {
         "calibration_seconds": round(time.perf_counter() - t0, 3),
         "calibration_iterations": est.info["iterations"],
         "calibration_pulls": calibration_pulls(cal, cfg),
     }
-    return data2, stage2, cal, info
+    if cal_sigma:
+        info["calibration_sigma"] = cal_sigma
+    return data2, stage2, cal, info, extra
 
 
 def solve_incremental(
@@ -350,7 +358,7 @@ def _solve_incremental(
     on_cycle: OnCycle | None,
 ) -> IncrementalResult:
     t0 = time.perf_counter()
-    data2, cfg2, cal, cal_info = calibrate_first(data, cfg, fps)
+    data2, cfg2, cal, cal_info, extra = calibrate_first(data, cfg, fps)
     t_cal = time.perf_counter() - t0
     b = build(data2, cfg2, fps)
     t1 = time.perf_counter()
@@ -368,6 +376,10 @@ def _solve_incremental(
     if cfg2.marginals != "none":
         t2 = time.perf_counter()
         covs, corner_covs = stage_marginals(b, b, o, cfg2, checkpoint_frames)
+        if covs is not None and extra is not None:
+            ok = np.isfinite(covs).all(axis=(1, 2))
+            covs = covs.copy()
+            covs[ok] += extra(b, o, sections(b)[ok])
         t_marg = time.perf_counter() - t2
     sol = to_solution(b, o, covs, t_marg, corner_covs)
     info = dict(sol.info)

@@ -696,13 +696,13 @@ def solve_stage(
     """One graph: build, initial values (`cfg.init`), optimise, the noise model estimated
     (with `cfg.noise.estimate`, not in the calibration stage), marginals (`cfg.marginals`:
     `marginal_frames`, NaN for the sections left out, None with none), solution."""
-    return _stage(data, cfg, fps, checkpoint_frames)[0]
+    return run_stage(data, cfg, fps, checkpoint_frames)[0]
 
 
 ExtraCovariance = Callable[[Built, Optimized, NDArray[np.int64]], Array]
 
 
-def _stage(
+def run_stage(
     data: GraphInput,
     cfg: GraphConfig,
     fps: float,
@@ -771,6 +771,29 @@ def stage_marginals(
             else:
                 log.warning("marginals failed (%s): no sigma is written", first)
     return None, None
+
+
+def calibration_uncertainty(
+    data: GraphInput, cal: Calibration, b1: Built, o1: Optimized, cfg: GraphConfig
+) -> tuple[ExtraCovariance | None, dict[str, object]]:
+    """With `cfg.calibration.propagate` (and marginals asked): the calibration stage's (`b1`
+    solved in `o1`, estimating `cal` from `data`) uncertainty as the second stage's extra
+    covariance (`propagate.propagated_covariances`) and its sigmas for solution.yaml; (None,
+    {}) otherwise, or with a warning when the stage's covariance cannot be computed."""
+    if not cfg.calibration.propagate or cfg.marginals == "none":
+        return None, {}
+    from .propagate import calibration_covariance, propagated_covariances
+
+    try:
+        cal_cov = calibration_covariance(b1, o1)
+    except RuntimeError as exc:  # GTSAM's Cholesky: the stage's system is indeterminant
+        log.warning("calibration covariance failed (%s): not propagated", exc)
+        return None, {}
+
+    def extra(b: Built, o: Optimized, frames: NDArray[np.int64]) -> Array:
+        return propagated_covariances(data, cal, cal_cov, cfg, b, o, frames)
+
+    return extra, calibration_sigma(cal_cov, sorted(cal.odometry_scale))
 
 
 def calibration_sigma(cov: Array, units: list[str]) -> dict[str, object]:
@@ -917,27 +940,13 @@ def _solve_graph(
             data1, screened = screen_registrations(data1, stage1, fps)
             loss = "huber"
         stage1 = stage1.model_copy(update={"robust": cfg.robust.model_copy(update={"loss": loss})})
-    est, b1, o1 = _stage(data1, stage1, fps)
+    est, b1, o1 = run_stage(data1, stage1, fps)
     cal = est.calibration
     assert cal is not None
-    extra: ExtraCovariance | None = None
-    cal_sigma: dict[str, object] = {}
-    if cfg.calibration.propagate and cfg.marginals != "none":
-        from .propagate import calibration_covariance, propagated_covariances
-
-        try:
-            cal_cov = calibration_covariance(b1, o1)
-        except RuntimeError as exc:  # GTSAM's Cholesky: the stage's system is indeterminant
-            log.warning("calibration covariance failed (%s): not propagated", exc)
-        else:
-            cal_sigma = calibration_sigma(cal_cov, sorted(cal.odometry_scale))
-
-            def extra(b: Built, o: Optimized, frames: NDArray[np.int64]) -> Array:
-                return propagated_covariances(data, cal, cal_cov, cfg, b, o, frames)
-
+    extra, cal_sigma = calibration_uncertainty(data, cal, b1, o1, cfg)
     t_cal = time.perf_counter() - t0
     data2, stage2 = calibrated_input(data, cal, cfg)
-    sol = _stage(data2, stage2, fps, checkpoint_frames, extra)[0]
+    sol = run_stage(data2, stage2, fps, checkpoint_frames, extra)[0]
     info = dict(sol.info)
     if cal_sigma:
         info["calibration_sigma"] = cal_sigma
