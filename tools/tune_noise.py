@@ -5,7 +5,7 @@ the tuning seeds 7-9 of the paper config (simulate them with `tunnelgraph simula
 N` and run `tunnelgraph frontend` first).
 
     .venv/bin/python tools/tune_noise.py --survey S7 --survey S8 --survey S9 [--work DIR]
-        [--variants defaults estimate correlated propagate]
+        [--variants defaults estimate correlated propagate no-propagate]
 
 Prints per survey and variant the checkpoint error (mm), NEES, the 3-sigma coverage per axis
 and the solve time, then the mean over the surveys as markdown tables.
@@ -33,6 +33,7 @@ VARIANTS = {
         {"noise": {"estimate": True, "correlated": True}},
     ),
     "propagate": ("`calibration.propagate`", {"calibration": {"propagate": True}}),
+    "no-propagate": ("`calibration.propagate: false`", {"calibration": {"propagate": False}}),
 }
 AXES = ("lateral", "vertical", "axial")
 
