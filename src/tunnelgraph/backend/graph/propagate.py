@@ -108,6 +108,7 @@ class _Mover:
                 frame = gtsam.Symbol(kb).index()
                 self.moved.append((kind, ka, kb, frame, f.measured().matrix(), f.noiseModel()))
         self.fixed = fixed.linearize(x_hat)
+        self.ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(b.graph)  # one for all steps
 
     def linear(self, cal: Calibration) -> Any:
         import gtsam
@@ -160,7 +161,7 @@ def propagated_covariances(
     mover = _Mover(b, data, cal, cfg, x_hat)
     for j in np.flatnonzero(w > 0):
         d = np.sqrt(w[j]) * U[:, j]
-        step = mover.linear(perturbed(cal, d)).optimize()
+        step = mover.linear(perturbed(cal, d)).optimize(mover.ordering)
         moved = x_hat.retract(step)
         pairs = zip(poses, frames, strict=True)
         D = np.stack([p.localCoordinates(moved.atPose3(Xk(int(i)))) for p, i in pairs])
