@@ -87,7 +87,7 @@ def test_propagation_widens_the_marginals_and_leaves_the_poses():
     # no calibration stage (its families off): nothing to propagate
     plain = {**GRAPH, "section_scale": {"enabled": False}}
     a = solve_graph(data, GraphConfig(**plain, calibration={**STAGE, "propagate": True}))
-    b = solve_graph(data, GraphConfig(**plain, calibration=STAGE))
+    b = solve_graph(data, GraphConfig(**plain, calibration={**STAGE, "propagate": False}))
     assert np.array_equal(a.covariances, b.covariances)
 
 
@@ -120,3 +120,20 @@ def test_the_propagated_covariance_is_the_resolved_one_along_every_direction():
     assert np.all(sd[:, 3:] > 1e-5)  # the calibration moves every section on every axis
     err = np.linalg.norm(add - want, axis=(1, 2)) / np.linalg.norm(want, axis=(1, 2))
     assert err.max() < 0.01, err.max()
+
+
+def test_travel_directions_are_rebuilt_with_the_calibration():
+    """With the travel-direction factors on (they read the sections, which the calibration
+    rescales), the propagation rebuilds them and still widens the marginals."""
+    data, _ = scaled_survey(3)
+    travel = {"enabled": True, "every": 3, "points": 60}
+    off = solve_graph(
+        data, GraphConfig(**GRAPH, travel=travel, calibration={**STAGE, "propagate": False})
+    )
+    on = solve_graph(
+        data, GraphConfig(**GRAPH, travel=travel, calibration={**STAGE, "propagate": True})
+    )
+    assert on.info["factors"].get("travel", 0) > 0
+    extra = on.covariances - off.covariances
+    assert np.all(np.linalg.eigvalsh(0.5 * (extra + extra.transpose(0, 2, 1))) > -1e-12)
+    assert np.trace(extra[:, 3:, 3:], axis1=1, axis2=2).min() > 0

@@ -823,16 +823,15 @@ def scale_odometry(od: Odometry, k: float) -> Odometry:
 
 
 def calibrated_input(
-    data: GraphInput, cal: Calibration, cfg: GraphConfig, sections: bool = True
+    data: GraphInput, cal: Calibration, cfg: GraphConfig
 ) -> tuple[GraphInput, GraphConfig]:
     """The second stage's input and config: the registrations corrected by the calibration's
     section bias and scale, each UAV's odometry by its scale, and the config without the
-    calibration families; `sections`: also the cross-section points (only the travel
-    directions read them)."""
+    calibration families."""
     res = data.res
-    fixed = replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale))
-    if sections:
-        fixed = calibrated_sections(fixed, cal)
+    fixed = calibrated_sections(
+        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
+    )
     odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = cfg
     for f in CALIBRATION_FAMILIES:
