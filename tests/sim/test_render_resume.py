@@ -80,6 +80,9 @@ def test_a_stopped_render_resumes_to_the_same_bytes(
         "chapter_0001.npz",
     ]
 
+    # a kept chapter whose video went missing is rendered again
+    (stage / "media" / "registration" / "chapter_0001.avi").unlink()
+
     def count(job):
         rendered.append(job.index)
         return real(job)
@@ -88,8 +91,8 @@ def test_a_stopped_render_resumes_to_the_same_bytes(
     monkeypatch.setattr(sim_media, "render_chapter", count)
     with caplog.at_level(logging.INFO, logger="tunnelgraph.sim.media"):
         simulate_survey(config, out, "resume")
-    assert rendered == [2, 3, 4, 5]  # only the chapters not rendered before
-    assert "resuming, 2 of 6 chapters already rendered" in caplog.text
+    assert rendered == [1, 2, 3, 4, 5]  # only the chapters not (wholly) rendered before
+    assert "resuming, 1 of 6 chapters already rendered" in caplog.text
     assert not stage.exists()  # removed once the survey is written
     assert files(out) == files(uninterrupted)
 

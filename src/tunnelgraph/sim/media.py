@@ -163,9 +163,19 @@ class ChapterTruth:
         )
 
 
+def chapter_files(job: RenderJob) -> list[Path]:
+    """The media files of a chapter (for images, the last frame of each camera)."""
+    if job.fmt == "video":
+        ext = ".avi" if job.codec == "mjpg" else ".mp4"
+        return [job.out[cam] / f"chapter_{job.index:04d}{ext}" for cam in CAMERAS]
+    last = job.start + job.wTp.shape[0] - 1
+    return [job.out[cam] / f"{last:06d}.jpg" for cam in CAMERAS]
+
+
 def chapter_done(job: RenderJob) -> bool:
-    """Whether an earlier run rendered this chapter (its truth file is written last)."""
-    return job.truth.is_file()
+    """Whether an earlier run rendered this chapter: its truth file (written last) and its
+    media files are there."""
+    return job.truth.is_file() and all(f.is_file() for f in chapter_files(job))
 
 
 def laser_view(
@@ -240,10 +250,9 @@ def render_chapter(job: RenderJob) -> ChapterTruth:
                 mio.write_image(job.out[cam] / f"{f:06d}.jpg", frames[cam][-1], job.jpeg_quality)
                 frames[cam].clear()
     if job.fmt == "video":
-        for cam in CAMERAS:
-            ext = ".avi" if job.codec == "mjpg" else ".mp4"
+        for cam, path in zip(CAMERAS, chapter_files(job), strict=True):
             mio.write_chapter(
-                job.out[cam] / f"chapter_{job.index:04d}{ext}",
+                path,
                 frames[cam],
                 job.fps,
                 job.codec,
