@@ -80,9 +80,15 @@ def simulate_survey(
         extra |= render_media(cfg.simulation, sim, stage, render_progress)
     except BaseException:
         kept = len(list((stage / "chapters").glob("*.npz")))
-        log.warning(
-            "%s: render stopped; %d chapters kept in %s: the same command resumes", out, kept, stage
-        )
+        if kept:
+            log.warning(
+                "%s: render stopped; %d chapters kept in %s: the same command resumes",
+                out,
+                kept,
+                stage,
+            )
+        else:  # nothing to resume: leave no folder behind
+            shutil.rmtree(stage, ignore_errors=True)
         raise
     media = stage / "media"
     survey = dataclasses.replace(

@@ -108,3 +108,13 @@ def test_the_stage_of_another_config_is_replaced(config, tmp_path):
     # another seed renders other frames: the stage starts afresh
     render_stage(out, config.simulation.model_copy(update={"seed": 4}))
     assert stage.is_dir() and not (stage / "chapters").exists()
+
+
+def test_a_render_that_fails_before_any_chapter_leaves_no_folder(config, tmp_path, monkeypatch):
+    def fail(job):
+        raise RuntimeError("no codec")
+
+    monkeypatch.setattr(sim_media, "render_chapter", fail)
+    with pytest.raises(RuntimeError, match="no codec"):
+        simulate_survey(config, tmp_path / "s", "resume")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
