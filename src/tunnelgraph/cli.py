@@ -19,7 +19,7 @@ from .errors import TunnelgraphError
 from .io.atomic import check_output_dir, folder_lock
 
 if TYPE_CHECKING:
-    from .config import Config
+    from .config import Config, SimulationConfig
 
 log = logging.getLogger("tunnelgraph")
 LINE_EVERY_S = 10.0  # progress line interval when stderr is not a terminal
@@ -76,6 +76,29 @@ def _bar(total: int, desc: str, args: argparse.Namespace, enabled: bool = True) 
     return _LineProgress(total, desc)
 
 
+# the paper survey's full-resolution render took 0.057 bytes per pixel (Motion-JPEG, quality 92;
+# 2.8 GB for 3,961 frame pairs of 2880^2 + 2720 x 1530); half of that is surely needed
+RENDER_BYTES_PER_PIXEL = 0.028
+
+
+def check_render_space(sim_cfg: SimulationConfig, frames: int, out: Path, config: str) -> None:
+    """Fail before a render that cannot fit on the disk of `out`'s folder (its frames and the
+    staging folder of the same size live there until the survey is written)."""
+    import shutil
+
+    m, r = sim_cfg.measurement_camera, sim_cfg.registration_camera
+    need = frames * (m.width * m.height + r.width * r.height) * RENDER_BYTES_PER_PIXEL
+    probe = out.parent if out.parent.exists() else Path(".")
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < need:
+        raise TunnelgraphError(
+            f"{config}: simulation.render: {frames} frame pairs need at least "
+            f"{need / 1e9:.1f} GB in {probe}, {free / 1e9:.1f} GB free"
+        )
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from .config import load_config
     from .sim.simulate import plan_timeline
@@ -97,6 +120,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     for w in configured_flight_warnings(sim_cfg, inputs_from_config(sim_cfg)):
         log.warning("%s: flight: %s (tunnelgraph plan)", args.config, w)
     n = int(plan_timeline(sim_cfg).duration * sim_cfg.measurement_camera.fps) + 1
+    if sim_cfg.render.enabled:
+        check_render_space(sim_cfg, n, out, args.config)
     t0 = time.perf_counter()
     rendering = sim_cfg.render.enabled
     with _bar(n, "simulate", args) as bar, _bar(n, "render", args, rendering) as rbar:

@@ -118,3 +118,19 @@ def test_a_render_that_fails_before_any_chapter_leaves_no_folder(config, tmp_pat
     with pytest.raises(RuntimeError, match="no codec"):
         simulate_survey(config, tmp_path / "s", "resume")
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_render_that_cannot_fit_on_the_disk_stops_before_any_work(tmp_path, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+
+    from tunnelgraph.cli import main
+
+    cfg = tmp_path / "render.yaml"
+    cfg.write_text(CONFIG)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 10**5, 10**5))
+    assert main(["simulate", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "simulation.render" in err[0] and "GB free" in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["render.yaml"]
