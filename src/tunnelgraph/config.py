@@ -864,7 +864,12 @@ class TravelFamily(Family):
 class LandmarksFamily(Family):
     """Marker-corner projection factors (landmark rays) and the printed marker size."""
 
-    every: int = Field(10, ge=1, description="use the marker observations of every n-th frame")
+    every: int = Field(
+        10,
+        ge=1,
+        description="use the marker observations of every n-th frame (of the survey: in the "
+        "calibration stage's thinned graph, of every frame it has once its stride reaches n)",
+    )
     size_sigma_m: Pos = Field(
         0.0005,
         description="tolerance of the printed marker size (sides, diagonals): the survey's "

@@ -53,6 +53,7 @@ from .plotting import png as _png
 from .sections import (
     Section,
     calibration_section,
+    handoff_link_section,
     methods_table,
     model_test_sections,
     registration_section,
@@ -356,6 +357,10 @@ def _quality_sections(
     if any(a.size for a in angles.values()):
         out.append(_figure("directions.png", fig_directions(angles), 3))
     out += model_test_sections({r.name: r.model_test for r in results if r.model_test})
+    links = (
+        handoff_link_section(poses["graph"].info.get("handoff_links")) if "graph" in poses else None
+    )
+    out += [links] if links is not None else []
     for r in results:
         pulls = poses[r.name].info.get("calibration_pulls") if r.name in poses else None
         if r.name == "graph" or pulls:

@@ -205,6 +205,34 @@ def model_test_sections(tests: dict[str, dict[str, dict[str, Any]]]) -> list[Sec
     return out
 
 
+def handoff_link_section(links: object) -> Section | None:
+    """The landmarks' ties across the hand-offs (solution.yaml `handoff_links`): per hand-off
+    the markers seen from both hover points and their fewest views; None without any."""
+    if not isinstance(links, list) or not links:
+        return None
+    rows = []
+    for li in links:
+        marks, views = li.get("markers") or [], li.get("views") or []
+        moving = li.get("while_moving") or []
+        rows.append(
+            [
+                str(li.get("handoff")),
+                " -> ".join(map(str, li.get("cycles") or [])),
+                ", ".join(map(str, marks)) or "none",
+                str(max(views)) if views else "—",
+                ", ".join(map(str, moving)) or "—",
+                "" if marks else "scale on priors",
+            ]
+        )
+    head = ["hand-off", "cycles", "markers seen from both hover points", "views (most linked)"]
+    head += ["seen while moving only", "flag"]
+    text = (
+        "The survey's metric scale crosses a hand-off through a marker seen from both hover "
+        "points; where none is, it rests on the section- and odometry-scale priors."
+    )
+    return Section("Landmarks across the hand-offs (graph)", text, ((head, rows),), level=3)
+
+
 def _vec(v: list[float] | None, d: int) -> str:
     return "—" if v is None else "[" + ", ".join(f"{x:.{d}f}" for x in v) + "]"
 

@@ -494,7 +494,12 @@ def add_travel(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
 
 def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Marker corners: their variables (placed from each marker's largest view), the printed
-    size between them, and a projection factor per corner view of every `every`-th frame."""
+    size between them, and a projection factor per corner view of every `every`-th frame of
+    the survey: in a graph thinned to every `frame_stride`-th frame (the calibration stage),
+    every `every // frame_stride`-th of its frames (all of them when the stride is at least
+    `every`; thinning twice left the stage one landmark view in 300 frames, and on a 3 % grade,
+    where a marker is seen from the next hover point in a few frames only, it lost the metric
+    scale: section and odometry scales +6-10 %)."""
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
 
@@ -505,7 +510,8 @@ def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     n = robust(
         gtsam.noiseModel.Isotropic.Sigma(2, lm.sigma * ctx.sigma("landmark_corners")), cfg.robust
     )
-    use = set(int(i) for i in ctx.frames[:: max(1, cfg.landmarks.every)])
+    step = max(1, cfg.landmarks.every // max(1, cfg.frame_stride))
+    use = set(int(i) for i in ctx.frames[::step])
     rows = np.nonzero(np.isin(lm.frame, list(use)))[0]
     rows = rows[np.all(np.isfinite(lm.corners[rows]), axis=(1, 2))]
     # each marker's corners start from its largest view (the shortest side longest): a

@@ -58,6 +58,7 @@ from .solve import (
     calibrated_input,
     calibration_pulls,
     calibration_uncertainty,
+    landmark_links,
     optimize,
     run_stage,
     sections,
@@ -399,5 +400,8 @@ def _solve_incremental(
     if cal is not None:
         info.update(cal_info)
         info["graph_seconds"] = round(time.perf_counter() - t0, 3)
+    links = landmark_links(data, cfg)
+    if links is not None:
+        info["handoff_links"] = links
     sol = replace(sol, info=info, calibration=cal if cal is not None else sol.calibration)
     return IncrementalResult(sol, records, isam_error, cfg2.incremental.final_pass, t_cal)

@@ -913,7 +913,23 @@ def solve_graph(
     size (`with_stack`). checkpoint_frames: the frames in which a checkpoint marker was
     detected (for `marginals: checkpoints`)."""
     cfg = cfg or GraphConfig()
-    return with_stack(lambda: _solve_graph(data, cfg, fps, checkpoint_frames), stack_bytes(data))
+    links = landmark_links(data, cfg)
+    sol = with_stack(lambda: _solve_graph(data, cfg, fps, checkpoint_frames), stack_bytes(data))
+    return sol if links is None else replace(sol, info={**sol.info, "handoff_links": links})
+
+
+def landmark_links(data: GraphInput, cfg: GraphConfig) -> list[dict[str, object]] | None:
+    """The landmarks' ties across every hand-off (`links.handoff_links`), a warning for each
+    hand-off none ties; None without landmarks (or with the family off)."""
+    from .links import handoff_links, link_warnings
+
+    lm = data.landmarks
+    if lm is None or not cfg.landmarks.enabled or len(data.cycles) < 2:
+        return None
+    links = handoff_links(data.cycles, lm.frame, lm.id)
+    for w in link_warnings(links):
+        log.warning("%s", w)
+    return [li.to_dict() for li in links]
 
 
 def _solve_graph(
