@@ -18,6 +18,7 @@ from tunnelgraph.plan import (
     depth_sigma,
     inputs_from_config,
     landmark_zone,
+    marker_corners,
     plan_flight,
     ring_fraction,
 )
@@ -213,3 +214,29 @@ def test_a_curve_turns_the_ring_and_the_landmarks():
     shift = ring_points(curve, s).mean(axis=0) - ring_points(straight, s).mean(axis=0)
     # camera x is right: a left curve moves the ring left (negative x), by ~ s^2 / (2 R)
     assert shift[0] == pytest.approx(-(s**2) / (2 * 100.0), rel=0.05)
+
+
+@pytest.mark.parametrize(("radius", "grade"), [(None, 0.0), (None, 0.03), (300.0, -0.02)])
+def test_the_plans_marker_is_the_simulators(radius, grade):
+    """The plan's landmark is the square the simulator sticks on the lining
+    (`Tunnel.surface_frame`): flat on the surface a grade tilts and a curve turns. (A marker
+    whose along-tunnel edge ignored the lining's tilt looked 2-4 % larger at the paper's
+    12.5 m grazing view than the simulator drew it, so on a 3 % grade the plan took a marker
+    the simulator's detector rejects for its size as seen from both hover points.)"""
+    from tunnelgraph.sim.simulate import build_tunnel
+
+    doc = yaml.safe_load((ROOT / "configs/sim/paper_model_tunnel.yaml").read_text())
+    sim = doc["simulation"]
+    sim["tunnel"]["alignment"] = {"radius": radius, "grade": grade}
+    sim["tunnel"]["deformations"] = []
+    cfg = parse_config(doc).simulation
+    inp = inputs_from_config(cfg)
+    tunnel = build_tunnel(cfg)
+    h = 0.5 * cfg.landmarks.size_m
+    local = np.array([[-h, h, 0.0, 1.0], [h, h, 0.0, 1.0], [h, -h, 0.0, 1.0], [-h, -h, 0.0, 1.0]])
+    for angle in (-15.0, 60.0, 195.0):
+        aheads = np.array([6.5, 12.5])
+        plan_c = marker_corners(inp, angle, aheads)  # hover point at chainage 0 = world
+        for k, a in enumerate(aheads):
+            sim_c = (tunnel.surface_frame(float(a), np.deg2rad(angle)) @ local.T).T[:, :3]
+            assert np.abs(plan_c[k] - sim_c).max() < 1e-6

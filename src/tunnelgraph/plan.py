@@ -155,26 +155,45 @@ def _bisect(pred, lo: float, hi: float, iters: int = 60) -> float:
     return hi
 
 
+def marker_corners(inputs: PlanInputs, angle_deg: float, s: Array) -> Array:
+    """Hover-frame corners (N, 4, 3) of a square marker flat on the design lining at polar
+    angle `angle_deg` and chainages `s` (N,) ahead of the hover point: one edge along the
+    profile (its tangent), the other perpendicular to it in the lining's surface, which a
+    grade tilts and a curve turns (as `Tunnel.surface_frame` places the simulator's markers;
+    the tangents by central differences)."""
+    prof = inputs.profile
+    s = np.asarray(s, float)
+
+    def point(ss: Array, th: float) -> Array:
+        rho = float(prof.radius(th))
+        u = prof.center_u + rho * np.cos(th)
+        v = prof.center_v + rho * np.sin(th)
+        return to_hover(inputs, ss, np.full(ss.shape, u), np.full(ss.shape, v))
+
+    th, eps = np.deg2rad(angle_deg), 2.0 * np.pi / prof.n  # the simulator's step
+    p = point(s, th)
+    ys = point(s, th + eps) - point(s, th - eps)  # along the profile
+    xs = point(s + eps, th) - point(s - eps, th)  # along the tunnel, in the surface
+    y = ys / np.linalg.norm(ys, axis=1, keepdims=True)
+    n = np.cross(ys, xs)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    centre = to_hover(inputs, s, np.full(s.shape, prof.center_u), np.full(s.shape, prof.center_v))
+    n *= np.where(np.sum(n * (centre - p), axis=1) < 0, -1.0, 1.0)[:, None]  # into the tunnel
+    x = np.cross(y, n)
+    a = 0.5 * inputs.marker_side_m
+    signs = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
+    return p[:, None, :] + a * (signs[None, :, :1] * x[:, None] + signs[None, :, 1:] * y[:, None])
+
+
 def landmark_zone(inputs: PlanInputs, angle_deg: float, cycle_m: float) -> LandmarkZone:
     """`LandmarkZone` of one polar angle for cycles of `cycle_m` (`ahead` scanned every 5 cm
-    from 0.5 m to 60 m); the marker lies flat on the lining, its edges along the tunnel and
-    along the profile."""
-    prof = inputs.profile
-    th = np.deg2rad(angle_deg)
-    rho = float(prof.radius(th))
-    u, v = prof.center_u + rho * np.cos(th), prof.center_v + rho * np.sin(th)
+    from 0.5 m to 60 m); the marker as `marker_corners` places it."""
     eye = np.array([0.0, inputs.camera_lateral_m, inputs.camera_height_m])
     hTc = camera_rotation(inputs.pitch_deg)
-    a = 0.5 * inputs.marker_side_m
-    corners = np.array([[-a, -a], [a, -a], [a, a], [-a, a]])  # along the tunnel, the profile
     aheads = np.arange(0.5, 60.0, 0.05)
     ok = np.ones(len(aheads), bool)
     for extra in (0.0, cycle_m):  # seen from the next hover point and from this one
-        # corners in section coordinates, flat on the lining (profile tangent -sin, cos)
-        cs = (aheads + extra)[:, None] + corners[None, :, 0]
-        cu = u - np.sin(th) * corners[None, :, 1] + 0 * cs
-        cv = v + np.cos(th) * corners[None, :, 1] + 0 * cs
-        pts = to_hover(inputs, cs.ravel(), cu.ravel(), cv.ravel())
+        pts = marker_corners(inputs, angle_deg, aheads + extra).reshape(-1, 3)
         uv, inside = inputs.camera.project((pts - eye) @ hTc)
         uv, inside = uv.reshape(-1, 4, 2), inside.reshape(-1, 4)
         side = np.linalg.norm(uv - np.roll(uv, 1, axis=1), axis=2).min(axis=1)
