@@ -57,15 +57,14 @@ from .solve import (
     build,
     calibrated_input,
     calibration_pulls,
-    calibration_uncertainty,
+    calibration_stage,
     landmark_links,
     optimize,
-    run_stage,
-    sections,
     self_check,
     stack_bytes,
     stage_marginals,
     to_solution,
+    with_extra_covariance,
     with_stack,
 )
 
@@ -314,23 +313,17 @@ def calibrate_first(
     if not cfg.calibrating:
         return data, cfg, None, {}, None
     t0 = time.perf_counter()
-    stage1 = cfg.model_copy(
-        update={"frame_stride": cfg.calibration.stride, "marginals": "none", "init": "chain"}
-    )
-    first = replace(data, cycles=data.cycles[: cfg.calibration.cycles])
-    est, b1, o1 = run_stage(first, stage1, fps)
-    cal = est.calibration
-    assert cal is not None
-    extra, cal_sigma = calibration_uncertainty(data, cal, b1, o1, cfg)
+    st = calibration_stage(data, cfg, fps)
+    cal = st.calibration
     data2, stage2 = calibrated_input(data, cal, cfg)
     info: dict[str, object] = {
         "calibration_seconds": round(time.perf_counter() - t0, 3),
-        "calibration_iterations": est.info["iterations"],
+        "calibration_iterations": st.iterations,
         "calibration_pulls": calibration_pulls(cal, cfg),
     }
-    if cal_sigma:
-        info["calibration_sigma"] = cal_sigma
-    return data2, stage2, cal, info, extra
+    if st.sigma:
+        info["calibration_sigma"] = st.sigma
+    return data2, stage2, cal, info, st.extra
 
 
 def solve_incremental(
@@ -377,10 +370,7 @@ def _solve_incremental(
     if cfg2.marginals != "none":
         t2 = time.perf_counter()
         covs, corner_covs = stage_marginals(b, b, o, cfg2, checkpoint_frames)
-        if covs is not None and extra is not None:
-            ok = np.isfinite(covs).all(axis=(1, 2))
-            covs = covs.copy()
-            covs[ok] += extra(b, o, sections(b)[ok])
+        covs = with_extra_covariance(covs, extra, b, o)
         t_marg = time.perf_counter() - t2
     sol = to_solution(b, o, covs, t_marg, corner_covs)
     info = dict(sol.info)

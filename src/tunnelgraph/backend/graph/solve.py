@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -724,10 +724,7 @@ def run_stage(
     if cfg.marginals != "none":
         t2 = time.perf_counter()
         covs, corner_covs = stage_marginals(full, b, o, cfg, checkpoint_frames)
-        if covs is not None and extra_covariance is not None:
-            ok = np.isfinite(covs).all(axis=(1, 2))
-            covs = covs.copy()
-            covs[ok] += extra_covariance(b, o, sections(b)[ok])
+        covs = with_extra_covariance(covs, extra_covariance, b, o)
         t_marg = time.perf_counter() - t2
     sol = to_solution(b, o, covs, t_marg, corner_covs)
     if o.weights is not None:
@@ -744,6 +741,18 @@ def run_stage(
         }
         sol = replace(sol, info=info)
     return sol, b, o
+
+
+def with_extra_covariance(
+    covs: Array | None, extra: ExtraCovariance | None, b: Built, o: Optimized
+) -> Array | None:
+    """The section covariances `covs` plus `extra(b, o, frames)` where they are finite."""
+    if covs is None or extra is None:
+        return covs
+    ok = np.isfinite(covs).all(axis=(1, 2))
+    covs = covs.copy()
+    covs[ok] += extra(b, o, sections(b)[ok])
+    return covs
 
 
 def stage_marginals(
@@ -932,15 +941,22 @@ def landmark_links(data: GraphInput, cfg: GraphConfig) -> list[dict[str, object]
     return [li.to_dict() for li in links]
 
 
-def _solve_graph(
-    data: GraphInput,
-    cfg: GraphConfig,
-    fps: float,
-    checkpoint_frames: NDArray[np.int64] | None,
-) -> Solution:
-    if not cfg.calibrating:
-        return solve_stage(data, cfg, fps, checkpoint_frames)
-    t0 = time.perf_counter()
+@dataclass(frozen=True)
+class CalibrationStage:
+    """The calibration stage's result (`calibration_stage`): the estimate, its optimiser's
+    iterations, its propagated uncertainty for the second stage's marginals and its sigmas
+    (`calibration_uncertainty`), and the registrations GNC's `screened` calibration left out."""
+
+    calibration: Calibration
+    iterations: int
+    extra: ExtraCovariance | None
+    sigma: dict[str, object]
+    screened: list[int]
+
+
+def calibration_stage(data: GraphInput, cfg: GraphConfig, fps: float) -> CalibrationStage:
+    """The calibration estimated on every `calibration.stride`-th frame of the first
+    `calibration.cycles` cycles (the batch and the incremental paths' first stage)."""
     stage1 = cfg.model_copy(
         update={"frame_stride": cfg.calibration.stride, "marginals": "none", "init": "chain"}
     )
@@ -958,16 +974,31 @@ def _solve_graph(
     est, b1, o1 = run_stage(data1, stage1, fps)
     cal = est.calibration
     assert cal is not None
-    extra, cal_sigma = calibration_uncertainty(data, cal, b1, o1, cfg)
+    extra, sigma = calibration_uncertainty(data, cal, b1, o1, cfg)
+    iterations = cast(int, est.info["iterations"])
+    return CalibrationStage(cal, iterations, extra, sigma, screened)
+
+
+def _solve_graph(
+    data: GraphInput,
+    cfg: GraphConfig,
+    fps: float,
+    checkpoint_frames: NDArray[np.int64] | None,
+) -> Solution:
+    if not cfg.calibrating:
+        return solve_stage(data, cfg, fps, checkpoint_frames)
+    t0 = time.perf_counter()
+    st = calibration_stage(data, cfg, fps)
     t_cal = time.perf_counter() - t0
-    data2, stage2 = calibrated_input(data, cal, cfg)
+    data2, stage2 = calibrated_input(data, st.calibration, cfg)
+    cal, extra, cal_sigma, screened = st.calibration, st.extra, st.sigma, st.screened
     sol = run_stage(data2, stage2, fps, checkpoint_frames, extra)[0]
     info = dict(sol.info)
     if cal_sigma:
         info["calibration_sigma"] = cal_sigma
     info["calibration_seconds"] = round(t_cal, 3)
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
-    info["calibration_iterations"] = est.info["iterations"]
+    info["calibration_iterations"] = st.iterations
     info["calibration_pulls"] = calibration_pulls(cal, cfg)
     if cfg.robust.loss == "gnc" and cfg.robust.gnc.calibration_loss == "screened":
         info["calibration_screened_registrations"] = screened
