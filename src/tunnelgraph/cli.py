@@ -88,7 +88,7 @@ def check_render_space(sim_cfg: SimulationConfig, frames: int, out: Path, config
 
     m, r = sim_cfg.measurement_camera, sim_cfg.registration_camera
     need = frames * (m.width * m.height + r.width * r.height) * RENDER_BYTES_PER_PIXEL
-    probe = out.parent if out.parent.exists() else Path(".")
+    probe = out.parent  # the nearest existing folder (the relative chain ends at ".")
     while not probe.exists():
         probe = probe.parent
     free = shutil.disk_usage(probe).free
