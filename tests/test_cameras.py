@@ -84,3 +84,36 @@ def test_pinhole_fov():
     half = np.deg2rad(40.0)
     uv, ok = cam.project(np.array([[np.tan(half) * 0.999, 0, 1.0], [np.tan(half) * 1.01, 0, 1.0]]))
     assert ok.tolist() == [True, False]
+
+
+def test_fisheye_ray_derivatives_by_the_intrinsics_match_central_differences():
+    """`unproject_jacobian` against rays of the same pixels through `fisheye_with` moved
+    +-h, over the whole field (beyond 90 deg too)."""
+    from tunnelgraph.cameras import FISHEYE_PARAMETERS, fisheye_with
+
+    cam = sp360()
+    rng = np.random.default_rng(2)
+    th = rng.uniform(0.05, np.radians(116), 400)
+    az = rng.uniform(-np.pi, np.pi, 400)
+    pts = np.stack([np.sin(th) * np.cos(az), np.sin(th) * np.sin(az), np.cos(th)], axis=1)
+    uv, ok = cam.project(pts)
+    uv = uv[ok]
+    ray, dray = cam.unproject_jacobian(uv)
+    np.testing.assert_allclose(ray, cam.unproject(uv), atol=1e-12)
+    assert dray.shape == (len(FISHEYE_PARAMETERS), uv.shape[0], 3)
+    for j, h in enumerate((1e-6, 1e-4, 1e-4, 1e-6)):
+        d = np.zeros(4)
+        d[j] = h
+        num = (fisheye_with(cam, d).unproject(uv) - fisheye_with(cam, -d).unproject(uv)) / (2 * h)
+        assert np.abs(num).max() > 1e-6  # every parameter turns the rays
+        np.testing.assert_allclose(dray[j], num, atol=1e-6 * np.abs(num).max())
+
+
+def test_fisheye_with_moves_the_intrinsics():
+    from tunnelgraph.cameras import fisheye_with
+
+    cam = sp360()
+    m = fisheye_with(cam, [0.001, 0.5, -0.25, 0.002])
+    assert m.fx == pytest.approx(cam.fx * 1.001) and m.fy == pytest.approx(cam.fy * 1.001)
+    assert (m.cx, m.cy) == (cam.cx + 0.5, cam.cy - 0.25)
+    assert m.k == (cam.k[0] + 0.002, *cam.k[1:]) and m.width == cam.width

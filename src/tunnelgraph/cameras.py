@@ -87,6 +87,58 @@ class FisheyeCamera:
         s = np.sin(theta) / safe
         return np.stack([mx * s, my * s, np.cos(theta)], axis=1)
 
+    def unproject_jacobian(self, uv: ArrayLike) -> tuple[Array, Array]:
+        """Unit rays (N, 3) of pixels (N, 2) and their derivatives (4, N, 3) by the intrinsics
+        `FISHEYE_PARAMETERS` (relative focal, cx px, cy px, k1; `fisheye_with`'s moves), the
+        pixels held: m = ((u - cx) / fx, (v - cy) / fy), theta_d = |m|, theta = the
+        distortion's inverse, ray = (sin(theta) m / theta_d, cos(theta))."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        m = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=1)
+        td = np.hypot(m[:, 0], m[:, 1])
+        theta = self.undistort_theta(td)
+        safe = np.where(td > 0, td, 1.0)
+        e = m / safe[:, None]
+        t2 = theta * theta
+        k1, k2, k3, k4 = self.k
+        fprime = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        dm = np.zeros((4, m.shape[0], 2))
+        dm[0] = -m  # fx, fy times (1 + d)
+        dm[1, :, 0] = -1.0 / self.fx
+        dm[2, :, 1] = -1.0 / self.fy
+        dtd = np.einsum("kni,ni->kn", dm, e)
+        de = (dm - e[None] * dtd[:, :, None]) / safe[None, :, None]
+        dtheta = dtd / fprime
+        dtheta[3] = -(theta**3) / fprime  # k1, theta_d held
+        st, ct = np.sin(theta), np.cos(theta)
+        ray = np.stack([e[:, 0] * st, e[:, 1] * st, ct], axis=1)
+        dray = np.zeros((4, m.shape[0], 3))
+        dray[:, :, :2] = de * st[None, :, None] + e[None] * (ct * dtheta)[:, :, None]
+        dray[:, :, 2] = -st * dtheta
+        return ray, dray
+
+
+# The fisheye's intrinsics the graph can refine (`fisheye_with`): focal length (relative,
+# fx and fy together), principal point (px), first distortion coefficient.
+FISHEYE_PARAMETERS = ("focal", "cx", "cy", "k1")
+FISHEYE_UNITS = ("relative", "px", "px", "1")
+
+
+def fisheye_with(camera: FisheyeCamera, dc: ArrayLike) -> FisheyeCamera:
+    """`camera` with its intrinsics moved by dc (`FISHEYE_PARAMETERS` order): fx, fy times
+    1 + dc[0], the principal point by (dc[1], dc[2]) px, k1 by dc[3]."""
+    from dataclasses import replace
+
+    d = np.asarray(dc, dtype=float).reshape(4)
+    k = (camera.k[0] + float(d[3]), *camera.k[1:])
+    return replace(
+        camera,
+        fx=camera.fx * (1.0 + float(d[0])),
+        fy=camera.fy * (1.0 + float(d[0])),
+        cx=camera.cx + float(d[1]),
+        cy=camera.cy + float(d[2]),
+        k=k,
+    )
+
 
 @dataclass(frozen=True)
 class PinholeCamera:

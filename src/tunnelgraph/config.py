@@ -824,6 +824,26 @@ class SectionScaleFamily(Family):
     sigma: Pos = Field(0.05, description="prior sigma of that scale (fraction)")
 
 
+class FisheyeFamily(Family):
+    """The measurement fisheye's intrinsics refined with the survey (calibration): each
+    registration moves by its front-end sensitivity to them (measurements' `qTp_dcam`), so
+    the cross-section's non-rigid shape error (the grazing rays amplify a fraction of a pixel
+    into percent of range) is estimated, not absorbed by the bias and scale. The priors are
+    the accuracy of the camera's own calibration (what `tunnelgraph calibrate camera`
+    reports); surveys without sensitivities hold it."""
+
+    sigma_focal: Pos = Field(
+        0.003, description="prior sigma of the relative focal length (fx and fy together)"
+    )
+    sigma_principal_px: Pos = Field(2.0, description="prior sigma of cx and cy (px)")
+    sigma_k1: Pos = Field(0.003, description="prior sigma of the first distortion coefficient")
+
+    def sigmas(self) -> tuple[float, float, float, float]:
+        """The prior sigmas in `cameras.FISHEYE_PARAMETERS` order."""
+        p = self.sigma_principal_px
+        return (self.sigma_focal, p, p, self.sigma_k1)
+
+
 class OdometryScaleFamily(Family):
     """Each UAV's optical-flow (odometry translation) scale."""
 
@@ -1029,6 +1049,7 @@ class GraphConfig(Model):
     gravity: GravityFamily = Field(default_factory=GravityFamily)
     section_bias: SectionBiasFamily = Field(default_factory=SectionBiasFamily)
     section_scale: SectionScaleFamily = Field(default_factory=SectionScaleFamily)
+    fisheye: FisheyeFamily = Field(default_factory=FisheyeFamily)
     odometry_scale: OdometryScaleFamily = Field(default_factory=OdometryScaleFamily)
     joint_linearity: JointLinearityFamily = Field(default_factory=JointLinearityFamily)
     travel: TravelFamily = Field(default_factory=TravelFamily)
@@ -1111,9 +1132,13 @@ class GraphConfig(Model):
 
     @property
     def calibrating(self) -> bool:
-        """Whether any calibration family (section bias, section scale, odometry scale) is on."""
+        """Whether any calibration family (section bias, section scale, fisheye intrinsics,
+        odometry scale) is on."""
         return (
-            self.section_bias.enabled or self.section_scale.enabled or self.odometry_scale.enabled
+            self.section_bias.enabled
+            or self.section_scale.enabled
+            or self.fisheye.enabled
+            or self.odometry_scale.enabled
         )
 
 

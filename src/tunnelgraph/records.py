@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -377,6 +377,9 @@ class FrontendResult:
     rms_px: NDArray[np.float32]
     iterations: NDArray[np.int32]
     coverage: NDArray[np.float32]
+    # (F, 6, 4) each registration's sensitivity to the fisheye's intrinsics
+    # (`cameras.FISHEYE_PARAMETERS`; NaN where none): d xi / d c, tangent at qTp
+    qTp_dcam: Array | None = None
 
     @property
     def ok(self) -> NDArray[np.bool_]:
@@ -467,6 +470,10 @@ class SolveInput:
     gravity: dict[str, Gravity] = field(default_factory=dict)
     landmarks: LandmarkRays | None = None
     checkpoint_frames: NDArray[np.int64] | None = None  # frames with a checkpoint detection
+    # the survey's (assumed) fisheye and laser plane, which triangulated the sections: a
+    # solution's fisheye correction re-triangulates them (`calibrated_sections`)
+    camera: FisheyeCamera | None = None
+    laser: LaserPlane | None = None
 
     def registrations(self, variant: str) -> FrontendResult:
         """The raw or the landmark-stabilised registrations ("raw" / "stab")."""
@@ -547,6 +554,10 @@ class Solution:
     landmarks: LandmarkEstimate | None = None  # marker corners in Q_1 (control points)
 
 
+# solution.yaml's names of `Calibration.fisheye` (`cameras.FISHEYE_PARAMETERS` with units)
+FISHEYE_KEYS = ("focal_rel", "cx_px", "cy_px", "k1")
+
+
 @dataclass(frozen=True)
 class Calibration:
     """A solution's estimated sensor calibration (graph; identity when its families are off).
@@ -555,16 +566,24 @@ class Calibration:
     tilted laser plane): the registration saw the ring as p = s B^-1 p_true.
     section_scale: s, the ring's scale error (a fisheye focal-length error).
     odometry_scale: each UAV's optical-flow translation scale k ("measurement", "registration").
+    fisheye: the correction dc of the measurement fisheye's intrinsics
+    (`cameras.FISHEYE_PARAMETERS`: relative focal, cx px, cy px, k1), the survey's model plus
+    dc being the estimate (`cameras.fisheye_with`).
     """
 
     section_bias: Array = field(default_factory=lambda: np.eye(4))
     section_scale: float = 1.0
     odometry_scale: dict[str, float] = field(default_factory=dict)
+    fisheye: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     @property
     def sections_unchanged(self) -> bool:
         """True when applying it leaves the cross-section points as they are."""
-        return self.section_scale == 1.0 and np.array_equal(self.section_bias, np.eye(4))
+        return (
+            self.section_scale == 1.0
+            and np.array_equal(self.section_bias, np.eye(4))
+            and not any(self.fisheye)
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """The calibration as written to solution.yaml."""
@@ -579,6 +598,9 @@ class Calibration:
             "section_bias_pose": B.tolist(),
             "section_scale": float(self.section_scale),
             "odometry_scale": {u: float(k) for u, k in self.odometry_scale.items()},
+            "fisheye_correction": dict(
+                zip(FISHEYE_KEYS, (float(x) for x in self.fisheye), strict=True)
+            ),
         }
 
     @classmethod
@@ -590,7 +612,18 @@ class Calibration:
         if B.shape != (4, 4) or not np.all(np.isfinite(B)):
             raise TunnelgraphError("section_bias_pose: expected a finite 4x4 matrix")
         k = d.get("odometry_scale") or {}
-        return cls(B, float(d.get("section_scale", 1.0)), {str(u): float(v) for u, v in k.items()})
+        fc = d.get("fisheye_correction") or {}
+        if not isinstance(fc, dict) or set(fc) - set(FISHEYE_KEYS):
+            raise TunnelgraphError(f"fisheye_correction: expected keys among {FISHEYE_KEYS}")
+        fish = tuple(float(fc.get(n, 0.0)) for n in FISHEYE_KEYS)
+        if not all(np.isfinite(fish)):
+            raise TunnelgraphError("fisheye_correction: expected finite numbers")
+        return cls(
+            B,
+            float(d.get("section_scale", 1.0)),
+            {str(u): float(v) for u, v in k.items()},
+            cast(tuple[float, float, float, float], fish),
+        )
 
 
 @dataclass(frozen=True)

@@ -287,6 +287,8 @@ def load_solve_input(survey: Survey) -> SolveInput:
         gravity,
         landmarks,
         None if ck is None else np.unique(ck.frame).astype(np.int64),
+        survey.measurement_camera,
+        survey.laser,
     )
 
 
@@ -306,7 +308,9 @@ def has_truth(root: str | Path) -> bool:
 
 def solution_sections(data: SolveInput, sol: Solution, variant: str) -> FrontendResult:
     """The registrations a solution used, their ring points corrected by its calibration."""
-    return calibrated_sections(data.registrations(variant), sol.calibration)
+    return calibrated_sections(
+        data.registrations(variant), sol.calibration, data.camera, data.laser
+    )
 
 
 def evaluate_solution(

@@ -133,6 +133,47 @@ def test_calibrated_registration_jacobians_match_numerical_derivatives():
             assert a.shape == n.shape and np.allclose(a, n, atol=1e-6), np.abs(a - n).max()
 
 
+def test_registration_with_the_fisheye_correction_jacobians_match_numerical_derivatives():
+    """e = Log((qTp Exp(S c))^-1 S_s(R^-1 X B)): its value, and its five Jacobians (R, X, B,
+    s, c) against central differences; with c = 0 the first four are those without it."""
+    import gtsam
+
+    from tunnelgraph.backend.graph.factors import calibrated_registration_error
+
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        qTp, R, X, B = rand_pose(rng), rand_pose(rng), rand_pose(rng), rand_pose(rng, 0.05, 0.1)
+        s = 1.0 + rng.normal(0, 0.05)
+        S = rng.normal(0, 0.5, (6, 4))
+        c = rng.normal(0, 0.05, 4)
+        e, J = calibrated_registration_error(qTp, R, X, B, s, True, S, c)
+        D = np.linalg.inv(R) @ X @ B
+        D[:3, 3] *= s
+        M = qTp @ gtsam.Pose3.Expmap(S @ c).matrix()
+        assert np.allclose(e, gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(M) @ D)), atol=1e-12)
+        assert len(J) == 5 and J[4].shape == (6, 4)
+
+        def f(r, x, b, s=s, c=c, qTp=qTp, S=S):
+            return calibrated_registration_error(qTp, r, x, b, s, False, S, c)[0]
+
+        num = numerical_jacobians(f, [R, X, B])
+        h = 1e-6
+        num.append(((f(R, X, B, s + h) - f(R, X, B, s - h)) / (2 * h)).reshape(6, 1))
+        Jc = np.zeros((6, 4))
+        for j in range(4):
+            d = np.zeros(4)
+            d[j] = h
+            Jc[:, j] = (f(R, X, B, s, c + d) - f(R, X, B, s, c - d)) / (2 * h)
+        num.append(Jc)
+        for a, n in zip(J, num, strict=True):
+            assert a.shape == n.shape and np.allclose(a, n, atol=1e-6), np.abs(a - n).max()
+        e0, J0 = calibrated_registration_error(qTp, R, X, B, s, True, S, np.zeros(4))
+        e1, J1 = calibrated_registration_error(qTp, R, X, B, s)
+        assert np.allclose(e0, e1, atol=1e-12)
+        for a, b in zip(J0[:4], J1, strict=True):
+            assert np.allclose(a, b, atol=1e-12)
+
+
 def factor_jacobians_match_numerical(factor, values, eps=1e-6):
     """The linearised factor's Jacobians (whitened) against central differences of its
     whitened error, for Pose3 (right perturbation) and Vector keys."""
@@ -196,6 +237,7 @@ def test_section_scale_is_recovered_from_the_registration_uavs_motion():
             section_scale={"enabled": on},
             section_bias={"enabled": False},
             odometry_scale={"enabled": False},
+            fisheye={"enabled": False},
         )
         sol = solve_graph(GraphInput(scaled, cycles, np.zeros(20, bool), od), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses

@@ -18,6 +18,7 @@ NATIVE_ONLY = dict(
     section_bias={"enabled": False},
     section_scale={"enabled": False},
     odometry_scale={"enabled": False},
+    fisheye={"enabled": False},
     marginals=False,
 )
 

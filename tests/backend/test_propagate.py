@@ -25,6 +25,7 @@ GRAPH = {
     "section_scale": {"enabled": True},
     "section_bias": {"enabled": False},
     "odometry_scale": {"enabled": False},
+    "fisheye": {"enabled": False},
     "noise": {"self_check": False},
     "robust": {"loss": "none"},  # Gaussian noise: least squares is the estimator
 }
@@ -57,13 +58,13 @@ def test_the_first_order_move_is_the_resolved_one():
     data, _ = scaled_survey(3)
     cfg = config(True)
     cal, cov = stage_one(data, cfg)
-    assert cov.shape == (9, 9) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert cov.shape == (13, 13) and np.all(np.linalg.eigvalsh(cov) > 0)
     sd_scale = float(np.sqrt(cov[6, 6]))
     assert 1e-4 < sd_scale < 0.05  # observed by the data, not just its 5 % prior
     data2, stage2 = calibrated_input(data, cal, cfg)
     sol2, b2, o2 = run_stage(data2, stage2, 30.0)
     frames = sections(b2)
-    d = np.zeros(9)
+    d = np.zeros(13)
     d[6] = sd_scale  # the scale alone, one sigma
     add = propagated_covariances(data, cal, np.diag(d**2), cfg, b2, o2, frames)
     moved, _, _ = run_stage(*calibrated_input(data, perturbed(cal, d), cfg), 30.0)

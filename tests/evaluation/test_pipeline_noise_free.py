@@ -109,12 +109,18 @@ def run(tmp_path_factory) -> NoiseFree:
     folders = {meth: root.parent / meth for meth in ("none", "sequential", "graph")}
     out = {meth: solve_survey(cfg, inputs, meth, folders[meth]).metrics for meth in folders}
     fixed = cfg.solve.graph
-    for family in ("section_scale", "odometry_scale", "section_bias"):
+    for family in ("section_scale", "odometry_scale", "section_bias", "fisheye"):
         fixed = fixed.toggled(family, False)
     cfg_fixed = cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": fixed})})
     folders["graph_no_calibration"] = root.parent / "g0"
     out["graph_no_calibration"] = solve_survey(
         cfg_fixed, inputs, "graph", folders["graph_no_calibration"]
+    ).metrics
+    held = cfg.solve.graph.toggled("fisheye", False)
+    cfg_held = cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": held})})
+    folders["graph_fisheye_held"] = root.parent / "g1"
+    out["graph_fisheye_held"] = solve_survey(
+        cfg_held, inputs, "graph", folders["graph_fisheye_held"]
     ).metrics
     return NoiseFree(root, inputs, out, folders)
 
@@ -242,20 +248,22 @@ def test_graph_recovers_the_truth_tightly(run):
 
 
 def test_graph_calibration_on_a_short_survey_is_within_its_observability(run):
-    """With the calibration families free on this 1.5 m-cycle survey the ring's scale s is
-    estimated from a 1.5 m depth baseline only. A ring scaled by s registers with the camera
-    at s times its true position in Q (projection is invariant to scaling about Q's origin),
-    so each section moves by (s - 1)(q_f - p_f) against the solution with the calibration
-    held. Removing that lever must leave errors no larger than the held solution's largest:
-    the scale estimate is what costs the accuracy, nothing else."""
+    """With the calibration families free on this 1.5 m-cycle survey (the fisheye's
+    intrinsics held: the next test) the ring's scale s is estimated from a 1.5 m depth
+    baseline only. A ring scaled by s registers with the camera at s times its true position
+    in Q (projection is invariant to scaling about Q's origin), so each section moves by
+    (s - 1)(q_f - p_f) against the solution with the calibration held. Removing that lever
+    must leave errors no larger than the held solution's largest: the scale estimate is what
+    costs the accuracy, nothing else."""
     import yaml
 
     from tunnelgraph.evaluation.metrics import start_frame_rotation
 
-    m = run.metrics["graph"]
+    label = "graph_fisheye_held"
+    m = run.metrics[label]
     assert np.radians(m["cycle_rotation_error_deg"][1]) <= joint_rotation_sigma_bound(run)
-    s = yaml.safe_load((run.folders["graph"] / "solution.yaml").read_text())["section_scale"]
-    free, held = pose_table(run, "graph"), pose_table(run, "graph_no_calibration")
+    s = yaml.safe_load((run.folders[label] / "solution.yaml").read_text())["section_scale"]
+    free, held = pose_table(run, label), pose_table(run, "graph_no_calibration")
     np.testing.assert_array_equal(free["frame"], held["frame"])
     f = free["frame"].astype(np.int64)
     t = run.inputs.truth
@@ -264,4 +272,19 @@ def test_graph_calibration_on_a_short_survey_is_within_its_observability(run):
     e_free = np.column_stack([free[k] for k in axes])
     rest = e_free - (s - 1.0) * lever
     assert np.all(np.linalg.norm(rest, axis=1) <= held["translation_mm"].max())
+    assert_checkpoints_follow_the_poses(run, label)
+
+
+def test_graph_fisheye_correction_without_a_camera_error_is_zero_within_its_sigma(run):
+    """The survey's fisheye model is exact here: the correction the graph estimates for its
+    intrinsics must be zero within 3 of the sigmas it reports for it (calibration stage), and
+    every checkpoint error must still follow from its section's pose error."""
+    import yaml
+
+    sol = yaml.safe_load((run.folders["graph"] / "solution.yaml").read_text())
+    est = sol["fisheye_correction"]
+    sd = sol["calibration_sigma"]["fisheye_correction"]
+    assert set(est) == set(sd) == {"focal_rel", "cx_px", "cy_px", "k1"}
+    for k in est:
+        assert sd[k] > 0 and abs(est[k]) <= 3 * sd[k], (k, est[k], sd[k])
     assert_checkpoints_follow_the_poses(run, "graph")

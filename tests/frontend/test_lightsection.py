@@ -111,3 +111,30 @@ def test_focal_error_gives_the_expected_scale_error():
     r, p = np.concatenate(ratios), np.concatenate(predicted)
     assert np.mean(r) == pytest.approx(np.mean(p), rel=0.1)
     assert np.mean(r) < -0.02  # a 0.2 % focal error shrinks the section by over 2 %
+
+
+def test_section_jacobian_matches_the_retriangulated_section(clean):
+    """How the points move with the fisheye's intrinsics (`section_jacobian`, analytic and
+    without the ring's smoothing) against the same pixels triangulated and smoothed by
+    `cross_section` with the camera moved +-h: within 1 % of the largest move (what the
+    smoothing left out changes: up to 0.3 % here, near the floor's corners)."""
+    from tunnelgraph.cameras import fisheye_with
+    from tunnelgraph.frontend.lightsection import section_jacobian
+
+    _, sim = clean
+    cam, laser = sim.survey.measurement_camera, sim.survey.laser
+    st = LightSectionSettings()
+    px = sim.survey.frames.p_pixels(40)
+    cs = cross_section(px, cam, laser, st)
+    assert cs.n > 2 * st.smooth_window  # the smoothing is on
+    J = section_jacobian(px, cs, cam, laser, st)
+    assert J.shape == (4, cs.n, 3)
+    for j, h in enumerate((1e-6, 1e-3, 1e-3, 1e-6)):
+        d = np.zeros(4)
+        d[j] = h
+        a = cross_section(px, fisheye_with(cam, d), laser, st)
+        b = cross_section(px, fisheye_with(cam, -d), laser, st)
+        assert np.array_equal(a.pixel_index, cs.pixel_index)
+        num = (a.p_y - b.p_y) / (2 * h)
+        assert np.abs(num).max() > 1e-4
+        np.testing.assert_allclose(J[j], num, atol=0.01 * np.abs(num).max())

@@ -12,6 +12,7 @@ from tunnelgraph.frontend.registration import (
     _model_segments,
     _residuals,
     initial_guess,
+    pose_sensitivity,
     register,
 )
 from tunnelgraph.sim.simulate import simulate
@@ -125,3 +126,32 @@ def test_failures_are_flagged(clean):
     short = q[(uv[:, 0] > np.percentile(uv[:, 0], 90))]
     res = register(short, p, phi, qTp, st)
     assert not res.ok and res.status in (AMBIGUOUS, "poor_fit")
+
+
+def test_pose_sensitivity_matches_re_registering_the_moved_section(clean):
+    """The registered pose's first-order move when the section's points move along a smooth
+    field (`pose_sensitivity`, implicit function theorem at the optimum) against registering
+    the section moved +-h from the same start: within 2 % of the move."""
+    q, p, phi, qTp = frame(clean, 150)
+    st = RegistrationSettings(
+        focal_px=clean.survey.registration_camera.fx, tol=1e-12, max_iterations=200
+    )
+    res = register(q, p, phi, qTp, st)
+    r = np.hypot(p[:, 0], p[:, 1])
+    fields = np.stack(
+        [
+            p * 0.01,  # a scale
+            np.stack([np.cos(phi) ** 2, np.sin(2 * phi), 0 * phi], axis=1) * 0.01,
+            np.stack([0 * phi, 0.01 * r * np.cos(phi), 0 * phi], axis=1),
+        ]
+    )
+    S = pose_sensitivity(q, p, phi, res.qTp, fields, st)
+    assert S.shape == (6, 3)
+    h = 1e-3
+    for j in range(3):
+        a = register(q, p + h * fields[j], phi, res.qTp, st, anneal=(1.0,))
+        b = register(q, p - h * fields[j], phi, res.qTp, st, anneal=(1.0,))
+        E = geo.invert_pose(b.qTp) @ a.qTp
+        num = np.r_[geo.log_so3(E[:3, :3]), E[:3, 3]] / (2 * h)
+        assert np.linalg.norm(num) > 1e-3
+        assert np.linalg.norm(S[:, j] - num) < 0.02 * np.linalg.norm(num), (S[:, j], num)

@@ -9,6 +9,7 @@ points off the ring and are removed by a running-median test on the ring radius.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -99,6 +100,28 @@ def cross_section(
     if settings.smooth_window > 2 and radius.size > 2 * settings.smooth_window:
         pts = smooth_ring(pts, phi, plane, settings.smooth_window)
     return CrossSection(pts, idx.astype(np.int64), phi, int(px.shape[0]))
+
+
+def section_jacobian(
+    px: NDArray,
+    cs: CrossSection,
+    camera: FisheyeCamera,
+    plane: LaserPlane,
+    settings: LightSectionSettings,
+) -> Array:
+    """(4, n, 3): how the points of `cs` (made from pixels `px` by `cross_section`) move per
+    unit of each of the fisheye's intrinsics (`cameras.FISHEYE_PARAMETERS`: relative focal
+    length, principal point x and y in px, k1), analytically: the rays' derivatives through
+    the fisheye model, then through the ray-plane intersection p = ray d / (n . ray). The
+    points' smoothing along the ring (a quadratic Savitzky-Golay filter over a few degrees)
+    is left out: it passes these fields, smooth around the ring, nearly unchanged (0.3 % at
+    the floor's corners, tests/frontend/test_lightsection.py)."""
+    px = np.asarray(px, dtype=float).reshape(-1, 2)[cs.pixel_index]
+    ray, dray = camera.unproject_jacobian(px)  # (n, 3), (4, n, 3)
+    n = np.asarray(plane.normal, dtype=float)
+    cos = ray @ n
+    t = plane.offset / cos
+    return cast(Array, t[None, :, None] * (dray - ray[None] * ((dray @ n) / cos[None])[:, :, None]))
 
 
 def smooth_ring(pts: Array, phi: Array, plane: LaserPlane, window: int, gap: float = 4.0) -> Array:

@@ -141,9 +141,16 @@ def _project(X: Array) -> Array:
 
 
 def _residuals(
-    T: Array, q_xy: Array, a: Array, b: Array, seg_ok: NDArray[np.bool_]
-) -> tuple[Array, Array, Array] | None:
-    """Signed point-to-segment distances on z = 1, their normals and the 3D foot points (P)."""
+    T: Array,
+    q_xy: Array,
+    a: Array,
+    b: Array,
+    seg_ok: NDArray[np.bool_],
+    with_vertices: bool = False,
+) -> tuple[Array, ...] | None:
+    """Signed point-to-segment distances on z = 1, their normals and the 3D foot points (P);
+    `with_vertices` adds each foot's two model vertices (N, 2) and its weight on the second
+    (N,): foot = (1 - lam) p[v0] + lam p[v1]."""
     R, t = T[:3, :3], T[:3, 3]
     A = a @ R.T + t
     if np.any(A[:, 2] <= 1e-3):
@@ -174,7 +181,54 @@ def _residuals(
         nrm[gap] = dv / np.maximum(np.linalg.norm(dv, axis=1), 1e-18)[:, None]
     X = foot @ R.T + t
     r = nrm[:, 0] * (q_xy[:, 0] - X[:, 0] / X[:, 2]) + nrm[:, 1] * (q_xy[:, 1] - X[:, 1] / X[:, 2])
-    return r, nrm, foot
+    if not with_vertices:
+        return r, nrm, foot
+    v = np.stack([best, (best + 1) % m], axis=1)
+    v[gap] = k[gap, None]
+    lam_b = np.where(gap, 0.0, lam_b)
+    return r, nrm, foot, v, lam_b
+
+
+def _dpi_R(T: Array, foot: Array) -> Array:
+    """(N, 2, 3) d pi(R p + t) / d p at the foot points."""
+    R, t = T[:3, :3], T[:3, 3]
+    X = foot @ R.T + t
+    z = X[:, 2]
+    dpi = np.zeros((X.shape[0], 2, 3))
+    dpi[:, 0, 0] = 1 / z
+    dpi[:, 1, 1] = 1 / z
+    dpi[:, 0, 2] = -X[:, 0] / z**2
+    dpi[:, 1, 2] = -X[:, 1] / z**2
+    return dpi @ R
+
+
+def model_sensitivity(
+    T: Array,
+    q_xy: Array,
+    segments: tuple[Array, Array, NDArray[np.bool_]],
+    c: float,
+    model_jacobian: Array,
+) -> Array:
+    """(6, K) first-order move of the registered pose T (right tangent, GTSAM order) when the
+    model's points move by model_jacobian (K, M, 3) per unit of K parameters: the implicit
+    function theorem at the optimum, d xi / d c = -H^-1 J^T W d r / d c, with the Cauchy
+    weights W of scale c held (their own change is second order at a zero-residual fit)."""
+    res = _residuals(T, q_xy, *segments, with_vertices=True)
+    if res is None:
+        return np.full((6, model_jacobian.shape[0]), np.nan)
+    r, nrm, foot, v, lam = res
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    J = _jacobian(T, foot, nrm)
+    H = J.T @ (w[:, None] * J)
+    dfoot = (1.0 - lam)[None, :, None] * model_jacobian[:, v[:, 0]] + lam[
+        None, :, None
+    ] * model_jacobian[:, v[:, 1]]  # (K, N, 3)
+    g = np.einsum("ni,nij->nj", nrm, _dpi_R(T, foot))  # (N, 3): d r / d foot = -g
+    dr = -np.einsum("nj,knj->nk", g, dfoot)  # (N, K)
+    try:
+        return cast(Array, -np.linalg.solve(H, J.T @ (w[:, None] * dr)))
+    except np.linalg.LinAlgError:
+        return np.full((6, model_jacobian.shape[0]), np.nan)
 
 
 def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
@@ -224,7 +278,7 @@ def register(
         a, b, seg_ok = _model_segments(p_y, phi, settings.max_gap_factor)
 
         def resid(T: Array) -> tuple[Array, Array, Array] | None:
-            return _residuals(T, q_xy, a, b, seg_ok)
+            return cast(tuple[Array, Array, Array] | None, _residuals(T, q_xy, a, b, seg_ok))
 
     c = settings.robust_scale_px / settings.focal_px
     total_it = 0
@@ -271,6 +325,26 @@ def register(
         ):
             status = AMBIGUOUS
     return RegistrationResult(T, cov, status, n, n_inl, rms_px, it, cost, coverage)
+
+
+def pose_sensitivity(
+    q_xy: Array,
+    p_y: Array,
+    phi: Array,
+    qTp: Array,
+    model_jacobian: Array,
+    settings: RegistrationSettings = RegistrationSettings(),
+) -> Array:
+    """(6, K) how the pose `register` found (qTp, at the final robust scale) moves per unit of
+    each of K model parameters whose effect on the section's points is `model_jacobian`
+    (K, M, 3), e.g. the fisheye's intrinsics (`lightsection.section_jacobian`); the same rays
+    and segments as `register` (data to model)."""
+    q_xy = np.asarray(q_xy, dtype=float)
+    if q_xy.shape[0] > settings.max_rays:
+        q_xy = q_xy[np.linspace(0, q_xy.shape[0] - 1, settings.max_rays).astype(int)]
+    segments = _model_segments(p_y, phi, settings.max_gap_factor)
+    c = settings.anneal[-1] * settings.robust_scale_px / settings.focal_px
+    return model_sensitivity(qTp, q_xy, segments, c, np.asarray(model_jacobian, float))
 
 
 def _lm(

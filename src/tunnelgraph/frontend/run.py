@@ -43,8 +43,14 @@ from .landmarks import (
     observations_from_survey,
     stabilize_cycle,
 )
-from .lightsection import LightSectionSettings, cross_section
-from .registration import RegistrationResult, RegistrationSettings, initial_guess, register
+from .lightsection import LightSectionSettings, cross_section, section_jacobian
+from .registration import (
+    RegistrationResult,
+    RegistrationSettings,
+    initial_guess,
+    pose_sensitivity,
+    register,
+)
 from .telemetry import TelemetryNoise, estimate_clock_offset, telemetry_priors
 
 if TYPE_CHECKING:
@@ -78,6 +84,9 @@ class FrameResult:
     phi: Array  # (n,) ring angle (rad)
     reg: RegistrationResult
     status: str
+    # (6, 4) the registered pose's sensitivity to the fisheye's intrinsics
+    # (`registration.pose_sensitivity`); None without a good registration
+    sensitivity: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -127,10 +136,14 @@ def track_chunk(job: ChunkInput) -> list[FrameResult]:
             res = initial_guess(q, cs.p_y, cs.phi, reg_s, job.qRp_nominal)
         else:
             res = register(q, cs.p_y, cs.phi, last, reg_s, anneal=(1.0,))
+        sens = None
+        if res.ok:
+            jac = section_jacobian(job.p_px[k], cs, job.p_cam, job.laser, job.lightsection)
+            sens = pose_sensitivity(q, cs.p_y, cs.phi, res.qTp, jac, reg_s)
         status = res.status
         if res.ok and last is not None and since <= tr.reinit_after and _is_jump(last, res.qTp, tr):
             status = "jump"
-        out.append(FrameResult(cs.p_y, cs.phi, res, status))
+        out.append(FrameResult(cs.p_y, cs.phi, res, status, sens))
         if status == "ok":
             last, since = res.qTp, 0
         else:
@@ -221,7 +234,13 @@ def run_tracking(
         rms_px=np.array([r.reg.rms_px for r in results], dtype=np.float32),
         iterations=np.array([r.reg.iterations for r in results], dtype=np.int32),
         coverage=np.array([r.reg.coverage for r in results], dtype=np.float32),
+        qTp_dcam=np.array([_sensitivity(r) for r in results]).reshape(n, 6, 4),
     )
+
+
+def _sensitivity(r: FrameResult) -> Array:
+    """A frame's (6, 4) registration sensitivity to the fisheye's intrinsics (NaN without)."""
+    return np.full((6, 4), np.nan) if r.sensitivity is None else r.sensitivity
 
 
 def registration_rays(survey: Survey) -> list[NDArray]:

@@ -7,6 +7,7 @@ points, landmark observations and rays, travel-direction windows and telemetry p
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,8 @@ def measurement_arrays(m: Measurements) -> dict[str, np.ndarray]:
             continue
         for k in _RESULT_FIELDS:
             out[f"{prefix}_{k}"] = getattr(res, k)
+        if res.qTp_dcam is not None:
+            out[f"{prefix}_qTp_dcam"] = res.qTp_dcam
     for variant, wins in m.directions.items():
         rows = [(w.cycle, 0 if w.side == "begin" else 1) for w in wins]
         out[f"dir_{variant}_window"] = np.array(rows, dtype=np.int32).reshape(-1, 2)
@@ -136,9 +139,11 @@ def write_measurements(survey_root: str | Path, m: Measurements, config_yaml: st
 def _result(z: dict[str, np.ndarray], prefix: str) -> FrontendResult | None:
     if f"{prefix}_qTp" not in z:
         return None
-    return FrontendResult(
+    res = FrontendResult(
         z["p_y"], z["p_phi"], z["p_offsets"], *(z[f"{prefix}_{k}"] for k in _RESULT_FIELDS)
     )
+    dcam = z.get(f"{prefix}_qTp_dcam")  # absent in measurements of earlier versions
+    return res if dcam is None else replace(res, qTp_dcam=dcam)
 
 
 def load_measurement_arrays(survey_root: str | Path, prefix: str = "") -> dict[str, np.ndarray]:
@@ -165,10 +170,19 @@ def results_from_arrays(
     z: dict[str, np.ndarray], survey_root: str | Path
 ) -> tuple[FrontendResult, FrontendResult | None]:
     """`load_results` on arrays already read by `load_measurement_arrays`."""
+    path = Path(survey_root) / FOLDER / FILE
     raw = _result(z, "raw")
     if raw is None:
-        raise SurveyFormatError(f"{Path(survey_root) / FOLDER / FILE}: raw_qTp: missing array")
-    return raw, _result(z, "stab")
+        raise SurveyFormatError(f"{path}: raw_qTp: missing array")
+    stab = _result(z, "stab")
+    for prefix, res in (("raw", raw), ("stab", stab)):
+        d = None if res is None else res.qTp_dcam
+        if res is not None and d is not None and d.shape != (res.qTp.shape[0], 6, 4):
+            raise SurveyFormatError(
+                f"{path}: {prefix}_qTp_dcam: shape {d.shape}, expected "
+                f"({res.qTp.shape[0]}, 6, 4) (frames x pose x fisheye intrinsics)"
+            )
+    return raw, stab
 
 
 def load_direction_windows(survey_root: str | Path) -> dict[str, tuple[DirectionWindow, ...]]:

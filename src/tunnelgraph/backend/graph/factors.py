@@ -42,7 +42,14 @@ def noise(cov: Array, cfg: RobustConfig, scale: float = 1.0):  # type: ignore[no
 
 
 def calibrated_registration_error(
-    qTp: Array, R: Array, X: Array, B: Array, s: float, want_jacobians: bool = True
+    qTp: Array,
+    R: Array,
+    X: Array,
+    B: Array,
+    s: float,
+    want_jacobians: bool = True,
+    S: Array | None = None,
+    c: Array | None = None,
 ) -> tuple[Array, list[Array]]:
     """Error and Jacobians of the registration with the cross-section's calibration (B, s).
 
@@ -52,7 +59,11 @@ def calibrated_registration_error(
     projects like the true ring s times farther away, so the registration measures the relative
     pose R^-1 X B with its translation scaled by s: e = Log(qTp^-1 S_s(R^-1 X B)),
     S_s(Rd, td) = (Rd, s td). Tangent [rotation, translation], right perturbations of R, X, B;
-    d S_s / d D = diag(I, s I), d S_s / d s = [0; Rd^T td]."""
+    d S_s / d D = diag(I, s I), d S_s / d s = [0; Rd^T td].
+
+    With the fisheye's intrinsics correction c (K,) and the registration's sensitivity S
+    (6, K) to them (front-end), the registration the corrected camera would have given is
+    qTp Exp(S c): e = Log((qTp Exp(S c))^-1 S_s(R^-1 X B)); a fifth Jacobian (6, K) by c."""
     import gtsam
 
     Fm: dict[str, Any] = {"order": "F"}
@@ -61,11 +72,18 @@ def calibrated_registration_error(
     H5, H6 = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
     Hl = np.zeros((6, 6), **Fm)
     Rp, Xp, Bp, Mp = gtsam.Pose3(R), gtsam.Pose3(X), gtsam.Pose3(B), gtsam.Pose3(qTp)
+    Hm = None
+    if S is not None and c is not None:
+        He, Hc = np.zeros((6, 6), **Fm), np.zeros((6, 6), **Fm)
+        Hu = np.zeros((6, 6), **Fm)
+        dM = gtsam.Pose3.Expmap(np.asarray(S, float) @ np.asarray(c, float), He)
+        Mp = Mp.compose(dM, Hu, Hc)  # d M / d dM = Hc
+        Hm = Hc @ He @ np.asarray(S, float)  # d M / d c
     XB = Xp.compose(Bp, H1, H2)  # d XB / d X, d XB / d B
     D = Rp.between(XB, H3, H4)  # d D / d R, d D / d XB
     Dm = D.matrix()
     F = gtsam.Pose3(gtsam.Rot3(Dm[:3, :3]), s * Dm[:3, 3])
-    E = Mp.between(F, H5, H6)  # d E / d F = H6
+    E = Mp.between(F, H5, H6)  # d E / d M = H5, d E / d F = H6
     e = gtsam.Pose3.Logmap(E, Hl)
     if not want_jacobians:
         return e, []
@@ -73,23 +91,35 @@ def calibrated_registration_error(
     AD = A.copy()
     AD[:, 3:] *= s  # A diag(I, s I)
     Js = A[:, 3:] @ (Dm[:3, :3].T @ Dm[:3, 3])
-    return e, [AD @ H3, AD @ H4 @ H1, AD @ H4 @ H2, Js.reshape(6, 1)]
+    J = [AD @ H3, AD @ H4 @ H1, AD @ H4 @ H2, Js.reshape(6, 1)]
+    if Hm is not None:
+        J.append(Hl @ H5 @ Hm)
+    return e, J
 
 
-def calibrated_factor(noise, kR: int, kX: int, kB: int, kS: int, qTp: Array):  # type: ignore[no-untyped-def]
+def calibrated_factor(  # type: ignore[no-untyped-def]
+    noise, kR: int, kX: int, kB: int, kS: int, qTp: Array, kC: int | None = None, S=None
+):
+    """The registration with the section's calibration (B, s) and, with `kC`, the fisheye's
+    intrinsics correction c (a VectorK) moving it by its sensitivity S (6, K)."""
     import gtsam
+
+    keys = [kR, kX, kB, kS] + ([] if kC is None else [kC])
+    Sm = None if kC is None else np.asarray(S, float)
 
     def error(this, values, jacobians):  # type: ignore[no-untyped-def]
         R = values.atPose3(kR).matrix()
         X = values.atPose3(kX).matrix()
         B = values.atPose3(kB).matrix()
         s = float(values.atVector(kS)[0])
-        e, J = calibrated_registration_error(qTp, R, X, B, s, jacobians is not None)
+        c = None if kC is None else values.atVector(kC)
+        e, J = calibrated_registration_error(qTp, R, X, B, s, jacobians is not None, Sm, c)
         if jacobians is not None:
-            jacobians[0], jacobians[1], jacobians[2], jacobians[3] = J
+            for j, Jj in enumerate(J):
+                jacobians[j] = Jj
         return e
 
-    return gtsam.CustomFactor(noise, [kR, kX, kB, kS], error)
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 def scaled_odometry_factor(noise, ka: int, kb: int, kk: int, T: Array):  # type: ignore[no-untyped-def]

@@ -15,14 +15,16 @@ Variables (`gtsam.symbol_shorthand` / `gtsam.symbol`):
   the chain of `R(i)` of a cycle; the cycle frame Q_c is `R` at the cycle's first usable frame.
   World = Q_1 (a prior fixes `R` of the first usable frame of cycle 1: the gauge);
 - `l(4m + c)`: Point3, corner c of marker m (positions unknown, as in the paper);
-- calibration: `b0` Pose3 section bias, `s0` Vector1 section scale, `k0` / `k1` Vector1
-  odometry translation scale of the measurement / registration UAV.
+- calibration: `b0` Pose3 section bias, `s0` Vector1 section scale, `c0` Vector4 the
+  measurement fisheye's intrinsics correction, `k0` / `k1` Vector1 odometry translation scale
+  of the measurement / registration UAV.
 
 Families (build order; each switched by `solve.graph.<family>.enabled`):
 - registration: `BetweenFactorPose3(R(i), X(i), qTp_i)` with the front-end's covariance scaled
   by `sigma_scale` (the front-end's Hessian covariance is 2-3x optimistic: measured
   frame-to-frame jitter 0.19/0.30/0.10 deg against reported 0.09/0.11/0.035 deg), robust (Huber);
-  with the calibration on, the custom factor e = Log(qTp^-1 S_s(R^-1 X B));
+  with the calibration on, the custom factor e = Log((qTp Exp(S_i c))^-1 S_s(R^-1 X B)), S_i
+  the registration's sensitivity to the fisheye's intrinsics (front-end);
 - telemetry_odometry: `BetweenFactorPose3` between consecutive solved frames of each UAV from
   the autopilot's attitude and optical-flow position, composed over skipped frames, robust;
   with the calibration on, e = Log(T^-1 S_k(A^-1 B)) (optical-flow scale k);
@@ -42,7 +44,8 @@ Families (build order; each switched by `solve.graph.<family>.enabled`):
 - landmarks: `GenericProjectionFactorCal3_S2(R(i), l)` per marker corner (undistorted, unit
   focal), the corners initialised by planar PnP on each marker's largest view; `RangeFactor3`
   between the corners of a marker (sides, diagonals) give the printed size, the metric scale.
-Calibration (`section_bias`, `section_scale`, `odometry_scale`): variables with priors, added
+Calibration (`section_bias`, `section_scale`, `fisheye`, `odometry_scale`): variables with
+priors, added
 before the families (`add_calibration`) and after them (`add_odometry_scale_priors`, which
 holds the odometry scales unless marker sizes give the survey a metric scale).
 Gauge: `PriorFactorPose3(R(first), identity)`.
@@ -89,6 +92,7 @@ class Keys:
     bias: int
     scale: int
     odometry_scale: dict[str, int]  # "measurement" / "registration"
+    fisheye: int  # Vector4: the fisheye's intrinsics correction (cameras.FISHEYE_PARAMETERS)
 
     @staticmethod
     def make() -> Keys:
@@ -98,6 +102,7 @@ class Keys:
             gtsam.symbol("b", 0),
             gtsam.symbol("s", 0),
             {"measurement": gtsam.symbol("k", 0), "registration": gtsam.symbol("k", 1)},
+            gtsam.symbol("c", 0),
         )
 
 
@@ -114,6 +119,7 @@ class Context:
     calibrating: bool  # the calibration variables are in this graph
     keys: Keys
     scales: dict[str, float] = field(default_factory=dict)  # sigma multiplier per factor kind
+    fisheye: bool = False  # the fisheye's intrinsics are refined (`fisheye_on`)
 
     def in_cycle(self, c: CycleInfo) -> NDArray[np.int64]:
         """The solved frames of cycle c."""
@@ -316,8 +322,18 @@ def add_calibration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     ss = cfg.section_scale.sigma if cfg.section_scale.enabled else 1e-9
     n_s = gtsam.noiseModel.Isotropic.Sigma(1, ss)
     g.add("calibration_prior", gtsam.PriorFactorVector(k.scale, np.array([1.0]), n_s))
+    v.insert(k.fisheye, np.zeros(4))
+    sc = np.array(cfg.fisheye.sigmas()) if ctx.fisheye else np.full(4, 1e-9)
+    n_c = gtsam.noiseModel.Diagonal.Sigmas(sc)
+    g.add("calibration_prior", gtsam.PriorFactorVector(k.fisheye, np.zeros(4), n_c))
     for kk in k.odometry_scale.values():
         v.insert(kk, np.array([1.0]))
+
+
+def fisheye_on(ctx: Context, cfg: GraphConfig) -> bool:
+    """Whether the fisheye's intrinsics are refined: the family on and the front-end's
+    sensitivities in the measurements (surveys measured before them hold the intrinsics)."""
+    return cfg.fisheye.enabled and cfg.calibrating and ctx.data.res.qTp_dcam is not None
 
 
 def add_odometry_scale_priors(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
@@ -353,7 +369,9 @@ def add_registration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None
         n = noise(cov, cfg.robust, scale)
         if ctx.calibrating:
             k = ctx.keys
-            f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i])
+            S = None if res.qTp_dcam is None else res.qTp_dcam[i]
+            kc = k.fisheye if S is not None and np.all(np.isfinite(S)) else None
+            f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S)
         else:
             f = gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n)
         g.add("registration", f)
@@ -558,7 +576,7 @@ FAMILIES: dict[str, Builder] = {
     "landmarks": add_landmarks,
 }
 # families of calibration variables (`add_calibration`, `add_odometry_scale_priors`)
-CALIBRATION_FAMILIES = ("section_bias", "section_scale", "odometry_scale")
+CALIBRATION_FAMILIES = ("section_bias", "section_scale", "fisheye", "odometry_scale")
 
 
 def ablation_switches() -> tuple[str, ...]:

@@ -9,15 +9,15 @@ section scale's error times the registered depth, and a marginal that leaves it 
 overconfident by an order of magnitude there.
 
 First-order propagation, as a two-step adjustment does it: with Σ_c the calibration stage's
-joint marginal covariance of c (tangent space: B's rotation and translation, then s, then each
-k) and S = ∂x̂/∂c the sensitivity of the second stage's solution, each section's covariance
-becomes Σ_x + S Σ_c Sᵀ. S is taken along the eigenvectors of Σ_c: the calibration moved by
-one standard deviation along eigenvector j (`perturbed`), the factors that read it remade
-(`_Mover`: registrations, odometry, travel directions; the others are the same
-objects), and one
-Gauss-Newton step from the second stage's optimum gives the solution's first-order move D_j;
-then S Σ_c Sᵀ = Σ_j D_j D_jᵀ. The stage-2 information about c itself is not counted again:
-the calibration's σ is the calibration stage's.
+joint marginal covariance of c (tangent space: B's rotation and translation, then s, then the
+fisheye's intrinsics correction, then each k) and S = ∂x̂/∂c the sensitivity of the second
+stage's solution, each section's covariance becomes Σ_x + S Σ_c Sᵀ. S is taken along the
+eigenvectors of Σ_c: the calibration moved by one standard deviation along eigenvector j
+(`perturbed`), the factors that read it remade (`_Mover`: registrations, odometry, travel
+directions; the others are the same objects), and one Gauss-Newton step from the second
+stage's optimum gives the solution's first-order move D_j; then S Σ_c Sᵀ = Σ_j D_j D_jᵀ. The
+stage-2 information about c itself is not counted again: the calibration's σ is the
+calibration stage's.
 """
 
 from __future__ import annotations
@@ -43,15 +43,16 @@ Array = NDArray[np.float64]
 
 
 def calibration_keys(b: Built) -> list[int]:
-    """The calibration variables of a calibrating graph, in tangent order: B, s, k (by UAV)."""
+    """The calibration variables of a calibrating graph, in tangent order: B, s, c (the
+    fisheye's intrinsics), k (by UAV)."""
     k = b.ctx.keys
-    return [k.bias, k.scale] + [k.odometry_scale[u] for u in sorted(k.odometry_scale)]
+    return [k.bias, k.scale, k.fisheye] + [k.odometry_scale[u] for u in sorted(k.odometry_scale)]
 
 
 def calibration_covariance(b: Built, o: Optimized) -> Array:
-    """(6 + 1 + U, 6 + 1 + U) joint marginal covariance of the calibration at the calibration
-    stage's solution: B (right perturbation [rotation rad, translation m]), s, each UAV's k
-    (sorted by UAV)."""
+    """(6 + 1 + 4 + U, 6 + 1 + 4 + U) joint marginal covariance of the calibration at the
+    calibration stage's solution: B (right perturbation [rotation rad, translation m]), s, c,
+    each UAV's k (sorted by UAV)."""
     import gtsam
 
     keys = calibration_keys(b)
@@ -60,7 +61,7 @@ def calibration_covariance(b: Built, o: Optimized) -> Array:
     for key in keys:
         kv.append(key)
     joint = marg.jointMarginalCovariance(kv)
-    dims = [6] + [1] * (len(keys) - 1)
+    dims = [6, 1, 4] + [1] * (len(keys) - 3)
     off = np.r_[0, np.cumsum(dims)]
     cov = np.zeros((off[-1], off[-1]))
     for a, ka in enumerate(keys):
@@ -75,8 +76,10 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
 
     B = gtsam.Pose3(cal.section_bias).retract(np.asarray(d[:6], float)).matrix()
     units = sorted(cal.odometry_scale)
-    odo = {u: cal.odometry_scale[u] + float(d[7 + j]) for j, u in enumerate(units)}
-    return Calibration(np.ascontiguousarray(B), cal.section_scale + float(d[6]), odo)
+    odo = {u: cal.odometry_scale[u] + float(d[11 + j]) for j, u in enumerate(units)}
+    c = np.asarray(cal.fisheye, float) + np.asarray(d[7:11], float)
+    fish = (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
+    return Calibration(np.ascontiguousarray(B), cal.section_scale + float(d[6]), odo, fish)
 
 
 MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")
@@ -115,7 +118,10 @@ class _Mover:
 
         from .solve import apply_calibration, calibrated_input
 
-        qTp = apply_calibration(self.data.res.qTp, cal.section_bias, cal.section_scale)
+        res = self.data.res
+        qTp = apply_calibration(
+            res.qTp, cal.section_bias, cal.section_scale, res.qTp_dcam, cal.fisheye
+        )
         k0 = self.cal0.odometry_scale
         ratio = {f"odometry_{u}": k0[u] / cal.odometry_scale.get(u, 1.0) for u in k0}
         graph = gtsam.NonlinearFactorGraph()

@@ -30,16 +30,19 @@ from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar, cast
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ... import geometry as geo
+from ...cameras import FisheyeCamera
 from ...config import GraphConfig
 from ...errors import TunnelgraphError
 from ...records import (
+    FISHEYE_KEYS,
     Calibration,
     CycleInfo,
     FrontendResult,
     LandmarkEstimate,
+    LaserPlane,
     Odometry,
     Solution,
 )
@@ -55,6 +58,7 @@ from .families import (
     add_calibration,
     add_odometry_scale_priors,
     count_kinds,
+    fisheye_on,
     in_cycle,
 )
 from .variance import KindStats
@@ -149,6 +153,7 @@ def build(
     X0, R0 = initial_values(res, cycles, frames, compose(rel))
     keys = Keys.make()
     ctx = Context(data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}))
+    ctx = replace(ctx, fisheye=fisheye_on(ctx, cfg))
     g = Factors()
     v = gtsam.Values()
     for i in frames:
@@ -200,7 +205,7 @@ def _ordering(b: Built) -> Any:
     if not b.ctx.calibrating:
         return None
     k = b.ctx.keys
-    last = [k.bias, k.scale, *k.odometry_scale.values()]
+    last = [k.bias, k.scale, k.fisheye, *k.odometry_scale.values()]
     return gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(b.graph, last)
 
 
@@ -498,10 +503,12 @@ def calibration_of(b: Built, o: Optimized) -> Calibration:
     k = b.ctx.keys
     if not b.ctx.calibrating:
         return Calibration(np.eye(4), 1.0, {u: 1.0 for u in k.odometry_scale})
+    fish = o.result.atVector(k.fisheye) if b.ctx.fisheye else np.zeros(4)
     return Calibration(
         np.ascontiguousarray(o.result.atPose3(k.bias).matrix()),
         float(o.result.atVector(k.scale)[0]),
         {u: float(o.result.atVector(kk)[0]) for u, kk in k.odometry_scale.items()},
+        (float(fish[0]), float(fish[1]), float(fish[2]), float(fish[3])),
     )
 
 
@@ -676,6 +683,9 @@ def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
     if cfg.odometry_scale.enabled:
         for u, k in cal.odometry_scale.items():
             out[f"odometry_scale_{u}"] = (k - 1.0) / cfg.odometry_scale.sigma
+    if cfg.fisheye.enabled and any(cal.fisheye):
+        for name, d, sig in zip(FISHEYE_KEYS, cal.fisheye, cfg.fisheye.sigmas(), strict=True):
+            out[f"fisheye_{name}"] = d / sig
     for name, pull in out.items():
         if abs(pull) > 3.0:
             log.warning(
@@ -812,15 +822,30 @@ def calibration_sigma(cov: Array, units: list[str]) -> dict[str, object]:
         "section_bias_rotation_deg": [float(x) for x in np.degrees(sd[:3])],
         "section_bias_translation_m": [float(x) for x in sd[3:6]],
         "section_scale": float(sd[6]),
-        "odometry_scale": {u: float(sd[7 + j]) for j, u in enumerate(units)},
+        "fisheye_correction": dict(zip(FISHEYE_KEYS, (float(x) for x in sd[7:11]), strict=True)),
+        "odometry_scale": {u: float(sd[11 + j]) for j, u in enumerate(units)},
     }
 
 
-def apply_calibration(qTp: Array, B: Array, s: float) -> Array:
-    """Registrations corrected for the calibration: R^-1 X = S_s^-1(qTp) B^-1."""
+def apply_calibration(
+    qTp: Array, B: Array, s: float, S: Array | None = None, c: ArrayLike | None = None
+) -> Array:
+    """Registrations (F, 4, 4) corrected for the calibration: R^-1 X = S_s^-1(qTp Exp(S c))
+    B^-1, with S (F, 6, K) each registration's sensitivity to the fisheye's intrinsics and c
+    their correction (frames whose S is not finite are left uncorrected by it)."""
     out = np.array(qTp, float, copy=True)
+    if S is not None and c is not None and np.any(np.asarray(c) != 0):
+        xi = np.nan_to_num(np.asarray(S, float) @ np.asarray(c, float))  # (F, 6)
+        out = out @ exp_se3(xi)
     out[..., :3, 3] /= s
     return out @ geo.invert_pose(B)
+
+
+def exp_se3(xi: Array) -> Array:
+    """(F, 4, 4) GTSAM's Pose3 Expmap of tangent vectors xi (F, 6) = (omega, v)."""
+    import gtsam
+
+    return np.array([gtsam.Pose3.Expmap(np.asarray(x, float)).matrix() for x in xi])
 
 
 def scale_odometry(od: Odometry, k: float) -> Odometry:
@@ -838,9 +863,8 @@ def calibrated_input(
     section bias and scale, each UAV's odometry by its scale, and the config without the
     calibration families."""
     res = data.res
-    fixed = calibrated_sections(
-        replace(res, qTp=apply_calibration(res.qTp, cal.section_bias, cal.section_scale)), cal
-    )
+    qTp = apply_calibration(res.qTp, cal.section_bias, cal.section_scale, res.qTp_dcam, cal.fisheye)
+    fixed = calibrated_sections(replace(res, qTp=qTp), cal)
     odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = cfg
     for f in CALIBRATION_FAMILIES:
@@ -848,14 +872,33 @@ def calibrated_input(
     return replace(data, res=fixed, odometry=odo), stage2
 
 
-def calibrated_sections(res: FrontendResult, cal: Calibration | None) -> FrontendResult:
-    """The cross-section points corrected with a solution's estimated calibration (B, s):
-    the registration saw the ring as p = s B^-1 p_true, so p_true = B (p / s). Unchanged when
-    the solution carries no calibration (other methods, or the families off)."""
+def calibrated_sections(
+    res: FrontendResult,
+    cal: Calibration | None,
+    camera: FisheyeCamera | None = None,
+    laser: LaserPlane | None = None,
+) -> FrontendResult:
+    """The cross-section points corrected with a solution's estimated calibration (B, s and
+    the fisheye correction c): the registration saw the ring as p = s B^-1 p_c, p_c the ring
+    the corrected fisheye triangulates, so p_true = B (p_c / s). p_c: each point projected
+    back to its pixel with the survey's `camera` (the exact inverse of the triangulation)
+    and triangulated again through the corrected one on the same `laser` plane; without the
+    camera (graph inputs of the second stage, read only by the travel directions) c is left
+    out. Unchanged when the solution carries no calibration (other methods, or the families
+    off)."""
     if cal is None or cal.sections_unchanged:
         return res
     s, B = cal.section_scale, cal.section_bias
-    p = geo.transform_points(B, res.p_y.astype(float) / s).astype(np.float32)
+    p = res.p_y.astype(float)
+    if any(cal.fisheye) and camera is not None and laser is not None and p.shape[0]:
+        from ...cameras import fisheye_with
+
+        uv, _ = camera.project(p)
+        ray = fisheye_with(camera, cal.fisheye).unproject(uv)
+        cos = ray @ np.asarray(laser.normal, float)
+        ok = cos * np.sign(laser.offset) > 1e-6
+        p = np.where(ok[:, None], ray * (laser.offset / np.where(ok, cos, 1.0))[:, None], p)
+    p = geo.transform_points(B, p / s).astype(np.float32)
     return replace(res, p_y=p)
 
 
