@@ -358,3 +358,17 @@ def test_the_survey_date_comes_from_survey_yaml_when_it_has_one(tmp_path):
     info = read_survey_info(tmp_path)
     assert info is not None and "has no date" in info.date_source
     assert dt.datetime.fromisoformat(info.date).year >= 2024
+
+
+def test_the_calibration_section_shows_the_fisheye_correction_when_there_is_one():
+    from tunnelgraph.records import Calibration
+    from tunnelgraph.report.sections import calibration_section
+
+    cal = Calibration(np.eye(4), 0.99, {"measurement": 1.01}, (0.002, 0.5, -0.25, 0.001))
+    sec = calibration_section("graph", cal, {})
+    rows = {r[0]: r[1] for r in sec.tables[0][1]}
+    assert rows["fisheye focal length correction (%)"] == "+0.200"
+    assert rows["fisheye principal point correction (px)"] == "[0.50, -0.25]"
+    assert rows["fisheye k1 correction"] == "+0.00100"
+    held = calibration_section("graph", Calibration(np.eye(4), 0.99, {}), {})
+    assert not any(r[0].startswith("fisheye") for r in held.tables[0][1])

@@ -250,6 +250,13 @@ def calibration_section(name: str, cal: Calibration | None, pulls: object) -> Se
             ["section bias translation (m)", _vec(bias["translation_m"], 4)],
             *([f"odometry scale, {u} UAV", f"{k:.5f}"] for u, k in c["odometry_scale"].items()),
         ]
+        f = c["fisheye_correction"]
+        if any(f.values()):
+            rows += [
+                ["fisheye focal length correction (%)", f"{100 * f['focal_rel']:+.3f}"],
+                ["fisheye principal point correction (px)", _vec([f["cx_px"], f["cy_px"]], 2)],
+                ["fisheye k1 correction", f"{f['k1']:+.5f}"],
+            ]
         tables.append((["estimate", "value"], rows))
     if isinstance(pulls, dict) and pulls:
         tables.append((["parameter", "pull (prior σ)", "flag"], pull_rows(pulls)))

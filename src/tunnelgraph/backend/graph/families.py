@@ -370,7 +370,7 @@ def add_registration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None
         if ctx.calibrating:
             k = ctx.keys
             S = None if res.qTp_dcam is None else res.qTp_dcam[i]
-            kc = k.fisheye if S is not None and np.all(np.isfinite(S)) else None
+            kc = k.fisheye if ctx.fisheye and S is not None and np.all(np.isfinite(S)) else None
             f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S)
         else:
             f = gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n)
