@@ -45,9 +45,9 @@ Families (build order; each switched by `solve.graph.<family>.enabled`):
   focal), the corners initialised by planar PnP on each marker's largest view; `RangeFactor3`
   between the corners of a marker (sides, diagonals) give the printed size, the metric scale.
 Calibration (`section_bias`, `section_scale`, `fisheye`, `odometry_scale`): variables with
-priors, added
-before the families (`add_calibration`) and after them (`add_odometry_scale_priors`, which
-holds the odometry scales unless marker sizes give the survey a metric scale).
+priors, added before the families (`add_calibration`) and after them
+(`add_odometry_scale_priors`, which holds the odometry scales unless marker sizes give the
+survey a metric scale).
 Gauge: `PriorFactorPose3(R(first), identity)`.
 Robustness (`solve.graph.robust`): every measurement factor carries the Huber or Cauchy loss,
 or, with `gnc`, stays least squares inside GTSAM's graduated non-convexity, which may reject
