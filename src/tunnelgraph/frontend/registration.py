@@ -189,17 +189,16 @@ def _residuals(
     return r, nrm, foot, v, lam_b
 
 
-def _dpi_R(T: Array, foot: Array) -> Array:
-    """(N, 2, 3) d pi(R p + t) / d p at the foot points."""
-    R, t = T[:3, :3], T[:3, 3]
-    X = foot @ R.T + t
+def _dpi(T: Array, foot: Array) -> Array:
+    """(N, 2, 3) d pi / d X of the projection pi(X) = (x / z, y / z) at X = R foot + t."""
+    X = foot @ T[:3, :3].T + T[:3, 3]
     z = X[:, 2]
     dpi = np.zeros((X.shape[0], 2, 3))
     dpi[:, 0, 0] = 1 / z
     dpi[:, 1, 1] = 1 / z
     dpi[:, 0, 2] = -X[:, 0] / z**2
     dpi[:, 1, 2] = -X[:, 1] / z**2
-    return dpi @ R
+    return dpi
 
 
 def model_sensitivity(
@@ -223,7 +222,7 @@ def model_sensitivity(
     dfoot = (1.0 - lam)[None, :, None] * model_jacobian[:, v[:, 0]] + lam[
         None, :, None
     ] * model_jacobian[:, v[:, 1]]  # (K, N, 3)
-    g = np.einsum("ni,nij->nj", nrm, _dpi_R(T, foot))  # (N, 3): d r / d foot = -g
+    g = np.einsum("ni,nij->nj", nrm, _dpi(T, foot) @ T[:3, :3])  # (N, 3): d r / d foot = -g
     dr = -np.einsum("nj,knj->nk", g, dfoot)  # (N, K)
     try:
         return cast(Array, -np.linalg.solve(H, J.T @ (w[:, None] * dr)))
@@ -233,18 +232,12 @@ def model_sensitivity(
 
 def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
     """d r / d xi (N, 6) for r = n . (x_obs - pi(T Exp(xi) p)), xi = (omega, v)."""
-    R, t = T[:3, :3], T[:3, 3]
-    X = foot @ R.T + t
-    z = X[:, 2]
-    # d pi / d X (N, 2, 3)
-    dpi = np.zeros((X.shape[0], 2, 3))
-    dpi[:, 0, 0] = 1 / z
-    dpi[:, 1, 1] = 1 / z
-    dpi[:, 0, 2] = -X[:, 0] / z**2
-    dpi[:, 1, 2] = -X[:, 1] / z**2
+    R = T[:3, :3]
     # d X / d xi = [-R [p]x, R]
-    dX = np.concatenate([-R[None] @ geo.skew(foot), np.broadcast_to(R, (X.shape[0], 3, 3))], axis=2)
-    return -np.einsum("ni,nij,njk->nk", nrm, dpi, dX)
+    dX = np.concatenate(
+        [-R[None] @ geo.skew(foot), np.broadcast_to(R, (foot.shape[0], 3, 3))], axis=2
+    )
+    return -np.einsum("ni,nij,njk->nk", nrm, _dpi(T, foot), dX)
 
 
 def register(
