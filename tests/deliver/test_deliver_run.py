@@ -31,8 +31,13 @@ assert "residual: {enabled: false}" in TINY
 def ran(tmp_path_factory):
     d = tmp_path_factory.mktemp("deliver")
     cfg = d / "tiny.yaml"
+    # the fisheye's intrinsics held: this 3 m survey cannot observe them (README, "The
+    # fisheye's intrinsics in the graph": refined here they improve the poses but move the
+    # cloud, 22 -> 66 mm from the lining); these tests check the deliverables, not them
     cfg.write_text(
-        TINY + "solve: {methods: [none, graph]}\ndeliver: {sections: {at: [1.0, 2.0]}}\n"
+        TINY
+        + "solve: {methods: [none, graph], graph: {fisheye: {enabled: false}}}\n"
+        + "deliver: {sections: {at: [1.0, 2.0]}}\n"
     )
     out = d / "out"
     assert main(["run", str(cfg), "--out", str(out), "-q"]) == 0
