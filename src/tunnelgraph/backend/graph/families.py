@@ -330,10 +330,10 @@ def add_calibration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
         v.insert(kk, np.array([1.0]))
 
 
-def fisheye_on(ctx: Context, cfg: GraphConfig) -> bool:
+def fisheye_on(data: GraphInput, cfg: GraphConfig) -> bool:
     """Whether the fisheye's intrinsics are refined: the family on and the front-end's
     sensitivities in the measurements (surveys measured before them hold the intrinsics)."""
-    return cfg.fisheye.enabled and cfg.calibrating and ctx.data.res.qTp_dcam is not None
+    return cfg.fisheye.enabled and data.res.qTp_dcam is not None
 
 
 def add_odometry_scale_priors(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:

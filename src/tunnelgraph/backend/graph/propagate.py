@@ -42,6 +42,19 @@ log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 
+def calibration_layout(units: list[str]) -> dict[str, slice]:
+    """Where each calibration block lies in the calibration's tangent vector (the order of
+    `calibration_keys`): B (6), s (1), the fisheye correction c (4), then one odometry scale
+    per UAV of `units` (sorted), keyed `odometry_scale_<uav>`."""
+    dims = [("section_bias", 6), ("section_scale", 1), ("fisheye", 4)]
+    dims += [(f"odometry_scale_{u}", 1) for u in sorted(units)]
+    out, start = {}, 0
+    for name, n in dims:
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
 def calibration_keys(b: Built) -> list[int]:
     """The calibration variables of a calibrating graph, in tangent order: B, s, c (the
     fisheye's intrinsics), k (by UAV)."""
@@ -61,12 +74,11 @@ def calibration_covariance(b: Built, o: Optimized) -> Array:
     for key in keys:
         kv.append(key)
     joint = marg.jointMarginalCovariance(kv)
-    dims = [6, 1, 4] + [1] * (len(keys) - 3)
-    off = np.r_[0, np.cumsum(dims)]
-    cov = np.zeros((off[-1], off[-1]))
-    for a, ka in enumerate(keys):
-        for c, kc in enumerate(keys):
-            cov[off[a] : off[a + 1], off[c] : off[c + 1]] = joint.at(ka, kc)
+    blocks = list(calibration_layout(list(b.ctx.keys.odometry_scale)).values())
+    cov = np.zeros((blocks[-1].stop, blocks[-1].stop))
+    for ka, sa in zip(keys, blocks, strict=True):
+        for kc, sc in zip(keys, blocks, strict=True):
+            cov[sa, sc] = joint.at(ka, kc)
     return 0.5 * (cov + cov.T)
 
 
@@ -74,12 +86,14 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
     """The calibration moved by tangent vector d (`calibration_covariance`'s order)."""
     import gtsam
 
-    B = gtsam.Pose3(cal.section_bias).retract(np.asarray(d[:6], float)).matrix()
-    units = sorted(cal.odometry_scale)
-    odo = {u: cal.odometry_scale[u] + float(d[11 + j]) for j, u in enumerate(units)}
-    c = np.asarray(cal.fisheye, float) + np.asarray(d[7:11], float)
+    at = calibration_layout(list(cal.odometry_scale))
+    d = np.asarray(d, float)
+    B = gtsam.Pose3(cal.section_bias).retract(d[at["section_bias"]]).matrix()
+    odo = {u: k + float(d[at[f"odometry_scale_{u}"]][0]) for u, k in cal.odometry_scale.items()}
+    c = np.asarray(cal.fisheye, float) + d[at["fisheye"]]
     fish = (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
-    return Calibration(np.ascontiguousarray(B), cal.section_scale + float(d[6]), odo, fish)
+    s = cal.section_scale + float(d[at["section_scale"]][0])
+    return Calibration(np.ascontiguousarray(B), s, odo, fish)
 
 
 MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")

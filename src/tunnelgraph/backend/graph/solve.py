@@ -152,8 +152,10 @@ def build(
     rel, joint_ab = chain(res.qTp, res.ok, cycles)
     X0, R0 = initial_values(res, cycles, frames, compose(rel))
     keys = Keys.make()
-    ctx = Context(data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}))
-    ctx = replace(ctx, fisheye=fisheye_on(ctx, cfg))
+    fish = fisheye_on(data, cfg)
+    ctx = Context(
+        data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}), fish
+    )
     g = Factors()
     v = gtsam.Values()
     for i in frames:
@@ -817,13 +819,17 @@ def calibration_uncertainty(
 
 def calibration_sigma(cov: Array, units: list[str]) -> dict[str, object]:
     """The calibration stage's standard deviations, as written to solution.yaml."""
+    from .propagate import calibration_layout
+
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    at = calibration_layout(units)
+    bias, fish = sd[at["section_bias"]], sd[at["fisheye"]]
     return {
-        "section_bias_rotation_deg": [float(x) for x in np.degrees(sd[:3])],
-        "section_bias_translation_m": [float(x) for x in sd[3:6]],
-        "section_scale": float(sd[6]),
-        "fisheye_correction": dict(zip(FISHEYE_KEYS, (float(x) for x in sd[7:11]), strict=True)),
-        "odometry_scale": {u: float(sd[11 + j]) for j, u in enumerate(units)},
+        "section_bias_rotation_deg": [float(x) for x in np.degrees(bias[:3])],
+        "section_bias_translation_m": [float(x) for x in bias[3:]],
+        "section_scale": float(sd[at["section_scale"]][0]),
+        "fisheye_correction": dict(zip(FISHEYE_KEYS, (float(x) for x in fish), strict=True)),
+        "odometry_scale": {u: float(sd[at[f"odometry_scale_{u}"]][0]) for u in units},
     }
 
 
