@@ -581,6 +581,15 @@ class RegistrationConfig(Model):
     min_coverage: float = Field(
         0.25, ge=0, le=1, description="flag ambiguous below this ring fraction matched by inliers"
     )
+    shape_harmonics: int = Field(
+        8, ge=1, le=40, description="the ring's smooth shape for the roll test: radius harmonics"
+    )
+    degenerate_sigma_deg: Pos = Field(
+        0.3,
+        description="roll about the ring's axis with a sigma above this from the ring's smooth "
+        "shape (a circular lining): held and left to the back-end (deg)",
+    )
+    free_sigma_deg: Pos = Field(10.0, description="the sigma reported along a held roll (deg)")
 
 
 class TrackingConfig(Model):
@@ -797,11 +806,12 @@ class HandoffFamily(Family):
 
 
 class GravityFamily(Family):
-    """Same gravity direction in every cycle (roll/pitch); off by default: its reference, taken
-    from cycle 1's registered poses, stops the section bias from absorbing the registrations'
-    pitch bias (see README)."""
+    """Same gravity direction in every cycle (roll/pitch), the reference taken from cycle 1's
+    initial poses. On by default since the fisheye's intrinsics are refined (decided on the
+    tuning set, seeds 7-9 of the paper config: worst axis 44 / 63 / 174 -> 33 / 54 / 44 mm);
+    it is also what holds a circular ring's roll, which the registrations leave free."""
 
-    enabled: bool = Field(False, description="build this family's factors")
+    enabled: bool = Field(True, description="build this family's factors")
     sigma_deg: Pos = Field(
         0.1, description="tilt sigma of a whole cycle relative to cycle 1 (attitude-bias drift)"
     )

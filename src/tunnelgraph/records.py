@@ -380,6 +380,10 @@ class FrontendResult:
     # (F, 6, 4) each registration's sensitivity to the fisheye's intrinsics
     # (`cameras.FISHEYE_PARAMETERS`; NaN where none): d xi / d c, tangent at qTp
     qTp_dcam: Array | None = None
+    # (F, 6) the tangent direction each registration left unobserved and held (roll about the
+    # ring's axis, `registration.RegistrationResult.free`; zeros where none); its covariance
+    # says so (sigma `free_sigma_deg` along it)
+    qTp_free: Array | None = None
 
     @property
     def ok(self) -> NDArray[np.bool_]:

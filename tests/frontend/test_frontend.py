@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+import yaml
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.cli import main
 from tunnelgraph.config import Config
+from tunnelgraph.errors import SurveyFormatError
 from tunnelgraph.frontend.run import run_frontend, settings_from_config
 from tunnelgraph.io.measurements import direction_windows, load_measurement_arrays, load_results
 from tunnelgraph.io.survey import load_survey, load_truth
@@ -151,3 +153,23 @@ def test_section_1_is_the_registration_cameras_first_recorded_frame():
     assert not ok[:late].any()
     assert ok[late : c1.last_frame + 1].mean() > 0.8
     assert s_r[late] == pytest.approx(1.0)  # the new reference
+
+
+@pytest.mark.slow  # the sample survey's front-end (sample_measured, ~20 s)
+def test_a_horseshoe_ring_leaves_no_direction_free_and_a_bad_free_array_is_named(
+    measured, tmp_path
+):
+    """The sample's horseshoe profile observes its roll: no registration holds it (the held
+    ones are the circular lining's, tests/frontend/test_registration.py); the per-frame free
+    directions are stored and a wrong shape is one clear error naming the file and array."""
+    raw, stab = load_results(measured)
+    assert raw.qTp_free is not None and raw.qTp_free.shape == (raw.qTp.shape[0], 6)
+    assert not np.any(raw.qTp_free) and stab is not None and not np.any(stab.qTp_free)
+    summary = yaml.safe_load((measured / "frontend" / "summary.yaml").read_text())
+    assert summary["roll_held"] == {"raw": 0, "stab": 0}
+    z = load_measurement_arrays(measured)
+    z["raw_qTp_free"] = z["raw_qTp_free"][:, :3]
+    (tmp_path / "frontend").mkdir()
+    np.savez(tmp_path / "frontend" / "measurements.npz", **z)
+    with pytest.raises(SurveyFormatError, match=r"measurements.npz: raw_qTp_free: shape"):
+        load_results(tmp_path)

@@ -1,5 +1,7 @@
 """2D-3D registration: exactness, Jacobians, robustness and failure flags."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -14,6 +16,8 @@ from tunnelgraph.frontend.registration import (
     initial_guess,
     pose_sensitivity,
     register,
+    ring_shape,
+    roll_basis,
 )
 from tunnelgraph.sim.simulate import simulate
 
@@ -155,3 +159,104 @@ def test_pose_sensitivity_matches_re_registering_the_moved_section(clean):
         num = np.r_[geo.log_so3(E[:3, :3]), E[:3, 3]] / (2 * h)
         assert np.linalg.norm(num) > 1e-3
         assert np.linalg.norm(S[:, j] - num) < 0.02 * np.linalg.norm(num), (S[:, j], num)
+
+
+# --- the degenerate roll of a rotationally symmetric ring ---------------------------------------
+
+
+def _ring(kind, n=720, noise_m=0.0, seed=0):
+    """A section in P (plane z = 0.3 m) of a 3 m circle, or of the same circle with a flat floor
+    1.8 m below its centre (`kind` "floor"), sorted by ring angle, with point noise."""
+    phi = np.linspace(-np.pi, np.pi, n, endpoint=False)
+    r = np.full(n, 3.0)
+    if kind == "floor":
+        r = np.minimum(r, np.where(np.sin(phi) < 0, 1.8 / np.maximum(-np.sin(phi), 1e-9), 9.0))
+    p = np.stack([r * np.cos(phi), r * np.sin(phi), np.full(n, 0.3)], axis=1)
+    rng = np.random.default_rng(seed)
+    return p, p + rng.normal(0.0, noise_m, p.shape) * np.array([1.0, 1.0, 0.0]), phi
+
+
+def _rays(qTp, p, focal_px, noise_px, seed=1):
+    X = p @ qTp[:3, :3].T + qTp[:3, 3]
+    rng = np.random.default_rng(seed)
+    return X[:, :2] / X[:, 2:3] + rng.normal(0.0, noise_px / focal_px, (p.shape[0], 2))
+
+
+QTP = geo.make_pose(geo.rot_x(np.radians(1.0)), [0.1, 0.05, 7.0])
+
+
+def _roll_error_deg(qTp, est):
+    """Rotation error about P's z (the ring's axis) of est against qTp."""
+    d = geo.invert_pose(qTp) @ est
+    return float(np.degrees(geo.log_so3(d[:3, :3])[2]))
+
+
+def test_a_circular_ring_holds_its_roll_and_says_so():
+    """On a circle the roll about the ring's axis is invisible to the camera: the registration
+    keeps it at the start value (here 2 deg off), names the free direction and reports it
+    with `free_sigma_deg`, and still finds the other five degrees of freedom."""
+    st = RegistrationSettings()
+    p_true, p_model, phi = _ring("circle", noise_m=0.001)
+    q = _rays(QTP, p_true, st.focal_px, 0.5)
+    start = QTP @ geo.make_pose(geo.rot_z(np.radians(2.0)), [0.02, -0.01, 0.05])
+    res = register(q, p_model, phi, start, st)
+    assert res.ok, res.status
+    assert res.free is not None
+    n = res.free[:3] / np.linalg.norm(res.free[:3])
+    assert abs(n[2]) > 0.999  # the ring's axis: P's z
+    assert abs(_roll_error_deg(QTP, res.qTp) - 2.0) < 0.05  # held at the start's 2 deg
+    d = geo.invert_pose(QTP) @ res.qTp
+    # (a ring seen head-on from 7 m trades its tilt against a sideways shift: from this start
+    # the unheld registration ends 16 mm off too)
+    assert np.linalg.norm(d[:3, 3]) < 0.03
+    # The covariance's basis coordinate along the free direction has sigma free_sigma_deg and
+    # no correlation with the other five.
+    B = roll_basis(ring_shape(p_model, st.shape_harmonics))
+    Binv = np.linalg.inv(B)
+    cy = Binv @ res.cov @ Binv.T
+    assert np.degrees(np.sqrt(cy[0, 0])) == pytest.approx(st.free_sigma_deg, rel=1e-9)
+    assert np.abs(cy[0, 1:]).max() < 1e-12
+    assert np.all(np.linalg.eigvalsh(res.cov) > 0)
+    # The pose sensitivity does not move the held roll either.
+    jac = np.stack([p_model * np.array([1.0, 0.0, 0.0])])  # an x-stretch of the model
+    S = pose_sensitivity(q, p_model, phi, res.qTp, jac, st, held=True)
+    assert abs(S[2, 0]) < 1e-9 * max(np.abs(S).max(), 1.0)
+
+
+def test_a_ring_with_a_floor_observes_its_roll():
+    """The same circle with a flat floor: the shape fixes the roll, nothing is held, and the
+    roll comes back from 2 deg off."""
+    st = RegistrationSettings()
+    p_true, p_model, phi = _ring("floor", noise_m=0.001)
+    q = _rays(QTP, p_true, st.focal_px, 0.5)
+    start = QTP @ geo.make_pose(geo.rot_z(np.radians(2.0)), [0.02, -0.01, 0.05])
+    res = register(q, p_model, phi, start, st)
+    assert res.ok, res.status
+    assert res.free is None
+    assert abs(_roll_error_deg(QTP, res.qTp)) < 0.1
+
+
+def test_the_noisy_circles_spurious_roll_information_is_not_trusted():
+    """Why the test uses the ring's smooth shape: the noisy polyline's own normals claim a roll
+    sigma far below a degree on the same circle (the information that let it random-walk)."""
+    st = RegistrationSettings()
+    p_true, p_model, phi = _ring("circle", noise_m=0.001)
+    q = _rays(QTP, p_true, st.focal_px, 0.5)
+    unheld = register(q, p_model, phi, QTP, replace(st, degenerate_sigma_deg=1e9))
+    assert unheld.free is None
+    assert np.degrees(np.sqrt(unheld.cov[2, 2])) < 0.3  # the polyline's claim
+    shape = ring_shape(p_model, st.shape_harmonics)
+    t = shape.tangents(p_model)
+    radial = (p_model - shape.centre) * np.array([1.0, 1.0, 0.0])
+    radial /= np.linalg.norm(radial, axis=1)[:, None]
+    assert np.abs(np.einsum("ij,ij->i", t, radial)).max() < 0.01  # smooth: tangent to the circle
+
+
+def test_ring_shape_tangents_of_an_ellipse():
+    a, b = 3.0, 2.0
+    phi = np.linspace(-np.pi, np.pi, 400, endpoint=False)
+    p = np.stack([a * np.cos(phi), b * np.sin(phi), np.zeros_like(phi)], axis=1) + [0.4, -0.2, 1.0]
+    t = ring_shape(p, 8).tangents(p)
+    want = np.stack([-a * np.sin(phi), b * np.cos(phi), np.zeros_like(phi)], axis=1)
+    want /= np.linalg.norm(want, axis=1)[:, None]
+    assert np.abs(np.abs(np.einsum("ij,ij->i", t, want)) - 1.0).max() < 1e-3

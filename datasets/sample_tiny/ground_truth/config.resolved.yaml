@@ -2,7 +2,7 @@ frontend:
   lightsection: {max_range_m: 30.0, median_window: 15, max_radius_dev_m: 0.15, smooth_window: 9}
   registration: {method: data_to_model, robust_scale_px: 3.0, max_iterations: 40, tol: 0.0001, max_rays: 400,
     min_points: 40, min_inlier_ratio: 0.4, max_rms_px: 6.0, max_rot_sigma_deg: 1.0, max_trans_sigma_m: 0.5,
-    min_coverage: 0.25}
+    min_coverage: 0.25, shape_harmonics: 8, degenerate_sigma_deg: 0.3, free_sigma_deg: 10.0}
   tracking: {chunk_frames: 512, max_jump_m: 0.3, max_jump_deg: 5.0, reinit_after: 15}
   stabilization: {enabled: true, about: origin, max_ref_delay: 0}
   direction: {ell_m: 0.1, pair_distance: along_track, window_m: 1.0, m_points: 1000, n_points: 100, k: 3,
@@ -41,7 +41,7 @@ solve:
     telemetry_odometry: {enabled: true, sigma_scale: 1.0}
     hover: {enabled: true, sigma_m_per_sqrt_s: 0.01, sigma_deg_per_sqrt_s: 0.05}
     handoff: {enabled: true, sigma_m: 0.03, sigma_deg: 0.5}
-    gravity: {enabled: false, sigma_deg: 0.1, every_s: 1.0}
+    gravity: {enabled: true, sigma_deg: 0.1, every_s: 1.0}
     section_bias: {enabled: true, sigma_deg: 3.0, sigma_m: 0.001}
     section_scale: {enabled: true, sigma: 0.05}
     fisheye: {enabled: true, sigma_focal: 0.003, sigma_principal_px: 2.0, sigma_k1: 0.003}

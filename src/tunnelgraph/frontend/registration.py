@@ -14,6 +14,19 @@ Gauss-Newton on SE(3) with a right perturbation T Exp(xi), xi = (omega, v) - GTS
 tangent convention, so the covariance can go straight into a BetweenFactorPose3.
 Covariance: s^2 (J^T W J)^-1 at the optimum, with s^2 the weighted residual variance.
 
+Degenerate direction: a ring that is (nearly) rotationally symmetric - a circular bored tunnel -
+leaves its roll about its own axis unobserved, but the segment normals of a noisy polyline give
+that roll spurious information (J^T W J then claims ~0.06 deg while the roll random-walks by
+degrees from frame to frame: 10.8 deg RMS on a circular tuning survey). The roll's information
+is therefore also computed with the normals of the model's smooth shape (a Fourier series of
+its radius about its best circle, `shape_harmonics` harmonics), which a lining's shape keeps
+and point noise does not. When that gives a roll sigma above `degenerate_sigma_deg` (measured:
+~1 deg on a 6 m circle, 0.03 deg on the paper's horseshoe), the roll about the ring's axis is
+held at its initial value (the previous frame's, or the mounts' nominal relative rotation) and
+reported with `free_sigma_deg` and no correlation, and the result names the direction
+(`RegistrationResult.free`), so that the back-end takes it from the factors that observe it
+(gravity, odometry, landmarks).
+
 `method="model_to_data"` (experimental) swaps the roles: every projected model point is
 compared with the local line (PCA of its nearest rays) of the observed curve; it tracks with less
 drift but is biased where the model extends past the observed arcs, so it is not the default.
@@ -60,6 +73,9 @@ class RegistrationSettings:
     max_rot_sigma_deg: float = 1.0  # larger marginal sigmas: flagged ambiguous
     max_trans_sigma_m: float = 0.5
     min_coverage: float = 0.25  # fraction of the ring (36 bins of 10 deg) matched by inliers
+    shape_harmonics: int = 8  # the ring's smooth shape (degeneracy test): radius harmonics
+    degenerate_sigma_deg: float = 0.3  # roll sigma (smooth shape) above this: held, free
+    free_sigma_deg: float = 10.0  # the sigma reported along a held (free) direction
 
 
 @dataclass(frozen=True)
@@ -76,6 +92,10 @@ class RegistrationResult:
     iterations: int
     cost: float
     coverage: float = 0.0
+    # (6,) tangent direction the registration does not observe (rotation about the ring's
+    # axis: (n, c x n), n the section plane's unit normal, c its centroid), held at its
+    # initial value and reported with `free_sigma_deg`; None when the ring observes it
+    free: Array | None = None
 
     @property
     def ok(self) -> bool:
@@ -207,11 +227,13 @@ def model_sensitivity(
     segments: tuple[Array, Array, NDArray[np.bool_]],
     c: float,
     model_jacobian: Array,
+    hold: Array | None = None,
 ) -> Array:
     """(6, K) first-order move of the registered pose T (right tangent, GTSAM order) when the
     model's points move by model_jacobian (K, M, 3) per unit of K parameters: the implicit
     function theorem at the optimum, d xi / d c = -H^-1 J^T W d r / d c, with the Cauchy
-    weights W of scale c held (their own change is second order at a zero-residual fit)."""
+    weights W of scale c held (their own change is second order at a zero-residual fit).
+    `hold`: the (6, 6) basis of a held direction (`roll_basis`; it does not move)."""
     res = _residuals(T, q_xy, *segments, with_vertices=True)
     if res is None:
         return np.full((6, model_jacobian.shape[0]), np.nan)
@@ -224,8 +246,13 @@ def model_sensitivity(
     ] * model_jacobian[:, v[:, 1]]  # (K, N, 3)
     g = np.einsum("ni,nij->nj", nrm, _dpi(T, foot) @ T[:3, :3])  # (N, 3): d r / d foot = -g
     dr = -np.einsum("nj,knj->nk", g, dfoot)  # (N, K)
+    B = np.eye(6) if hold is None else hold
+    Hy, rhs = B.T @ H @ B, B.T @ (J.T @ (w[:, None] * dr))
+    if hold is not None:
+        Hy[0, :] = Hy[:, 0] = rhs[0] = 0.0
+        Hy[0, 0] = 1.0
     try:
-        return cast(Array, -np.linalg.solve(H, J.T @ (w[:, None] * dr)))
+        return cast(Array, -(B @ np.linalg.solve(Hy, rhs)))
     except np.linalg.LinAlgError:
         return np.full((6, model_jacobian.shape[0]), np.nan)
 
@@ -274,40 +301,82 @@ def register(
             return cast(tuple[Array, Array, Array] | None, _residuals(T, q_xy, a, b, seg_ok))
 
     c = settings.robust_scale_px / settings.focal_px
-    total_it = 0
-    status = NOT_CONVERGED
-    # Graduated robust scale: wide first (large basin), then the final scale.
-    for mult in settings.anneal if anneal is None else anneal:
-        c = mult * settings.robust_scale_px / settings.focal_px
-        T, status, it, res = _lm(T, resid, c, settings)
-        total_it += it
-        if status == BEHIND:
-            return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, total_it, np.nan)
-    it = total_it
+
+    def solve(
+        T: Array, hold: Array | None
+    ) -> tuple[Array, str, int, float, tuple[Array, Array, Array] | None]:
+        # Graduated robust scale: wide first (large basin), then the final scale.
+        total, status, c, res = 0, NOT_CONVERGED, 0.0, None
+        for mult in settings.anneal if anneal is None else anneal:
+            c = mult * settings.robust_scale_px / settings.focal_px
+            T, status, it, res = _lm(T, resid, c, settings, hold)
+            total += it
+            if status == BEHIND:
+                break
+        return T, status, total, c, res
+
+    basis = None
+    if settings.method != "model_to_data" and p_y.shape[0] > 4 * settings.shape_harmonics + 2:
+        shape = ring_shape(p_y, settings.shape_harmonics)
+        basis = roll_basis(shape)
+        u = basis[:, 0]
+        tangents = shape.tangents(p_y)
+        c_fin = (settings.anneal if anneal is None else anneal)[-1] * c
+
+        def degenerate(T: Array) -> bool:
+            res = _residuals(T, q_xy, a, b, seg_ok)
+            if res is None or res[0].size < 6:
+                return False
+            w = 1.0 / (1.0 + (res[0] / c_fin) ** 2)
+            s2 = float(np.sum(w * res[0] ** 2) / max(np.sum(w) - 6.0, 1.0))
+            sig = _smoothed_roll_sigma(T, q_xy, (a, b, seg_ok), c_fin, s2, u, tangents)
+            return sig > np.radians(settings.degenerate_sigma_deg)
+
+    # Test for the degenerate roll at the start and again at the optimum; when the two
+    # verdicts differ, solve once more with the second one (held: from the start, so that the
+    # roll keeps its initial value).
+    T0 = T
+    held = basis is not None and degenerate(T)
+    T, status, it, c, res = solve(T, basis if held else None)
+    if basis is not None and status != BEHIND and res is not None:
+        now = degenerate(T)
+        if now != held:
+            held = now
+            T, status, it2, c, res = solve(T0 if held else T, basis if held else None)
+            it += it2
+    if not held:
+        basis = None
+    if status == BEHIND:
+        return RegistrationResult(T, nan6, BEHIND, n, 0, np.nan, it, np.nan)
     if res is None or res[0].size < 6:
         return RegistrationResult(
             T, nan6, BEHIND if res is None else TOO_FEW, n, 0, np.nan, it, np.nan
         )
     r, nrm, foot = res
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    s2 = float(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0))
     cost = float(np.sum(np.log1p((r / c) ** 2)))
     # Which part of the ring the inliers cover: short arcs leave the pose ambiguous.
     foot_phi = np.arctan2(foot[:, 1], foot[:, 0])
-    w = 1.0 / (1.0 + (r / c) ** 2)
     J = _jacobian(T, foot, nrm)
     H = J.T @ (w[:, None] * J)
     n = r.shape[0]
     inl = np.abs(r) < 3 * c
     n_inl = int(inl.sum())
     rms_px = float(np.sqrt(np.mean(r[inl] ** 2)) * settings.focal_px) if n_inl else np.inf
-    s2 = float(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0))
     try:
-        cov = cast(Array, s2 * np.linalg.inv(H))
+        if basis is None:
+            cov = cast(Array, s2 * np.linalg.inv(H))
+            check = cov
+        else:
+            cov = _held_covariance(H, s2, basis, np.radians(settings.free_sigma_deg))
+            check = _held_covariance(H, s2, basis, 0.0)
     except np.linalg.LinAlgError:
-        cov = nan6
+        cov = check = nan6
     bins = np.unique(np.floor((foot_phi[inl] + np.pi) / (2 * np.pi) * 36).astype(int))
     coverage = bins.size / 36.0
     if status == OK:
-        sig = np.sqrt(np.clip(np.diag(cov), 0, None)) if np.all(np.isfinite(cov)) else None
+        sig = np.sqrt(np.clip(np.diag(check), 0, None)) if np.all(np.isfinite(check)) else None
         if n_inl / n < settings.min_inlier_ratio or rms_px > settings.max_rms_px:
             status = POOR_FIT
         elif (
@@ -317,7 +386,105 @@ def register(
             or sig[3:].max() > settings.max_trans_sigma_m
         ):
             status = AMBIGUOUS
-    return RegistrationResult(T, cov, status, n, n_inl, rms_px, it, cost, coverage)
+    free = None if basis is None else basis[:, 0].copy()
+    return RegistrationResult(T, cov, status, n, n_inl, rms_px, it, cost, coverage, free)
+
+
+@dataclass(frozen=True)
+class RingShape:
+    """The section's smooth shape: its plane (unit normal n, in-plane axes e1, e2), the centre
+    of its best-fitting circle, and a Fourier series of its radius about that centre."""
+
+    centre: Array  # (3,) in P
+    axes: Array  # (3, 3) columns n, e1, e2
+    coef: Array  # (2K + 1,) radius series: a0, (a_k, b_k) for k = 1..K
+
+    def tangents(self, p_y: Array) -> Array:
+        """(M, 3) unit tangents of the smooth shape at the angles of the points p_y."""
+        d = p_y - self.centre
+        phi = np.arctan2(d @ self.axes[:, 2], d @ self.axes[:, 1])
+        A, dA = _fourier(phi, (self.coef.size - 1) // 2)
+        rho, drho = A @ self.coef, dA @ self.coef
+        c, s = np.cos(phi), np.sin(phi)
+        t = np.outer(drho * c - rho * s, self.axes[:, 1]) + np.outer(
+            drho * s + rho * c, self.axes[:, 2]
+        )
+        return t / np.maximum(np.linalg.norm(t, axis=1), 1e-18)[:, None]
+
+
+def _fourier(phi: Array, k: int) -> tuple[Array, Array]:
+    """Design matrices of a0 + sum a_k cos k phi + b_k sin k phi and of its phi-derivative."""
+    kk = np.arange(1, k + 1)
+    ang = np.outer(phi, kk)
+    one = np.ones((phi.size, 1))
+    A = np.hstack([one, np.cos(ang), np.sin(ang)])
+    dA = np.hstack([0 * one, -kk * np.sin(ang), kk * np.cos(ang)])
+    return A, dA
+
+
+def ring_shape(p_y: Array, harmonics: int) -> RingShape:
+    """Plane (PCA), circle (algebraic least squares in the plane) and radius series of a section."""
+    cen = p_y.mean(axis=0)
+    _, vec = np.linalg.eigh(np.cov((p_y - cen).T))
+    axes = vec[:, [0, 2, 1]]  # n (smallest spread), e1, e2
+    x, y = (p_y - cen) @ axes[:, 1], (p_y - cen) @ axes[:, 2]
+    sol = np.linalg.lstsq(np.c_[2 * x, 2 * y, np.ones_like(x)], x * x + y * y, rcond=None)[0]
+    centre = cen + sol[0] * axes[:, 1] + sol[1] * axes[:, 2]
+    phi = np.arctan2(y - sol[1], x - sol[0])
+    A, _ = _fourier(phi, harmonics)
+    coef = np.linalg.lstsq(A, np.hypot(x - sol[0], y - sol[1]), rcond=None)[0]
+    return RingShape(centre, axes, coef)
+
+
+def roll_basis(shape: RingShape) -> Array:
+    """(6, 6) tangent basis (columns; right perturbation (omega, v)) of the section's motions:
+    rotations by 1 rad about the ring's axis (the normal n through the circle's centre c:
+    (n, c x n)) and about the two in-plane axes through c, then the three translations.
+    Column 0 is the roll about the ring's axis."""
+    B = np.zeros((6, 6))
+    B[:3, :3] = shape.axes
+    B[3:, :3] = np.cross(shape.centre[None, :], shape.axes.T).T
+    B[3:, 3:] = np.eye(3)
+    return B
+
+
+def _smoothed_roll_sigma(
+    T: Array,
+    q_xy: Array,
+    segments: tuple[Array, Array, NDArray[np.bool_]],
+    c: float,
+    s2: float,
+    u: Array,
+    tangents: Array,
+) -> float:
+    """Sigma (rad) of the rotation u about the ring's axis from the residuals' information with
+    the model's normals those of its smooth shape (`RingShape.tangents` at the model's
+    vertices, (M, 3)), projected into the image."""
+    res = _residuals(T, q_xy, *segments, with_vertices=True)
+    if res is None:
+        return np.inf
+    r, _, foot, v, _ = res
+    t_img = np.einsum("nij,nj->ni", _dpi(T, foot), tangents[v[:, 0]] @ T[:3, :3].T)
+    nrm = np.stack([-t_img[:, 1], t_img[:, 0]], axis=1)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1), 1e-18)[:, None]
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    info = float(np.sum(w * (_jacobian(T, foot, nrm) @ u) ** 2))
+    return float(np.sqrt(s2 / info)) if info > 0 else np.inf
+
+
+def _held_covariance(H: Array, s2: float, basis: Array, free_sigma: float) -> Array:
+    """Covariance with the first basis direction's information replaced: none of the data's,
+    no correlation, sigma `free_sigma` (0: the other five's covariance with it held)."""
+    Hy = basis.T @ H @ basis
+    Hy[0, :] = 0.0
+    Hy[:, 0] = 0.0
+    if free_sigma > 0:
+        Hy[0, 0] = s2 / free_sigma**2
+        cy = s2 * np.linalg.inv(Hy)
+    else:
+        cy = np.zeros((6, 6))
+        cy[1:, 1:] = s2 * np.linalg.inv(Hy[1:, 1:])
+    return cast(Array, basis @ cy @ basis.T)
 
 
 def pose_sensitivity(
@@ -327,17 +494,20 @@ def pose_sensitivity(
     qTp: Array,
     model_jacobian: Array,
     settings: RegistrationSettings = RegistrationSettings(),
+    held: bool = False,
 ) -> Array:
     """(6, K) how the pose `register` found (qTp, at the final robust scale) moves per unit of
     each of K model parameters whose effect on the section's points is `model_jacobian`
     (K, M, 3), e.g. the fisheye's intrinsics (`lightsection.section_jacobian`); the same rays
-    and segments as `register` (data to model)."""
+    and segments as `register` (data to model); `held`: `register` held the roll about the
+    ring's axis (its result's `free`), which then does not move either."""
     q_xy = np.asarray(q_xy, dtype=float)
     if q_xy.shape[0] > settings.max_rays:
         q_xy = q_xy[np.linspace(0, q_xy.shape[0] - 1, settings.max_rays).astype(int)]
     segments = _model_segments(p_y, phi, settings.max_gap_factor)
     c = settings.anneal[-1] * settings.robust_scale_px / settings.focal_px
-    return model_sensitivity(qTp, q_xy, segments, c, np.asarray(model_jacobian, float))
+    hold = roll_basis(ring_shape(p_y, settings.shape_harmonics)) if held else None
+    return model_sensitivity(qTp, q_xy, segments, c, np.asarray(model_jacobian, float), hold)
 
 
 def _lm(
@@ -345,10 +515,14 @@ def _lm(
     resid: Callable[[Array], tuple[Array, Array, Array] | None],
     c: float,
     settings: RegistrationSettings,
+    hold: Array | None = None,
 ) -> tuple[Array, str, int, tuple[Array, Array, Array] | None]:
     """Levenberg-Marquardt on the Cauchy cost at scale c; accepts only cost-lowering steps.
+    `hold`: a (6, 6) tangent basis (`roll_basis`) whose first direction is held (no step
+    along it).
 
     Returns the pose, status, iterations and the residuals (r, normals, feet) at the pose."""
+    B = np.eye(6) if hold is None else hold
 
     def evaluate(T: Array) -> tuple[float, Array, Array, Array] | None:
         res = resid(T)
@@ -364,13 +538,17 @@ def _lm(
     for it in range(1, settings.max_iterations + 1):
         cost, r, nrm, foot = cur
         w = 1.0 / (1.0 + (r / c) ** 2)  # Cauchy IRLS weights
-        J = _jacobian(T, foot, nrm)
+        J = _jacobian(T, foot, nrm) @ B
         H = J.T @ (w[:, None] * J)
         g = J.T @ (w * r)
+        if hold is not None:
+            H[0, :] = H[:, 0] = g[0] = 0.0
+            H[0, 0] = 1.0
         accepted = False
         while lam <= 1e6:
             try:
-                step = cast(Array, -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g))
+                y = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
+                step = cast(Array, -(B @ y))
             except np.linalg.LinAlgError:
                 break
             T_new = T @ geo.make_pose(

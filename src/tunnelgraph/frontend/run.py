@@ -139,7 +139,9 @@ def track_chunk(job: ChunkInput) -> list[FrameResult]:
         sens = None
         if res.ok:
             jac = section_jacobian(job.p_px[k], cs, job.p_cam, job.laser, job.lightsection)
-            sens = pose_sensitivity(q, cs.p_y, cs.phi, res.qTp, jac, reg_s)
+            sens = pose_sensitivity(
+                q, cs.p_y, cs.phi, res.qTp, jac, reg_s, held=res.free is not None
+            )
         status = res.status
         if res.ok and last is not None and since <= tr.reinit_after and _is_jump(last, res.qTp, tr):
             status = "jump"
@@ -235,6 +237,9 @@ def run_tracking(
         iterations=np.array([r.reg.iterations for r in results], dtype=np.int32),
         coverage=np.array([r.reg.coverage for r in results], dtype=np.float32),
         qTp_dcam=np.array([_sensitivity(r) for r in results]).reshape(n, 6, 4),
+        qTp_free=np.array(
+            [np.zeros(6) if r.reg.free is None else r.reg.free for r in results]
+        ).reshape(n, 6),
     )
 
 
@@ -533,6 +538,14 @@ def run_frontend(
                 pool,
             )
             secs["registration_stabilized"] = time.perf_counter() - t1
+    if raw.qTp_free is not None and (held := int(np.any(raw.qTp_free != 0, axis=1).sum())):
+        log.info(
+            "registration: %d of %d frames left the roll about the ring's axis free (a "
+            "rotationally symmetric ring, e.g. a circular lining): the back-end takes it "
+            "from the UAVs' gravity and odometry",
+            held,
+            f.n,
+        )
     t2 = time.perf_counter()
     directions = {"raw": _windows(survey, raw, settings)}
     if stab is not None:

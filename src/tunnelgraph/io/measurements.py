@@ -56,6 +56,8 @@ def measurement_arrays(m: Measurements) -> dict[str, np.ndarray]:
             out[f"{prefix}_{k}"] = getattr(res, k)
         if res.qTp_dcam is not None:
             out[f"{prefix}_qTp_dcam"] = res.qTp_dcam
+        if res.qTp_free is not None:
+            out[f"{prefix}_qTp_free"] = res.qTp_free
     for variant, wins in m.directions.items():
         rows = [(w.cycle, 0 if w.side == "begin" else 1) for w in wins]
         out[f"dir_{variant}_window"] = np.array(rows, dtype=np.int32).reshape(-1, 2)
@@ -95,6 +97,11 @@ def summary(m: Measurements) -> dict[str, Any]:
         u, c = np.unique(r.status, return_counts=True)
         return {STATUS_CODES[int(k)]: int(v) for k, v in zip(u, c, strict=True)}
 
+    def held(r: FrontendResult | None) -> int:
+        if r is None or r.qTp_free is None:
+            return 0
+        return int(np.count_nonzero(np.any(r.qTp_free != 0, axis=1) & r.ok))
+
     table1 = {}
     for variant, wins in m.directions.items():
         a = np.concatenate([w.angles for w in wins] + [np.zeros(0)])
@@ -106,6 +113,8 @@ def summary(m: Measurements) -> dict[str, Any]:
     return {
         "frames": int(m.raw.status.shape[0]),
         "registration_status": {"raw": counts(m.raw), "stab": counts(m.stab)},
+        # registrations that left their roll about the ring's axis free (a circular ring)
+        "roll_held": {"raw": held(m.raw), "stab": held(m.stab)},
         "stabilised_fraction": float(m.stab_ok.mean()),
         "landmark_observations": int(m.landmarks.id.shape[0]),
         "direction_angle_to_mean": table1,
@@ -142,8 +151,8 @@ def _result(z: dict[str, np.ndarray], prefix: str) -> FrontendResult | None:
     res = FrontendResult(
         z["p_y"], z["p_phi"], z["p_offsets"], *(z[f"{prefix}_{k}"] for k in _RESULT_FIELDS)
     )
-    dcam = z.get(f"{prefix}_qTp_dcam")  # absent in measurements of earlier versions
-    return res if dcam is None else replace(res, qTp_dcam=dcam)
+    # absent in measurements of earlier versions
+    return replace(res, qTp_dcam=z.get(f"{prefix}_qTp_dcam"), qTp_free=z.get(f"{prefix}_qTp_free"))
 
 
 def load_measurement_arrays(survey_root: str | Path, prefix: str = "") -> dict[str, np.ndarray]:
@@ -181,6 +190,12 @@ def results_from_arrays(
             raise SurveyFormatError(
                 f"{path}: {prefix}_qTp_dcam: shape {d.shape}, expected "
                 f"({res.qTp.shape[0]}, 6, 4) (frames x pose x fisheye intrinsics)"
+            )
+        u = None if res is None else res.qTp_free
+        if res is not None and u is not None and u.shape != (res.qTp.shape[0], 6):
+            raise SurveyFormatError(
+                f"{path}: {prefix}_qTp_free: shape {u.shape}, expected "
+                f"({res.qTp.shape[0]}, 6) (frames x tangent direction)"
             )
     return raw, stab
 
