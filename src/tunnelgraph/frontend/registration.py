@@ -93,8 +93,8 @@ class RegistrationResult:
     cost: float
     coverage: float = 0.0
     # (6,) tangent direction the registration does not observe (rotation about the ring's
-    # axis: (n, c x n), n the section plane's unit normal, c its centroid), held at its
-    # initial value and reported with `free_sigma_deg`; None when the ring observes it
+    # axis: (n, c x n), n the section plane's unit normal, c its best circle's centre), held
+    # at its initial value and reported with `free_sigma_deg`; None when the ring observes it
     free: Array | None = None
 
     @property
