@@ -324,12 +324,7 @@ def register(
         c_fin = (settings.anneal if anneal is None else anneal)[-1] * c
 
         def degenerate(T: Array) -> bool:
-            res = _residuals(T, q_xy, a, b, seg_ok)
-            if res is None or res[0].size < 6:
-                return False
-            w = 1.0 / (1.0 + (res[0] / c_fin) ** 2)
-            s2 = float(np.sum(w * res[0] ** 2) / max(np.sum(w) - 6.0, 1.0))
-            sig = _smoothed_roll_sigma(T, q_xy, (a, b, seg_ok), c_fin, s2, u, tangents)
+            sig = _smoothed_roll_sigma(T, q_xy, (a, b, seg_ok), c_fin, u, tangents)
             return sig > np.radians(settings.degenerate_sigma_deg)
 
     # Test for the degenerate roll at the start and again at the optimum; when the two
@@ -453,21 +448,22 @@ def _smoothed_roll_sigma(
     q_xy: Array,
     segments: tuple[Array, Array, NDArray[np.bool_]],
     c: float,
-    s2: float,
     u: Array,
     tangents: Array,
 ) -> float:
     """Sigma (rad) of the rotation u about the ring's axis from the residuals' information with
     the model's normals those of its smooth shape (`RingShape.tangents` at the model's
-    vertices, (M, 3)), projected into the image."""
+    vertices, (M, 3)), projected into the image; the residuals' weighted variance at T as the
+    covariance's. 0 (observed) when there are too few residuals to tell."""
     res = _residuals(T, q_xy, *segments, with_vertices=True)
-    if res is None:
-        return np.inf
+    if res is None or res[0].size < 6:
+        return 0.0
     r, _, foot, v, _ = res
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    s2 = float(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0))
     t_img = np.einsum("nij,nj->ni", _dpi(T, foot), tangents[v[:, 0]] @ T[:3, :3].T)
     nrm = np.stack([-t_img[:, 1], t_img[:, 0]], axis=1)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1), 1e-18)[:, None]
-    w = 1.0 / (1.0 + (r / c) ** 2)
     info = float(np.sum(w * (_jacobian(T, foot, nrm) @ u) ** 2))
     return float(np.sqrt(s2 / info)) if info > 0 else np.inf
 
