@@ -185,6 +185,15 @@ def _rays(qTp, p, focal_px, noise_px, seed=1):
 QTP = geo.make_pose(geo.rot_x(np.radians(1.0)), [0.1, 0.05, 7.0])
 
 
+def _register_ring(kind, st):
+    """Register a `_ring` (1 mm section noise, 0.5 px ray noise) seen from QTP, starting 2 deg
+    off in roll and a few cm off in position: (result, rays, model, angles)."""
+    p_true, p_model, phi = _ring(kind, noise_m=0.001)
+    q = _rays(QTP, p_true, st.focal_px, 0.5)
+    start = QTP @ geo.make_pose(geo.rot_z(np.radians(2.0)), [0.02, -0.01, 0.05])
+    return register(q, p_model, phi, start, st), q, p_model, phi
+
+
 def _roll_error_deg(qTp, est):
     """Rotation error about P's z (the ring's axis) of est against qTp."""
     d = geo.invert_pose(qTp) @ est
@@ -196,10 +205,7 @@ def test_a_circular_ring_holds_its_roll_and_says_so():
     keeps it at the start value (here 2 deg off), names the free direction and reports it
     with `free_sigma_deg`, and still finds the other five degrees of freedom."""
     st = RegistrationSettings()
-    p_true, p_model, phi = _ring("circle", noise_m=0.001)
-    q = _rays(QTP, p_true, st.focal_px, 0.5)
-    start = QTP @ geo.make_pose(geo.rot_z(np.radians(2.0)), [0.02, -0.01, 0.05])
-    res = register(q, p_model, phi, start, st)
+    res, q, p_model, phi = _register_ring("circle", st)
     assert res.ok, res.status
     assert res.free is not None
     n = res.free[:3] / np.linalg.norm(res.free[:3])
@@ -227,10 +233,7 @@ def test_a_ring_with_a_floor_observes_its_roll():
     """The same circle with a flat floor: the shape fixes the roll, nothing is held, and the
     roll comes back from 2 deg off."""
     st = RegistrationSettings()
-    p_true, p_model, phi = _ring("floor", noise_m=0.001)
-    q = _rays(QTP, p_true, st.focal_px, 0.5)
-    start = QTP @ geo.make_pose(geo.rot_z(np.radians(2.0)), [0.02, -0.01, 0.05])
-    res = register(q, p_model, phi, start, st)
+    res, q, p_model, phi = _register_ring("floor", st)
     assert res.ok, res.status
     assert res.free is None
     assert abs(_roll_error_deg(QTP, res.qTp)) < 0.1
