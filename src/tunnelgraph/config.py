@@ -809,7 +809,9 @@ class GravityFamily(Family):
     """Same gravity direction in every cycle (roll/pitch), the reference taken from cycle 1's
     initial poses. On by default since the fisheye's intrinsics are refined (decided on the
     tuning set, seeds 7-9 of the paper config: worst axis 44 / 63 / 174 -> 33 / 54 / 44 mm);
-    it is also what holds a circular ring's roll, which the registrations leave free."""
+    it is also what holds a circular ring's roll, which the registrations leave free. Out of
+    sample on 8 m surveys it costs the other profiles 10-16 mm axial (README, "Out-of-sample
+    evaluation")."""
 
     enabled: bool = Field(True, description="build this family's factors")
     sigma_deg: Pos = Field(
