@@ -389,6 +389,13 @@ class FrontendResult:
     def ok(self) -> NDArray[np.bool_]:
         return self.status == 0
 
+    @property
+    def held(self) -> NDArray[np.bool_]:
+        """(F,) frames whose registration held a free direction (`qTp_free` not zero)."""
+        if self.qTp_free is None:
+            return np.zeros(self.status.shape[0], dtype=bool)
+        return np.any(self.qTp_free != 0, axis=1)
+
     def section(self, i: int) -> NDArray[np.float32]:
         return self.p_y[self.p_offsets[i] : self.p_offsets[i + 1]]
 

@@ -249,8 +249,7 @@ def model_sensitivity(
     B = np.eye(6) if hold is None else hold
     Hy, rhs = B.T @ H @ B, B.T @ (J.T @ (w[:, None] * dr))
     if hold is not None:
-        Hy[0, :] = Hy[:, 0] = rhs[0] = 0.0
-        Hy[0, 0] = 1.0
+        _hold_first(Hy, rhs)
     try:
         return cast(Array, -(B @ np.linalg.solve(Hy, rhs)))
     except np.linalg.LinAlgError:
@@ -468,6 +467,13 @@ def _smoothed_roll_sigma(
     return float(np.sqrt(s2 / info)) if info > 0 else np.inf
 
 
+def _hold_first(H: Array, g: Array) -> None:
+    """Hold the first coordinate of the normal equations H y = g (in a `roll_basis`, in
+    place): y_0 = 0, the other coordinates solved as if it were fixed."""
+    H[0, :] = H[:, 0] = g[0] = 0.0
+    H[0, 0] = 1.0
+
+
 def _held_covariance(H: Array, s2: float, basis: Array, free_sigma: float) -> Array:
     """Covariance with the first basis direction's information replaced: none of the data's,
     no correlation, sigma `free_sigma` (0: the other five's covariance with it held)."""
@@ -538,8 +544,7 @@ def _lm(
         H = J.T @ (w[:, None] * J)
         g = J.T @ (w * r)
         if hold is not None:
-            H[0, :] = H[:, 0] = g[0] = 0.0
-            H[0, 0] = 1.0
+            _hold_first(H, g)
         accepted = False
         while lam <= 1e6:
             try:

@@ -538,7 +538,7 @@ def run_frontend(
                 pool,
             )
             secs["registration_stabilized"] = time.perf_counter() - t1
-    if raw.qTp_free is not None and (held := int(np.any(raw.qTp_free != 0, axis=1).sum())):
+    if held := int(raw.held.sum()):
         log.info(
             "registration: %d of %d frames left the roll about the ring's axis free (a "
             "rotationally symmetric ring, e.g. a circular lining): the back-end takes it "

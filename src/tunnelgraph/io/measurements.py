@@ -98,9 +98,7 @@ def summary(m: Measurements) -> dict[str, Any]:
         return {STATUS_CODES[int(k)]: int(v) for k, v in zip(u, c, strict=True)}
 
     def held(r: FrontendResult | None) -> int:
-        if r is None or r.qTp_free is None:
-            return 0
-        return int(np.count_nonzero(np.any(r.qTp_free != 0, axis=1) & r.ok))
+        return 0 if r is None else int(np.count_nonzero(r.held & r.ok))
 
     table1 = {}
     for variant, wins in m.directions.items():
