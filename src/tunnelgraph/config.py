@@ -818,6 +818,14 @@ class GravityFamily(Family):
         0.1, description="tilt sigma of a whole cycle relative to cycle 1 (attitude-bias drift)"
     )
     every_s: Pos = Field(1.0, description="one gravity factor per this many seconds")
+    reference: Literal["own", "shared"] = Field(
+        "own",
+        description="the down direction each UAV's attitude is held to: `own` = its own "
+        "measured down through its initial poses in cycle 1 (the measurement UAV's through "
+        "the chained registrations, so it inherits their cycle-1 pitch bias); `shared` = the "
+        "registration UAV's for both (one gravity; the two autopilots' attitude biases are "
+        "not modelled, so the measurement UAV's absolute tilt sigma is optimistic by them)",
+    )
 
 
 class SectionBiasFamily(Family):

@@ -41,7 +41,7 @@ solve:
     telemetry_odometry: {enabled: true, sigma_scale: 1.0}
     hover: {enabled: true, sigma_m_per_sqrt_s: 0.01, sigma_deg_per_sqrt_s: 0.05}
     handoff: {enabled: true, sigma_m: 0.03, sigma_deg: 0.5}
-    gravity: {enabled: true, sigma_deg: 0.1, every_s: 1.0}
+    gravity: {enabled: true, sigma_deg: 0.1, every_s: 1.0, reference: own}
     section_bias: {enabled: true, sigma_deg: 3.0, sigma_m: 0.001}
     section_scale: {enabled: true, sigma: 0.05}
     fisheye: {enabled: true, sigma_focal: 0.003, sigma_principal_px: 2.0, sigma_k1: 0.003}

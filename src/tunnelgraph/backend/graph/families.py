@@ -432,7 +432,8 @@ def add_handoff(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
 
 def add_gravity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """The same gravity direction in every cycle: one attitude factor per `every_s` on each
-    UAV's poses, the reference taken from cycle 1's initial poses."""
+    UAV's poses, the reference taken from cycle 1's initial poses: each UAV's own, or with
+    `reference: shared` the registration UAV's for both (`gravity_references`)."""
     import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
@@ -440,15 +441,12 @@ def add_gravity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     step = max(1, int(round(cfg.gravity.every_s * ctx.fps)))
     cycles = ctx.data.cycles
     sig = np.radians(cfg.gravity.sigma_deg) * ctx.sigma("gravity")
-    for uav, key, init in (("measurement", Xk, ctx.X0), ("registration", Rk, ctx.R0)):
+    refs = gravity_references(ctx, cfg.gravity.reference)
+    for uav, key in (("measurement", Xk), ("registration", Rk)):
         grav = ctx.data.gravity.get(uav)
-        if grav is None:
+        if grav is None or uav not in refs:
             continue
-        c1 = [int(i) for i in ctx.in_cycle(cycles[0]) if grav.valid[i]]
-        if not c1:
-            continue
-        down_w = np.mean([init[i][:3, :3] @ grav.down_c[i] for i in c1], axis=0)
-        ref = gtsam.Unit3(down_w / np.linalg.norm(down_w))
+        ref = gtsam.Unit3(refs[uav])
         for c in cycles:
             fc = ctx.in_cycle(c)
             fc = fc[grav.valid[fc]][::step]
@@ -458,6 +456,26 @@ def add_gravity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
             for i in fc:
                 meas = gtsam.Unit3(grav.down_c[i])
                 g.add("gravity", gtsam.AttitudeFactorPose3(key(int(i)), ref, n, meas))
+
+
+def gravity_references(ctx: Context, reference: str) -> dict[str, Array]:
+    """Each UAV's down direction in Q_1 (unit 3-vectors): the mean over cycle 1 of its measured
+    down mapped through its initial poses; with `reference` "shared" the registration UAV's
+    for both when it has gravity (its poses in cycle 1 are the hover's, near Q_1 itself,
+    while the measurement UAV's are the chained registrations and carry their pitch bias)."""
+    refs: dict[str, Array] = {}
+    for uav, init in (("measurement", ctx.X0), ("registration", ctx.R0)):
+        grav = ctx.data.gravity.get(uav)
+        if grav is None:
+            continue
+        c1 = [int(i) for i in ctx.in_cycle(ctx.data.cycles[0]) if grav.valid[i]]
+        if not c1:
+            continue
+        down_w = np.mean([init[i][:3, :3] @ grav.down_c[i] for i in c1], axis=0)
+        refs[uav] = down_w / np.linalg.norm(down_w)
+    if reference == "shared" and "registration" in refs and "measurement" in refs:
+        refs["measurement"] = refs["registration"]
+    return refs
 
 
 def add_joint_linearity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
