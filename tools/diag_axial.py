@@ -12,7 +12,10 @@ Reading it: a depth-proportional part means the registrations' depth is mis-scal
 section scale s, or the registration camera's focal length: both scale the ring's depth); a
 constant that the markers share means the registration camera's hover poses are off; a pitch
 or yaw error moves the checkpoints on the crown / floor or the walls along the axis by its
-lever arm even when the section's position is right. The split uses the evaluation's frame:
+lever arm even when the section's position is right. The last table compares the front-end's
+registered depth with the true one, as measured and as the solution's calibration corrects it
+(`solve.apply_calibration`): where the measured depth is right and the corrected one is not,
+the calibration put the scale error there. The split uses the evaluation's frame:
 the solution mapped into the world through the true pose of Q_1 (`evaluation.metrics`).
 """
 
@@ -27,6 +30,8 @@ import yaml
 from numpy.typing import NDArray
 
 from tunnelgraph import geometry as geo
+from tunnelgraph.backend.graph.solve import apply_calibration
+from tunnelgraph.records import Calibration
 from tunnelgraph.tunnel import Alignment
 
 Array = NDArray[np.float64]
@@ -80,6 +85,20 @@ def rotation_errors_deg(est_wT: Array, true_wT: Array, wR0: Array) -> Array:
     return np.degrees(w @ wR0)
 
 
+def depth_ratios(
+    z_true: Array, z_est: list[Array], width_m: float = 1.0
+) -> list[tuple[float, float, int, list[float]]]:
+    """Per `width_m` band of true depth (bands with at least 5 frames): (low, high, frames, the
+    median of z_est / z_true - 1 for each estimate)."""
+    out = []
+    for lo in np.arange(np.floor(z_true.min()), z_true.max(), width_m):
+        m = (z_true >= lo) & (z_true < lo + width_m)
+        if m.sum() >= 5:
+            ratios = [float(np.median(z[m] / z_true[m] - 1.0)) for z in z_est]
+            out.append((float(lo), float(lo + width_m), int(m.sum()), ratios))
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run", type=Path)
@@ -128,8 +147,27 @@ def main(argv: list[str] | None = None) -> None:
         for mid, ch, e in rows:
             print(f"| {mid} | {ch:.2f} | {e:+.1f} |")
     sol = yaml.safe_load((args.run / "solution.yaml").read_text())
-    if "section_scale" in sol:
-        print(f"\nestimated section scale {sol['section_scale']:.5f}")
+    cal = Calibration.from_dict(sol)
+    if cal is not None:
+        print(f"\nestimated section scale {cal.section_scale:.5f}")
+    meas = np.load(args.survey / "frontend" / "measurements.npz")
+    q = meas["raw_qTp"]
+    ok = np.all(np.isfinite(q), axis=(1, 2))
+    wq, wp = truth["wTq"][ok], truth["wTp"][ok]
+    z_true = np.einsum("kji,kj->ki", wq[:, :3, :3], wp[:, :3, 3] - wq[:, :3, 3])[:, 2]
+    cols = [("measured", q[ok])]
+    if cal is not None:
+        dcam = meas["raw_qTp_dcam"][ok] if "raw_qTp_dcam" in meas.files else None
+        corrected = apply_calibration(q[ok], cal.section_bias, cal.section_scale, dcam, cal.fisheye)
+        cols.append(("with the solution's calibration", corrected))
+    print(
+        "\n| true depth m | frames | " + " | ".join(f"depth {n} (median) %" for n, _ in cols) + " |"
+    )
+    print("|---|---|" + "---|" * len(cols))
+    for lo, hi, n, ratios in depth_ratios(z_true, [c[:, 2, 3] for _, c in cols]):
+        print(
+            f"| {lo:.0f}–{hi:.0f} | {n} | " + " | ".join(f"{100 * r:+.2f}" for r in ratios) + " |"
+        )
 
 
 if __name__ == "__main__":

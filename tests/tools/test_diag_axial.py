@@ -44,6 +44,15 @@ def test_a_short_depth_range_is_not_fitted(tool) -> None:
     assert tool.axial_split(np.zeros(20), depth, np.ones(20, int)) == []
 
 
+def test_depth_ratios_per_band(tool) -> None:
+    z = np.r_[np.linspace(6.0, 6.9, 10), np.linspace(7.0, 7.9, 10), [8.5, 8.6]]
+    a, b = z * 1.002, z * (1.0 - 0.003)
+    out = tool.depth_ratios(z, [a, b])
+    assert [(lo, hi, n) for lo, hi, n, _ in out] == [(6.0, 7.0, 10), (7.0, 8.0, 10)]  # 8-9: 2
+    for _, _, _, (ra, rb) in out:
+        assert ra == pytest.approx(0.002, abs=1e-12) and rb == pytest.approx(-0.003, abs=1e-12)
+
+
 def test_rotation_errors_are_named_by_the_tunnel_axes(tool) -> None:
     from tunnelgraph import geometry as geo
 
@@ -74,6 +83,7 @@ def test_the_tool_on_the_sample_survey(tool, sample_measured, tmp_path, capsys) 
     cycles = text.split("| marker |")[0]  # the cycle table comes before the markers'
     rows = [r for r in cycles.splitlines() if r.startswith("| 1 |") or r.startswith("| 2 |")]
     assert rows, text  # one row per cycle the line could be fitted on
+    assert "| true depth m | frames | depth measured (median) % |" in text
     for r in rows:
         cells = [c.strip() for c in r.strip("|").split("|")]
         assert len(cells) == 7
