@@ -363,6 +363,11 @@ class LandmarkConfig(Model):
     corner_noise_px: NonNeg = Field(0.3, description="corner detection noise (px, 1 sigma)")
     min_side_px: Pos = Field(20.0, description="smallest detectable projected side (px)")
     detection_rate: float = Field(0.98, ge=0, le=1, description="probability of a detection")
+    measurement_camera: bool = Field(
+        True,
+        description="the measurement fisheye detects the markers too (same rules and noise, "
+        "its arm sectors left out): frames.npz fm_frame, fm_id, fm_corners",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> LandmarkConfig:
@@ -917,6 +922,22 @@ class LandmarksFamily(Family):
     )
 
 
+class FisheyeMarkersFamily(Family):
+    """The landmarks' corners seen by the measurement fisheye: a bearing factor from the section
+    pose X(i) to each corner variable the registration camera's landmark factors hold, so the
+    sections' position along the tunnel is tied to the markers directly (measured, tuning set:
+    without it the registered depth scale rests on the measurement UAV's optical flow over the
+    hand-offs). Off until decided on the tuning set."""
+
+    enabled: bool = Field(False, description="build this family's factors")
+    every: int = Field(
+        10,
+        ge=1,
+        description="use the fisheye's marker observations of every n-th frame (the landmarks' "
+        "thinning rule)",
+    )
+
+
 class CalibrationStageConfig(Model):
     """The calibration stage (section bias and scale, odometry scales): estimated first on a
     thinned graph with custom factors, then applied before the full-rate native solve."""
@@ -1074,6 +1095,7 @@ class GraphConfig(Model):
     joint_linearity: JointLinearityFamily = Field(default_factory=JointLinearityFamily)
     travel: TravelFamily = Field(default_factory=TravelFamily)
     landmarks: LandmarksFamily = Field(default_factory=LandmarksFamily)
+    fisheye_markers: FisheyeMarkersFamily = Field(default_factory=FisheyeMarkersFamily)
     calibration: CalibrationStageConfig = Field(default_factory=CalibrationStageConfig)
     robust: RobustConfig = Field(default_factory=RobustConfig)
     noise: NoiseModelConfig = Field(default_factory=NoiseModelConfig)

@@ -118,6 +118,33 @@ class CheckpointDetections:
 
 
 @dataclass(frozen=True)
+class MarkerDetections:
+    """The measurement camera's detections of the survey's landmarks (the AR markers the
+    registration camera also sees): frame (K,) 0-based indices, id (K,) marker ids, corners
+    (K, 4, 2) distorted pixels of the measurement fisheye in ArUco order (TL, TR, BR, BL;
+    OpenCV, origin at the top-left pixel's centre). Sorted by frame, then id. Stored as the
+    optional arrays fm_frame, fm_id, fm_corners of the survey's frames.npz (`io.survey`)."""
+
+    frame: NDArray[np.int32]
+    id: NDArray[np.int32]
+    corners: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        k = np.shape(self.frame)[0] if np.ndim(self.frame) == 1 else -1
+        if k < 0 or np.shape(self.id) != (k,) or np.shape(self.corners) != (k, 4, 2):
+            raise TunnelgraphError(
+                "MarkerDetections: expected frame (K,), id (K,), corners (K, 4, 2), got "
+                f"{np.shape(self.frame)}, {np.shape(self.id)}, {np.shape(self.corners)}"
+            )
+        object.__setattr__(self, "frame", readonly(self.frame, np.int32))
+        object.__setattr__(self, "id", readonly(self.id, np.int32))
+        object.__setattr__(self, "corners", readonly(self.corners, np.float64))
+
+    def __len__(self) -> int:
+        return int(self.frame.shape[0])
+
+
+@dataclass(frozen=True)
 class Frames:
     """Per-frame arrays. Ragged pixel lists: frame i owns rows offsets[i]:offsets[i+1]."""
 
@@ -173,6 +200,7 @@ class Survey:
     media: dict[str, Path] = field(default_factory=dict)  # camera frames (io/media.py)
     calibration_files: dict[str, Path] = field(default_factory=dict)
     checkpoints: CheckpointDetections | None = None  # measurement-camera checkpoint detections
+    fisheye_markers: MarkerDetections | None = None  # measurement-camera landmark detections
 
 
 @dataclass(frozen=True)
@@ -469,6 +497,17 @@ class LandmarkRays:
 
 
 @dataclass(frozen=True)
+class MarkerBearings:
+    """Marker corner observations of the measurement fisheye as unit bearings in its frame P
+    (the survey's assumed camera: `io.survey`'s fm_* detections unprojected)."""
+
+    frame: NDArray[np.int64]  # (K,)
+    id: NDArray[np.int64]  # (K,)
+    bearings: Array  # (K, 4, 3) unit vectors in P, ArUco order TL, TR, BR, BL
+    sigma: float  # corner noise as an angle (rad): px / focal length
+
+
+@dataclass(frozen=True)
 class SolveInput:
     """What the back-ends read from the front-end's measurements."""
 
@@ -485,6 +524,7 @@ class SolveInput:
     # solution's fisheye correction re-triangulates them (`calibrated_sections`)
     camera: FisheyeCamera | None = None
     laser: LaserPlane | None = None
+    fisheye_markers: MarkerBearings | None = None  # the landmarks in the measurement fisheye
 
     def registrations(self, variant: str) -> FrontendResult:
         """The raw or the landmark-stabilised registrations ("raw" / "stab")."""

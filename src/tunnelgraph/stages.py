@@ -29,6 +29,7 @@ from .records import (
     CycleInfo,
     FrontendResult,
     LandmarkRays,
+    MarkerBearings,
     MethodResult,
     Odometry,
     Solution,
@@ -289,6 +290,25 @@ def load_solve_input(survey: Survey) -> SolveInput:
         None if ck is None else np.unique(ck.frame).astype(np.int64),
         survey.measurement_camera,
         survey.laser,
+        fisheye_marker_bearings(survey),
+    )
+
+
+def fisheye_marker_bearings(survey: Survey) -> MarkerBearings | None:
+    """The survey's landmark detections in the measurement fisheye (frames.npz fm_*) as unit
+    bearings through its assumed camera; None without them, and None when the front-end read
+    the survey's media (frontend/media.yaml): the detections in frames.npz are then the
+    simulator's, not the frames', and a frames-only solve must not see them."""
+    det = survey.fisheye_markers
+    if det is None or not len(det) or (Path(survey.root) / "frontend" / "media.yaml").is_file():
+        return None
+    cam = survey.measurement_camera
+    rays = cam.unproject(np.asarray(det.corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
+    return MarkerBearings(
+        det.frame.astype(np.int64),
+        det.id.astype(np.int64),
+        rays,
+        0.5 / float(cam.fx),  # as the registration camera's: ~0.3 px measured, 0.5 px assumed
     )
 
 

@@ -70,6 +70,16 @@ def test_round_trip_frames_are_exact(survey_dir: Path, tiny_sim: Any) -> None:
         np.testing.assert_array_equal(loaded.frames.p_pixels(i), tiny_sim.survey.frames.p_pixels(i))
 
 
+def test_round_trip_fisheye_markers(survey_dir: Path, tiny_sim: Any) -> None:
+    want = tiny_sim.survey.fisheye_markers
+    got = load_survey(survey_dir).fisheye_markers
+    assert want is not None and got is not None and len(got) == len(want) > 0
+    np.testing.assert_array_equal(got.frame, want.frame)
+    np.testing.assert_array_equal(got.id, want.id)
+    # stored as float32 pixels
+    np.testing.assert_allclose(got.corners, want.corners, atol=1e-3, rtol=0)
+
+
 def test_round_trip_manifest_is_exact(survey_dir: Path, tiny_sim: Any) -> None:
     s: Survey = tiny_sim.survey
     loaded = load_survey(survey_dir)
@@ -617,6 +627,23 @@ MALFORMED = [
         F,
         "section",
         id="section-from-zero",
+    ),
+    # the measurement camera's landmark detections (optional, all or none)
+    pytest.param(npz_edit(lambda z: z.pop("fm_id")), F, "fm_id", id="fisheye-markers-partial"),
+    pytest.param(
+        npz_set("fm_corners", lambda a: _with(a, (0, 0, 0), np.nan)),
+        F,
+        "fm_corners",
+        id="fisheye-markers-nan",
+    ),
+    pytest.param(
+        npz_set("fm_corners", lambda a: a[:, :3]), F, "fm_frame", id="fisheye-markers-shape"
+    ),
+    pytest.param(
+        npz_set("fm_frame", lambda a: _with(a, 0, 301)), F, "fm_frame", id="fisheye-markers-frame"
+    ),
+    pytest.param(
+        npz_set("fm_id", lambda a: _with(a, 0, -1)), F, "fm_id", id="fisheye-markers-negative-id"
     ),
 ]
 

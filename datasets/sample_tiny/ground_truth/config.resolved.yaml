@@ -50,6 +50,7 @@ solve:
       axial_sigma_m: 0.02}
     travel: {enabled: false, every: 30, sigma_m: 0.003, points: 300}
     landmarks: {enabled: true, every: 10, size_sigma_m: 0.0005}
+    fisheye_markers: {enabled: false, every: 10}
     calibration: {stride: 30, cycles: 5, propagate: true}
     robust:
       loss: huber
@@ -176,6 +177,7 @@ simulation:
     corner_noise_px: 0.3
     min_side_px: 10.0
     detection_rate: 0.98
+    measurement_camera: true
   checkpoints:
     start_m: 0.0
     spacing_m: 1.5

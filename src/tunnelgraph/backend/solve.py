@@ -52,7 +52,15 @@ def solve(
         sol = solve_none(res, data.cycles)
     elif method == "graph":
         handoff = data.handoff if data.handoff is not None else np.zeros(res.ok.size, bool)
-        gi = GraphInput(res, data.cycles, handoff, data.odometry, data.gravity, data.landmarks)
+        gi = GraphInput(
+            res,
+            data.cycles,
+            handoff,
+            data.odometry,
+            data.gravity,
+            data.landmarks,
+            data.fisheye_markers,
+        )
         if incremental:
             from .graph.incremental import solve_incremental
 

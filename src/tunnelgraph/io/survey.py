@@ -39,6 +39,7 @@ from ..records import (
     CycleInfo,
     Frames,
     LaserPlane,
+    MarkerDetections,
     Survey,
     Truth,
 )
@@ -417,6 +418,52 @@ def _check_checkpoints(
     return CheckpointDetections(f.astype(np.int32), i.astype(np.int32), px.astype(np.float64))
 
 
+FISHEYE_MARKER_ARRAYS = ("fm_frame", "fm_id", "fm_corners")
+
+
+def _check_fisheye_markers(
+    src: str, arrays: dict[str, np.ndarray], n: int
+) -> MarkerDetections | None:
+    """The optional measurement-camera landmark detections of frames.npz
+    (`records.MarkerDetections`): all or none of fm_frame (K,) int in 0..n-1, fm_id (K,)
+    int >= 0, fm_corners (K, 4, 2) finite pixels; None when absent."""
+    if not any(k in arrays for k in FISHEYE_MARKER_ARRAYS):
+        return None
+    for name in FISHEYE_MARKER_ARRAYS:
+        if name not in arrays:
+            raise SurveyFormatError(
+                f"{src}: {name}: missing array (fm_frame, fm_id and fm_corners go together)"
+            )
+    f, i, c = (arrays[k] for k in FISHEYE_MARKER_ARRAYS)
+    for name, a, kind in (("fm_frame", f, "iu"), ("fm_id", i, "iu"), ("fm_corners", c, "f")):
+        if a.dtype.kind not in kind:
+            raise SurveyFormatError(
+                f"{src}: {name}: expected dtype kind '{kind[0]}', got {a.dtype}"
+            )
+    k = f.shape[0] if f.ndim == 1 else -1
+    if k < 0 or i.shape != (k,) or c.shape != (k, 4, 2):
+        raise SurveyFormatError(
+            f"{src}: fm_frame: expected fm_frame (K,), fm_id (K,), fm_corners (K, 4, 2), got "
+            f"{f.shape}, {i.shape}, {c.shape}"
+        )
+    if not np.all(np.isfinite(c)):
+        raise SurveyFormatError(f"{src}: fm_corners: contains NaN or infinite values")
+    if k and (f.min() < 0 or f.max() >= n):
+        raise SurveyFormatError(f"{src}: fm_frame: frame index out of range 0..{n - 1}")
+    if k and i.min() < 0:
+        raise SurveyFormatError(f"{src}: fm_id: marker ids must be non-negative")
+    return MarkerDetections(f.astype(np.int32), i.astype(np.int32), c.astype(np.float64))
+
+
+def fisheye_marker_arrays(det: MarkerDetections) -> dict[str, np.ndarray]:
+    """frames.npz arrays of the measurement camera's landmark detections."""
+    return {
+        "fm_frame": np.asarray(det.frame, np.int32),
+        "fm_id": np.asarray(det.id, np.int32),
+        "fm_corners": np.asarray(det.corners, np.float32),
+    }
+
+
 def checkpoint_arrays(det: CheckpointDetections) -> dict[str, np.ndarray]:
     """The detections' arrays in frames.npz: ck_frame int32, ck_id int32, ck_px float32 (like
     every pixel list)."""
@@ -525,6 +572,7 @@ def load_survey(root: str | Path) -> Survey:
     frame_arrays = _read_npz(root / frames_name)
     frames = _check_frames(str(root / frames_name), frame_arrays, tuple(cycles), str(mpath))
     checkpoints = _check_checkpoints(str(root / frames_name), frame_arrays, frames.n)
+    fisheye_markers = _check_fisheye_markers(str(root / frames_name), frame_arrays, frames.n)
     tele: dict[str, Path] = {}
     tele_raw = r.get("files.telemetry", dict, optional=True) or {}
     for name, rel in tele_raw.items():
@@ -587,6 +635,7 @@ def load_survey(root: str | Path) -> Survey:
         media=media,
         calibration_files=calib,
         checkpoints=checkpoints,
+        fisheye_markers=fisheye_markers,
     )
 
 
@@ -664,6 +713,11 @@ def write_survey(
             FRAMES: npz_bytes(
                 survey.frames.to_arrays()
                 | (checkpoint_arrays(survey.checkpoints) if survey.checkpoints is not None else {})
+                | (
+                    fisheye_marker_arrays(survey.fisheye_markers)
+                    if survey.fisheye_markers is not None
+                    else {}
+                )
             ),
         }
         if truth is not None:

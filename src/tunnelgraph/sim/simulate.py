@@ -34,7 +34,16 @@ from ..cameras import FisheyeCamera, PinholeCamera, fisheye_focal_for_fov, pinho
 from ..config import SimulationConfig, WanderConfig
 from ..errors import TunnelgraphError
 from ..io.tlog import TelemetryLog, tlog_bytes
-from ..records import CheckpointDetections, CycleInfo, Frames, LaserPlane, Survey, Truth, csr
+from ..records import (
+    CheckpointDetections,
+    CycleInfo,
+    Frames,
+    LaserPlane,
+    MarkerDetections,
+    Survey,
+    Truth,
+    csr,
+)
 from ..tunnel import (
     Alignment,
     Bump,
@@ -688,6 +697,50 @@ def observe_landmarks(
     return fi.astype(np.int32), ids[lj].astype(np.int32), noisy.astype(np.float32)
 
 
+def observe_landmarks_fisheye(
+    cfg: SimulationConfig,
+    tunnel: Tunnel,
+    p_cam: FisheyeCamera,
+    wTp: Array,
+    ids: NDArray[np.int32],
+    wTm: Array,
+    corners: Array,
+    sectors: Array,
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.float32]]:
+    """ArUco detections (frame, id, corner pixels (K,4,2)) of the landmarks in the measurement
+    fisheye, by `observe_landmarks`' rules (facing, all corners inside the field of view and
+    the image, shortest side at least `min_side_px`, clear line of sight, `detection_rate`,
+    Gaussian corner noise) plus the UAV's arm sectors, on their own random stream ([seed, 5]);
+    sorted by frame, then id. Empty when `landmarks.measurement_camera` is false."""
+    lm = cfg.landmarks
+    if not lm.measurement_camera or len(ids) == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 4, 2), np.float32)
+    rng = np.random.default_rng([cfg.seed, 5])
+    n = wTp.shape[0]
+    pTw = geo.invert_pose(wTp)
+    eye = wTp[:, :3, 3]
+    found = np.zeros((n, len(ids)), dtype=bool)
+    uv_all = np.zeros((n, len(ids), 4, 2))
+    for j in range(len(ids)):
+        facing = (eye - wTm[j, :3, 3]) @ wTm[j, :3, 2] > 0
+        c_p = geo.transform_points(pTw, np.broadcast_to(corners[j], (n, 4, 3)))
+        uv, ok = p_cam.project(c_p.reshape(-1, 3))
+        az = np.arctan2(uv[:, 1] - p_cam.cy, uv[:, 0] - p_cam.cx)
+        for centre, half in sectors:
+            ok &= np.abs(np.angle(np.exp(1j * (az - centre)))) > half
+        uv, ok = uv.reshape(n, 4, 2), cast(NDArray[np.bool_], ok.reshape(n, 4).all(axis=1))
+        side = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).min(axis=1)
+        ok &= facing & (side >= lm.min_side_px)
+        for i in np.flatnonzero(ok):
+            ok[i] = line_of_sight_clear(tunnel, eye[i], corners[j]).all()
+        found[:, j] = ok
+        uv_all[:, j] = uv
+    found &= rng.uniform(size=found.shape) <= lm.detection_rate
+    fi, lj = np.nonzero(found)
+    noisy = uv_all[fi, lj] + rng.normal(0, lm.corner_noise_px, (len(fi), 4, 2))
+    return fi.astype(np.int32), ids[lj].astype(np.int32), noisy.astype(np.float32)
+
+
 def place_checkpoints(cfg: SimulationConfig, tunnel: Tunnel) -> tuple[Array, Array]:
     """(chainages (K,), points (K, A, 3)) of the evaluation markers on the true lining."""
     ck = cfg.checkpoints
@@ -970,6 +1023,7 @@ def simulate(
 
     ids, wTm, corners = place_landmarks(cfg, tunnel, tl)
     lm_f, lm_id, lm_c = observe_landmarks(cfg, tunnel, q_true, wTq, ids, wTm, corners)
+    fm = observe_landmarks_fisheye(cfg, tunnel, p_true, wTp, ids, wTm, corners, sectors)
     ck_s, ck_pts = place_checkpoints(cfg, tunnel)
     ck_f, ck_id, ck_px = observe_checkpoints(cfg, tunnel, p_true, laser_true, wTp, ck_pts, sectors)
 
@@ -1036,6 +1090,11 @@ def simulate(
         checkpoints=(
             CheckpointDetections(ck_f, ck_id, ck_px.astype(np.float64))
             if cfg.checkpoints.detection.enabled
+            else None
+        ),
+        fisheye_markers=(
+            MarkerDetections(fm[0], fm[1], fm[2].astype(np.float64))
+            if cfg.landmarks.measurement_camera
             else None
         ),
     )

@@ -43,7 +43,9 @@ Families (build order; each switched by `solve.graph.<family>.enabled`):
   including the lever arm of a rotation error (not in the calibration stage);
 - landmarks: `GenericProjectionFactorCal3_S2(R(i), l)` per marker corner (undistorted, unit
   focal), the corners initialised by planar PnP on each marker's largest view; `RangeFactor3`
-  between the corners of a marker (sides, diagonals) give the printed size, the metric scale.
+  between the corners of a marker (sides, diagonals) give the printed size, the metric scale;
+- fisheye_markers (off by default): `BearingFactor3D(X(i), l)` per corner the measurement
+  fisheye sees, on the landmark family's corner variables;
 Calibration (`section_bias`, `section_scale`, `fisheye`, `odometry_scale`): variables with
 priors, added before the families (`add_calibration`) and after them
 (`add_odometry_scale_priors`, which holds the odometry scales unless marker sizes give the
@@ -66,7 +68,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ... import geometry as geo
 from ...config import GraphConfig
-from ...records import CycleInfo, FrontendResult, Gravity, LandmarkRays, Odometry
+from ...records import CycleInfo, FrontendResult, Gravity, LandmarkRays, MarkerBearings, Odometry
 from .factors import calibrated_factor, noise, robust, scaled_odometry_factor, smoothness_factor
 
 Array = NDArray[np.float64]
@@ -83,6 +85,7 @@ class GraphInput:
     odometry: dict[str, Odometry]  # "measurement" / "registration"
     gravity: dict[str, Gravity] = field(default_factory=dict)
     landmarks: LandmarkRays | None = None
+    fisheye_markers: MarkerBearings | None = None  # the landmarks in the measurement fisheye
 
 
 @dataclass(frozen=True)
@@ -580,6 +583,31 @@ def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
             )
 
 
+def add_fisheye_markers(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
+    """A native `BearingFactor3D(X(f), corner)` per corner of every marker the measurement
+    fisheye sees in every `every`-th frame (thinned as the landmarks are), for the markers the
+    landmark family placed (the registration camera's views hold their metric position)."""
+    import gtsam
+    from gtsam.symbol_shorthand import X as Xk
+
+    fm = ctx.data.fisheye_markers
+    if fm is None or not len(fm.id):
+        return
+    n = robust(
+        gtsam.noiseModel.Isotropic.Sigma(2, fm.sigma * ctx.sigma("fisheye_markers")), cfg.robust
+    )
+    step = max(1, cfg.fisheye_markers.every // max(1, cfg.frame_stride))
+    use = set(int(i) for i in ctx.frames[::step])
+    for row in np.flatnonzero(np.isin(fm.frame, list(use))):
+        f, mid = int(fm.frame[row]), int(fm.id[row])
+        keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
+        if not all(v.exists(k) for k in keys) or not np.all(np.isfinite(fm.bearings[row])):
+            continue
+        for c in range(4):
+            b = gtsam.Unit3(np.asarray(fm.bearings[row, c], float))
+            g.add("fisheye_markers", gtsam.BearingFactor3D(Xk(f), keys[c], b, n))
+
+
 Builder = Callable[[Factors, Any, Context, GraphConfig], None]
 
 # name (= the `solve.graph` key) -> builder, in build order
@@ -592,6 +620,7 @@ FAMILIES: dict[str, Builder] = {
     "joint_linearity": add_joint_linearity,
     "travel": add_travel,
     "landmarks": add_landmarks,
+    "fisheye_markers": add_fisheye_markers,
 }
 # families of calibration variables (`add_calibration`, `add_odometry_scale_priors`)
 CALIBRATION_FAMILIES = ("section_bias", "section_scale", "fisheye", "odometry_scale")
