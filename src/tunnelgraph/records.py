@@ -505,6 +505,7 @@ class MarkerBearings:
     id: NDArray[np.int64]  # (K,)
     bearings: Array  # (K, 4, 3) unit vectors in P, ArUco order TL, TR, BR, BL
     sigma: float  # corner noise as an angle (rad): px / focal length
+    dcam: Array | None = None  # (K, 4, 3, 4) d bearing / d the fisheye's intrinsics correction
 
 
 @dataclass(frozen=True)

@@ -303,12 +303,13 @@ def fisheye_marker_bearings(survey: Survey) -> MarkerBearings | None:
     if det is None or not len(det) or (Path(survey.root) / "frontend" / "media.yaml").is_file():
         return None
     cam = survey.measurement_camera
-    rays = cam.unproject(np.asarray(det.corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
+    rays, dray = cam.unproject_jacobian(np.asarray(det.corners, float).reshape(-1, 2))
     return MarkerBearings(
         det.frame.astype(np.int64),
         det.id.astype(np.int64),
-        rays,
+        rays.reshape(-1, 4, 3),
         0.5 / float(cam.fx),  # as the registration camera's: ~0.3 px measured, 0.5 px assumed
+        np.moveaxis(dray, 0, -1).reshape(-1, 4, 3, 4),
     )
 
 

@@ -175,3 +175,65 @@ def smoothness_factor(noise, ka: int, kb: int, kc: int):  # type: ignore[no-unty
         return e
 
     return gtsam.CustomFactor(noise, [ka, kb, kc], error)
+
+
+def calibrated_bearing_error(
+    X: Array,
+    point: Array,
+    c: Array,
+    b0: Array,
+    J: Array,
+    want_jacobians: bool = True,
+) -> tuple[Array, list[Array]]:
+    """A fisheye bearing to a point with the fisheye's intrinsics correction c: the measured
+    direction m = normalise(b0 + J c) (b0 through the survey's fisheye, J (3, K) its
+    sensitivity to c), the predicted u = Unit3(R^T (point - t)), e = m.errorVector(u) (2,).
+    Jacobians (right perturbation of the pose [rotation, translation]): d p / d omega = [p]x,
+    d p / d v = -I, d p / d point = R^T (p = R^T (point - t)); d m / d c = (I - m m^T) J / |b0
+    + J c| taken into m's tangent by its basis; then GTSAM's Unit3 Jacobians."""
+    import gtsam
+
+    from ... import geometry as geo
+
+    X = np.asarray(X, float)
+    R, t = X[:3, :3], X[:3, 3]
+    p = R.T @ (np.asarray(point, float) - t)
+    w = np.asarray(b0, float) + np.asarray(J, float) @ np.asarray(c, float)
+    nw = float(np.linalg.norm(w))
+    m = gtsam.Unit3(w / nw)
+    Fm: dict[str, Any] = {"order": "F"}
+    Hu = np.zeros((2, 3), **Fm)
+    u = gtsam.Unit3.FromPoint3(p, Hu)
+    Hm = np.zeros((2, 2), **Fm)
+    He = np.zeros((2, 2), **Fm)
+    e = np.asarray(m.errorVector(u, Hm, He), float).reshape(2)
+    if not want_jacobians:
+        return e, []
+    A = He @ Hu
+    JX = np.hstack([A @ geo.skew(p), -A])
+    Jp = A @ R.T
+    mv = w / nw
+    dm = (np.eye(3) - np.outer(mv, mv)) @ np.asarray(J, float) / nw
+    Jc = Hm @ (np.asarray(m.basis(), float).T @ dm)
+    return e, [JX, Jp, Jc]
+
+
+def calibrated_bearing_factor(  # type: ignore[no-untyped-def]
+    noise, kx: int, kl: int, kc: int, b0: Array, J: Array
+):
+    """`calibrated_bearing_error` as a factor on a camera pose, a point and the fisheye's
+    intrinsics correction (a Vector4)."""
+    import gtsam
+
+    b0_, J_ = np.asarray(b0, float), np.asarray(J, float)
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        X = values.atPose3(kx).matrix()
+        pt = values.atPoint3(kl)
+        c = values.atVector(kc)
+        e, Js = calibrated_bearing_error(X, pt, c, b0_, J_, jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2] = Js
+        return e
+
+    return gtsam.CustomFactor(noise, [kx, kl, kc], error)

@@ -69,7 +69,14 @@ from numpy.typing import ArrayLike, NDArray
 from ... import geometry as geo
 from ...config import GraphConfig
 from ...records import CycleInfo, FrontendResult, Gravity, LandmarkRays, MarkerBearings, Odometry
-from .factors import calibrated_factor, noise, robust, scaled_odometry_factor, smoothness_factor
+from .factors import (
+    calibrated_bearing_factor,
+    calibrated_factor,
+    noise,
+    robust,
+    scaled_odometry_factor,
+    smoothness_factor,
+)
 
 Array = NDArray[np.float64]
 Counts = dict[str, int]
@@ -598,14 +605,23 @@ def add_fisheye_markers(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> N
     )
     step = max(1, cfg.fisheye_markers.every // max(1, cfg.frame_stride))
     use = set(int(i) for i in ctx.frames[::step])
+    # in the calibration stage with the fisheye refined, each bearing moves with its intrinsics
+    # correction (custom factor); the second stage reads bearings the estimate corrected
+    with_c = ctx.calibrating and ctx.fisheye and fm.dcam is not None
     for row in np.flatnonzero(np.isin(fm.frame, list(use))):
         f, mid = int(fm.frame[row]), int(fm.id[row])
         keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
         if not all(v.exists(k) for k in keys) or not np.all(np.isfinite(fm.bearings[row])):
             continue
         for c in range(4):
-            b = gtsam.Unit3(np.asarray(fm.bearings[row, c], float))
-            g.add("fisheye_markers", gtsam.BearingFactor3D(Xk(f), keys[c], b, n))
+            b0 = np.asarray(fm.bearings[row, c], float)
+            if with_c:
+                assert fm.dcam is not None
+                J = np.asarray(fm.dcam[row, c], float)
+                fac = calibrated_bearing_factor(n, Xk(f), keys[c], ctx.keys.fisheye, b0, J)
+            else:
+                fac = gtsam.BearingFactor3D(Xk(f), keys[c], gtsam.Unit3(b0), n)
+            g.add("fisheye_markers", fac)
 
 
 Builder = Callable[[Factors, Any, Context, GraphConfig], None]

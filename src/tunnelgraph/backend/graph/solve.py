@@ -43,6 +43,7 @@ from ...records import (
     FrontendResult,
     LandmarkEstimate,
     LaserPlane,
+    MarkerBearings,
     Odometry,
     Solution,
 )
@@ -875,7 +876,18 @@ def calibrated_input(
     stage2 = cfg
     for f in CALIBRATION_FAMILIES:
         stage2 = stage2.toggled(f, False)
-    return replace(data, res=fixed, odometry=odo), stage2
+    fm = data.fisheye_markers
+    if fm is not None and fm.dcam is not None and any(cal.fisheye):
+        fm = corrected_bearings(fm, cal.fisheye)
+    return replace(data, res=fixed, odometry=odo, fisheye_markers=fm), stage2
+
+
+def corrected_bearings(fm: MarkerBearings, c: ArrayLike) -> MarkerBearings:
+    """The fisheye markers' bearings as the corrected fisheye (intrinsics moved by c) gives
+    them, to first order through their sensitivity: normalise(b + dcam c)."""
+    assert fm.dcam is not None
+    b = fm.bearings + fm.dcam @ np.asarray(c, float)
+    return replace(fm, bearings=b / np.linalg.norm(b, axis=-1, keepdims=True))
 
 
 def calibrated_sections(
