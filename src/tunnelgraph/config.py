@@ -925,11 +925,16 @@ class LandmarksFamily(Family):
 class FisheyeMarkersFamily(Family):
     """The landmarks' corners seen by the measurement fisheye: a bearing factor from the section
     pose X(i) to each corner variable the registration camera's landmark factors hold, so the
-    sections' position along the tunnel is tied to the markers directly (measured, tuning set:
-    without it the registered depth scale rests on the measurement UAV's optical flow over the
-    hand-offs). Off until decided on the tuning set."""
+    sections' position along the tunnel is tied to the markers directly (without it the
+    registered depth scale rests on the measurement UAV's optical flow over the hand-offs). The
+    bearings move with the fisheye's intrinsics correction (a custom factor in the calibration
+    stage, corrected bearings after it). On by default, decided on the tuning sets by a rule
+    written before the runs (mean worst axis falls on both, no seed more than 10 % worse):
+    worst axis 30 m paper config seeds 7-9 32.7 / 54.3 / 44.4 -> 20.8 / 20.9 / 37.2 mm, 8 m
+    protocol 19.8 / 63.2 / 32.0 -> 10.5 / 12.8 / 30.6 mm. Surveys without fisheye detections
+    (rendered frames: no fisheye ArUco detection yet) build none."""
 
-    enabled: bool = Field(False, description="build this family's factors")
+    enabled: bool = Field(True, description="build this family's factors")
     every: int = Field(
         10,
         ge=1,

@@ -640,7 +640,7 @@ MALFORMED = [
         npz_set("fm_corners", lambda a: a[:, :3]), F, "fm_frame", id="fisheye-markers-shape"
     ),
     pytest.param(
-        npz_set("fm_frame", lambda a: _with(a, 0, 301)), F, "fm_frame", id="fisheye-markers-frame"
+        npz_set("fm_frame", lambda a: _with(a, 0, -1)), F, "fm_frame", id="fisheye-markers-frame"
     ),
     pytest.param(
         npz_set("fm_id", lambda a: _with(a, 0, -1)), F, "fm_id", id="fisheye-markers-negative-id"
@@ -691,3 +691,15 @@ def test_the_survey_folder_gets_a_plain_mkdirs_permissions(
     plain = tmp_path / "plain"
     plain.mkdir()
     assert (survey_dir.stat().st_mode & 0o777) == (plain.stat().st_mode & 0o777)
+
+
+def test_fisheye_markers_beyond_the_frames_are_left_out(survey_dir: Path, caplog: Any) -> None:
+    def edit(z: dict[str, np.ndarray]) -> None:
+        z["fm_frame"] = _with(z["fm_frame"], slice(0, 3), 301)
+
+    before = load_survey(survey_dir).fisheye_markers
+    npz_edit(edit)(survey_dir)
+    with caplog.at_level("WARNING"):
+        after = load_survey(survey_dir).fisheye_markers
+    assert before is not None and after is not None and len(after) == len(before) - 3
+    assert "3 fisheye marker detection(s) refer to frames beyond" in caplog.text

@@ -50,7 +50,7 @@ solve:
       axial_sigma_m: 0.02}
     travel: {enabled: false, every: 30, sigma_m: 0.003, points: 300}
     landmarks: {enabled: true, every: 10, size_sigma_m: 0.0005}
-    fisheye_markers: {enabled: false, every: 10}
+    fisheye_markers: {enabled: true, every: 10}
     calibration: {stride: 30, cycles: 5, propagate: true}
     robust:
       loss: huber

@@ -425,8 +425,9 @@ def _check_fisheye_markers(
     src: str, arrays: dict[str, np.ndarray], n: int
 ) -> MarkerDetections | None:
     """The optional measurement-camera landmark detections of frames.npz
-    (`records.MarkerDetections`): all or none of fm_frame (K,) int in 0..n-1, fm_id (K,)
-    int >= 0, fm_corners (K, 4, 2) finite pixels; None when absent."""
+    (`records.MarkerDetections`): all or none of fm_frame (K,) int >= 0, fm_id (K,) int >= 0,
+    fm_corners (K, 4, 2) finite pixels; None when absent. Detections of frames >= n (a survey
+    cut from a longer one) are left out with a warning."""
     if not any(k in arrays for k in FISHEYE_MARKER_ARRAYS):
         return None
     for name in FISHEYE_MARKER_ARRAYS:
@@ -448,11 +449,21 @@ def _check_fisheye_markers(
         )
     if not np.all(np.isfinite(c)):
         raise SurveyFormatError(f"{src}: fm_corners: contains NaN or infinite values")
-    if k and (f.min() < 0 or f.max() >= n):
-        raise SurveyFormatError(f"{src}: fm_frame: frame index out of range 0..{n - 1}")
+    if k and f.min() < 0:
+        raise SurveyFormatError(f"{src}: fm_frame: frame indices must be non-negative")
     if k and i.min() < 0:
         raise SurveyFormatError(f"{src}: fm_id: marker ids must be non-negative")
-    return MarkerDetections(f.astype(np.int32), i.astype(np.int32), c.astype(np.float64))
+    keep = f < n
+    if not keep.all():  # e.g. a survey cut from a longer one: those frames are not in it
+        log.warning(
+            "%s: %d fisheye marker detection(s) refer to frames beyond the survey's %d; left out",
+            src,
+            int(np.count_nonzero(~keep)),
+            n,
+        )
+    return MarkerDetections(
+        f[keep].astype(np.int32), i[keep].astype(np.int32), c[keep].astype(np.float64)
+    )
 
 
 def fisheye_marker_arrays(det: MarkerDetections) -> dict[str, np.ndarray]:
