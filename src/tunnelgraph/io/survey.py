@@ -373,6 +373,25 @@ def _check_frames(
 CHECKPOINT_ARRAYS = ("ck_frame", "ck_id", "ck_px")
 
 
+def _optional_group(
+    src: str, arrays: dict[str, np.ndarray], names: tuple[str, ...], kinds: tuple[str, ...]
+) -> list[np.ndarray] | None:
+    """An optional group of frames.npz arrays that go together: None when none is there, a
+    one-line error naming the missing one or a wrong dtype kind, else the arrays in order."""
+    if not any(k in arrays for k in names):
+        return None
+    for name in names:
+        if name not in arrays:
+            together = ", ".join(names[:-1]) + f" and {names[-1]}"
+            raise SurveyFormatError(f"{src}: {name}: missing array ({together} go together)")
+    for name, kind in zip(names, kinds, strict=True):
+        if arrays[name].dtype.kind not in kind:
+            raise SurveyFormatError(
+                f"{src}: {name}: expected dtype kind '{kind[0]}', got {arrays[name].dtype}"
+            )
+    return [arrays[k] for k in names]
+
+
 def _check_checkpoints(
     src: str, arrays: dict[str, np.ndarray], n: int
 ) -> CheckpointDetections | None:
@@ -381,19 +400,10 @@ def _check_checkpoints(
     pixels; None when absent (surveys of the earlier format, surveys without markers).
     Detections of frames >= n (a survey cut from a longer one) are kept with a warning: no
     frame of this survey matches them, so the evaluation never uses them."""
-    if not any(k in arrays for k in CHECKPOINT_ARRAYS):
+    group = _optional_group(src, arrays, CHECKPOINT_ARRAYS, ("iu", "iu", "f"))
+    if group is None:
         return None
-    for name in CHECKPOINT_ARRAYS:
-        if name not in arrays:
-            raise SurveyFormatError(
-                f"{src}: {name}: missing array (ck_frame, ck_id and ck_px go together)"
-            )
-    f, i, px = (arrays[k] for k in CHECKPOINT_ARRAYS)
-    for name, a, kind in (("ck_frame", f, "iu"), ("ck_id", i, "iu"), ("ck_px", px, "f")):
-        if a.dtype.kind not in kind:
-            raise SurveyFormatError(
-                f"{src}: {name}: expected dtype kind '{kind[0]}', got {a.dtype}"
-            )
+    f, i, px = group
     k = f.shape[0] if f.ndim == 1 else -1
     if k < 0 or i.shape != (k,) or px.shape != (k, 2):
         raise SurveyFormatError(
@@ -428,19 +438,10 @@ def _check_fisheye_markers(
     (`records.MarkerDetections`): all or none of fm_frame (K,) int >= 0, fm_id (K,) int >= 0,
     fm_corners (K, 4, 2) finite pixels; None when absent. Detections of frames >= n (a survey
     cut from a longer one) are left out with a warning."""
-    if not any(k in arrays for k in FISHEYE_MARKER_ARRAYS):
+    group = _optional_group(src, arrays, FISHEYE_MARKER_ARRAYS, ("iu", "iu", "f"))
+    if group is None:
         return None
-    for name in FISHEYE_MARKER_ARRAYS:
-        if name not in arrays:
-            raise SurveyFormatError(
-                f"{src}: {name}: missing array (fm_frame, fm_id and fm_corners go together)"
-            )
-    f, i, c = (arrays[k] for k in FISHEYE_MARKER_ARRAYS)
-    for name, a, kind in (("fm_frame", f, "iu"), ("fm_id", i, "iu"), ("fm_corners", c, "f")):
-        if a.dtype.kind not in kind:
-            raise SurveyFormatError(
-                f"{src}: {name}: expected dtype kind '{kind[0]}', got {a.dtype}"
-            )
+    f, i, c = group
     k = f.shape[0] if f.ndim == 1 else -1
     if k < 0 or i.shape != (k,) or c.shape != (k, 4, 2):
         raise SurveyFormatError(

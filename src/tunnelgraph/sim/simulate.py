@@ -674,27 +674,7 @@ def observe_landmarks(
     draw against `detection_rate` succeeds; corners get Gaussian noise.
     """
     rng = np.random.default_rng([cfg.seed, 3])
-    lm = cfg.landmarks
-    n = wTq.shape[0]
-    qTw = geo.invert_pose(wTq)
-    eye = wTq[:, :3, 3]
-    found = np.zeros((n, len(ids)), dtype=bool)
-    uv_all = np.zeros((n, len(ids), 4, 2))
-    for j in range(len(ids)):
-        facing = (eye - wTm[j, :3, 3]) @ wTm[j, :3, 2] > 0
-        c_q = geo.transform_points(qTw, np.broadcast_to(corners[j], (n, 4, 3)))
-        uv, ok = q_cam.project(c_q.reshape(-1, 3))
-        uv, ok = uv.reshape(n, 4, 2), cast(NDArray[np.bool_], ok.reshape(n, 4).all(axis=1))
-        side = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).min(axis=1)
-        ok &= facing & (side >= lm.min_side_px)
-        for i in np.flatnonzero(ok):
-            ok[i] = line_of_sight_clear(tunnel, eye[i], corners[j]).all()
-        found[:, j] = ok
-        uv_all[:, j] = uv
-    found &= rng.uniform(size=found.shape) <= lm.detection_rate
-    fi, lj = np.nonzero(found)
-    noisy = uv_all[fi, lj] + rng.normal(0, lm.corner_noise_px, (len(fi), 4, 2))
-    return fi.astype(np.int32), ids[lj].astype(np.int32), noisy.astype(np.float32)
+    return _marker_detections(cfg, tunnel, q_cam, wTq, ids, wTm, corners, rng)
 
 
 def observe_landmarks_fisheye(
@@ -708,26 +688,43 @@ def observe_landmarks_fisheye(
     sectors: Array,
 ) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.float32]]:
     """ArUco detections (frame, id, corner pixels (K,4,2)) of the landmarks in the measurement
-    fisheye, by `observe_landmarks`' rules (facing, all corners inside the field of view and
-    the image, shortest side at least `min_side_px`, clear line of sight, `detection_rate`,
-    Gaussian corner noise) plus the UAV's arm sectors, on their own random stream ([seed, 5]);
-    sorted by frame, then id. Empty when `landmarks.measurement_camera` is false."""
-    lm = cfg.landmarks
-    if not lm.measurement_camera or len(ids) == 0:
+    fisheye, by `observe_landmarks`' rules plus the UAV's arm sectors, on their own random
+    stream ([seed, 5]); sorted by frame, then id. Empty when `landmarks.measurement_camera` is
+    false."""
+    if not cfg.landmarks.measurement_camera or len(ids) == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 4, 2), np.float32)
     rng = np.random.default_rng([cfg.seed, 5])
-    n = wTp.shape[0]
-    pTw = geo.invert_pose(wTp)
-    eye = wTp[:, :3, 3]
+    return _marker_detections(cfg, tunnel, p_cam, wTp, ids, wTm, corners, rng, sectors)
+
+
+def _marker_detections(
+    cfg: SimulationConfig,
+    tunnel: Tunnel,
+    cam: PinholeCamera | FisheyeCamera,
+    wTc: Array,
+    ids: NDArray[np.int32],
+    wTm: Array,
+    corners: Array,
+    rng: np.random.Generator,
+    sectors: Array | None = None,
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.float32]]:
+    """The detections of `observe_landmarks` in camera `cam` at poses wTc (F, 4, 4); with
+    `sectors` (S, 2: centre, half-width, rad of image azimuth) corners behind the UAV's arms
+    are not seen. Frame-major order (sorted by frame, then marker)."""
+    lm = cfg.landmarks
+    n = wTc.shape[0]
+    cTw = geo.invert_pose(wTc)
+    eye = wTc[:, :3, 3]
     found = np.zeros((n, len(ids)), dtype=bool)
     uv_all = np.zeros((n, len(ids), 4, 2))
     for j in range(len(ids)):
         facing = (eye - wTm[j, :3, 3]) @ wTm[j, :3, 2] > 0
-        c_p = geo.transform_points(pTw, np.broadcast_to(corners[j], (n, 4, 3)))
-        uv, ok = p_cam.project(c_p.reshape(-1, 3))
-        az = np.arctan2(uv[:, 1] - p_cam.cy, uv[:, 0] - p_cam.cx)
-        for centre, half in sectors:
-            ok &= np.abs(np.angle(np.exp(1j * (az - centre)))) > half
+        c_c = geo.transform_points(cTw, np.broadcast_to(corners[j], (n, 4, 3)))
+        uv, ok = cam.project(c_c.reshape(-1, 3))
+        if sectors is not None:
+            az = np.arctan2(uv[:, 1] - cam.cy, uv[:, 0] - cam.cx)
+            for centre, half in sectors:
+                ok &= np.abs(np.angle(np.exp(1j * (az - centre)))) > half
         uv, ok = uv.reshape(n, 4, 2), cast(NDArray[np.bool_], ok.reshape(n, 4).all(axis=1))
         side = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).min(axis=1)
         ok &= facing & (side >= lm.min_side_px)
