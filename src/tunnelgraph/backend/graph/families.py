@@ -44,8 +44,9 @@ Families (build order; each switched by `solve.graph.<family>.enabled`):
 - landmarks: `GenericProjectionFactorCal3_S2(R(i), l)` per marker corner (undistorted, unit
   focal), the corners initialised by planar PnP on each marker's largest view; `RangeFactor3`
   between the corners of a marker (sides, diagonals) give the printed size, the metric scale;
-- fisheye_markers (off by default): `BearingFactor3D(X(i), l)` per corner the measurement
-  fisheye sees, on the landmark family's corner variables;
+- fisheye_markers: `BearingFactor3D(X(i), l)` per corner the measurement fisheye sees, on
+  the landmark family's corner variables (in the calibration stage a custom factor whose
+  bearing moves with the fisheye's intrinsics correction, `factors.calibrated_bearing_factor`);
 Calibration (`section_bias`, `section_scale`, `fisheye`, `odometry_scale`): variables with
 priors, added before the families (`add_calibration`) and after them
 (`add_odometry_scale_priors`, which holds the odometry scales unless marker sizes give the
@@ -591,9 +592,12 @@ def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
 
 
 def add_fisheye_markers(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
-    """A native `BearingFactor3D(X(f), corner)` per corner of every marker the measurement
-    fisheye sees in every `every`-th frame (thinned as the landmarks are), for the markers the
-    landmark family placed (the registration camera's views hold their metric position)."""
+    """A bearing factor X(f) -> corner per corner of every marker the measurement fisheye sees
+    in every `every`-th frame (thinned as the landmarks are), for the markers the landmark
+    family placed (the registration camera's views hold their metric position): native
+    `BearingFactor3D`, or in the calibration stage with the fisheye refined the custom factor
+    that moves the bearing with the intrinsics correction. The calibration's propagated
+    uncertainty (`propagate.py`) leaves out the bearings' own dependence on it."""
     import gtsam
     from gtsam.symbol_shorthand import X as Xk
 
