@@ -116,12 +116,16 @@ def run(tmp_path_factory) -> NoiseFree:
     out["graph_no_calibration"] = solve_survey(
         cfg_fixed, inputs, "graph", folders["graph_no_calibration"]
     ).metrics
-    held = cfg.solve.graph.toggled("fisheye", False)
-    cfg_held = cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": held})})
-    folders["graph_fisheye_held"] = root.parent / "g1"
-    out["graph_fisheye_held"] = solve_survey(
-        cfg_held, inputs, "graph", folders["graph_fisheye_held"]
-    ).metrics
+    # the registration-depth lever of the ring's scale (the next tests) holds only where nothing
+    # but the registrations places the sections along the tunnel: the fisheye markers off
+    for label, graph in (
+        ("graph_fisheye_held", cfg.solve.graph.toggled("fisheye", False)),
+        ("graph_no_calibration_no_markers", fixed),
+    ):
+        graph = graph.toggled("fisheye_markers", False)
+        c = cfg.model_copy(update={"solve": cfg.solve.model_copy(update={"graph": graph})})
+        folders[label] = root.parent / label
+        out[label] = solve_survey(c, inputs, "graph", folders[label]).metrics
     return NoiseFree(root, inputs, out, folders)
 
 
@@ -249,12 +253,13 @@ def test_graph_recovers_the_truth_tightly(run):
 
 def test_graph_calibration_on_a_short_survey_is_within_its_observability(run):
     """With the calibration families free on this 1.5 m-cycle survey (the fisheye's
-    intrinsics held: the next test) the ring's scale s is estimated from a 1.5 m depth
-    baseline only. A ring scaled by s registers with the camera at s times its true position
-    in Q (projection is invariant to scaling about Q's origin), so each section moves by
-    (s - 1)(q_f - p_f) against the solution with the calibration held. Removing that lever
-    must leave errors no larger than the held solution's largest: the scale estimate is what
-    costs the accuracy, nothing else."""
+    intrinsics held: the next test; the fisheye markers off in both solves, as they tie the
+    sections to the markers and so take away the lever below) the ring's scale s is estimated
+    from a 1.5 m depth baseline only. A ring scaled by s registers with the camera at s times
+    its true position in Q (projection is invariant to scaling about Q's origin), so each
+    section moves by (s - 1)(q_f - p_f) against the solution with the calibration held.
+    Removing that lever must leave errors no larger than the held solution's largest: the
+    scale estimate is what costs the accuracy, nothing else."""
     import yaml
 
     from tunnelgraph.evaluation.metrics import start_frame_rotation
@@ -263,7 +268,7 @@ def test_graph_calibration_on_a_short_survey_is_within_its_observability(run):
     m = run.metrics[label]
     assert np.radians(m["cycle_rotation_error_deg"][1]) <= joint_rotation_sigma_bound(run)
     s = yaml.safe_load((run.folders[label] / "solution.yaml").read_text())["section_scale"]
-    free, held = pose_table(run, label), pose_table(run, "graph_no_calibration")
+    free, held = pose_table(run, label), pose_table(run, "graph_no_calibration_no_markers")
     np.testing.assert_array_equal(free["frame"], held["frame"])
     f = free["frame"].astype(np.int64)
     t = run.inputs.truth
