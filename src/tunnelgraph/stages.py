@@ -45,6 +45,8 @@ if TYPE_CHECKING:
     from .sim.simulate import SimulatedSurvey
 
 log = logging.getLogger(__name__)
+# ArUco sub-pixel corners, either camera: ~0.3 px measured, 0.5 px assumed (the noise model's)
+CORNER_SIGMA_PX = 0.5
 
 
 def simulate_survey(
@@ -275,7 +277,7 @@ def load_solve_input(survey: Survey) -> SolveInput:
         z["lm_id"].astype(np.int64),
         norm,
         float(survey.landmark_size),
-        0.5 / float(cam.fx),  # ArUco sub-pixel corners: ~0.3 px measured, 0.5 px assumed
+        CORNER_SIGMA_PX / float(cam.fx),
     )
     ck = survey.checkpoints
     return SolveInput(
@@ -308,7 +310,7 @@ def fisheye_marker_bearings(survey: Survey) -> MarkerBearings | None:
         det.frame.astype(np.int64),
         det.id.astype(np.int64),
         rays.reshape(-1, 4, 3),
-        0.5 / float(cam.fx),  # as the registration camera's: ~0.3 px measured, 0.5 px assumed
+        CORNER_SIGMA_PX / float(cam.fx),
         np.moveaxis(dray, 0, -1).reshape(-1, 4, 3, 4),
     )
 

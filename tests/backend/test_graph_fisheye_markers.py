@@ -94,7 +94,7 @@ def test_the_bearings_are_read_from_pixel_surveys_only(tmp_path) -> None:
     # the image circle's edge may land just outside it)
     back, _ = survey.measurement_camera.project(got.bearings.reshape(-1, 3))
     assert np.abs(back - det.corners.reshape(-1, 2)).max() < 1e-6
-    assert got.sigma == 0.5 / survey.measurement_camera.fx
+    assert got.sigma == 0.5 / survey.measurement_camera.fx  # CORNER_SIGMA_PX
     (root / "frontend").mkdir()
     (root / "frontend" / "media.yaml").write_text("source: media\n")
     assert fisheye_marker_bearings(survey) is None
