@@ -869,6 +869,20 @@ class FisheyeFamily(Family):
         return (self.sigma_focal, p, p, self.sigma_k1)
 
 
+class RegistrationFocalFamily(Family):
+    """The registration camera's focal length refined with the survey (calibration): a focal
+    error e scales every depth it measures by 1 / (1 + e) (the ring's registered distance and
+    the markers' alike, so the survey's length along the tunnel); observable where the
+    measurement fisheye measures the same markers (`fisheye_markers`). The prior is the
+    accuracy of the camera's own calibration (what `tunnelgraph calibrate camera` reports;
+    a factory calibration is good to ~0.5 %)."""
+
+    enabled: bool = Field(False, description="build this family's factors")
+    sigma: Pos = Field(
+        0.005, description="prior sigma of the relative focal length (fx and fy together)"
+    )
+
+
 class OdometryScaleFamily(Family):
     """Each UAV's optical-flow (odometry translation) scale."""
 
@@ -1096,6 +1110,7 @@ class GraphConfig(Model):
     section_bias: SectionBiasFamily = Field(default_factory=SectionBiasFamily)
     section_scale: SectionScaleFamily = Field(default_factory=SectionScaleFamily)
     fisheye: FisheyeFamily = Field(default_factory=FisheyeFamily)
+    registration_focal: RegistrationFocalFamily = Field(default_factory=RegistrationFocalFamily)
     odometry_scale: OdometryScaleFamily = Field(default_factory=OdometryScaleFamily)
     joint_linearity: JointLinearityFamily = Field(default_factory=JointLinearityFamily)
     travel: TravelFamily = Field(default_factory=TravelFamily)
@@ -1180,11 +1195,12 @@ class GraphConfig(Model):
     @property
     def calibrating(self) -> bool:
         """Whether any calibration family (section bias, section scale, fisheye intrinsics,
-        odometry scale) is on."""
+        registration focal length, odometry scale) is on."""
         return (
             self.section_bias.enabled
             or self.section_scale.enabled
             or self.fisheye.enabled
+            or self.registration_focal.enabled
             or self.odometry_scale.enabled
         )
 

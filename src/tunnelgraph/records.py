@@ -621,12 +621,15 @@ class Calibration:
     fisheye: the correction dc of the measurement fisheye's intrinsics
     (`cameras.FISHEYE_PARAMETERS`: relative focal, cx px, cy px, k1), the survey's model plus
     dc being the estimate (`cameras.fisheye_with`).
+    registration_focal: the registration camera's relative focal correction e (its focal
+    length is the survey's times 1 + e): it saw every depth 1 / (1 + e) times the true one.
     """
 
     section_bias: Array = field(default_factory=lambda: np.eye(4))
     section_scale: float = 1.0
     odometry_scale: dict[str, float] = field(default_factory=dict)
     fisheye: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    registration_focal: float = 0.0
 
     @property
     def sections_unchanged(self) -> bool:
@@ -653,6 +656,7 @@ class Calibration:
             "fisheye_correction": dict(
                 zip(FISHEYE_KEYS, (float(x) for x in self.fisheye), strict=True)
             ),
+            "registration_focal_rel": float(self.registration_focal),
         }
 
     @classmethod
@@ -670,11 +674,15 @@ class Calibration:
         fish = tuple(float(fc.get(n, 0.0)) for n in FISHEYE_KEYS)
         if not all(np.isfinite(fish)):
             raise TunnelgraphError("fisheye_correction: expected finite numbers")
+        e = d.get("registration_focal_rel", 0.0)
+        if isinstance(e, bool) or not isinstance(e, int | float) or not np.isfinite(e):
+            raise TunnelgraphError(f"registration_focal_rel: expected a finite number, got {e!r}")
         return cls(
             B,
             float(d.get("section_scale", 1.0)),
             {str(u): float(v) for u, v in k.items()},
             cast(tuple[float, float, float, float], fish),
+            float(e),
         )
 
 

@@ -97,29 +97,77 @@ def calibrated_registration_error(
     return e, J
 
 
+def focal_sensitivity(qTp: Array) -> Array:
+    """(..., 6) the registrations' (..., 4, 4) first-order move per unit relative focal
+    correction e of the registration camera. A pinhole whose focal length is 1 + e times the
+    assumed one images a point (x, y, z) exactly as the assumed camera images (x, y, z /
+    (1 + e)): the registration saw the ring's depth 1 / (1 + e) times the true one (the ring
+    nearly faces the camera, so its shape is kept), and the corrected pose moves the
+    translation by (0, 0, e t_z) in the camera frame Q, i.e. qTp Exp([0, R^T e_z t_z e])."""
+    qTp = np.asarray(qTp, float)
+    out = np.zeros(qTp.shape[:-2] + (6,))
+    out[..., 3:] = qTp[..., 2, :3] * qTp[..., 2, 3][..., None]  # R^T e_z = R's third row
+    return out
+
+
 def calibrated_factor(  # type: ignore[no-untyped-def]
-    noise, kR: int, kX: int, kB: int, kS: int, qTp: Array, kC: int | None = None, S=None
+    noise,
+    kR: int,
+    kX: int,
+    kB: int,
+    kS: int,
+    qTp: Array,
+    kC: int | None = None,
+    S=None,
+    kF: int | None = None,
 ):
     """The registration with the section's calibration (B, s) and, with `kC`, the fisheye's
-    intrinsics correction c (a VectorK) moving it by its sensitivity S (6, K)."""
+    intrinsics correction c (a VectorK) moving it by its sensitivity S (6, K); with `kF`, the
+    registration camera's focal (a Cal3f, f = 1 + e) moving it by `focal_sensitivity` e. Both
+    corrections enter one Exp: qTp Exp(S c + S_f e)."""
     import gtsam
 
-    keys = [kR, kX, kB, kS] + ([] if kC is None else [kC])
-    Sm = None if kC is None else np.asarray(S, float)
+    keys = [kR, kX, kB, kS] + ([] if kC is None else [kC]) + ([] if kF is None else [kF])
+    cols = [] if kC is None else [np.asarray(S, float)]
+    if kF is not None:
+        cols.append(focal_sensitivity(qTp).reshape(6, 1))
+    Sm = np.hstack(cols) if cols else None
+    nc = 0 if kC is None else Sm.shape[1] - (kF is not None)  # type: ignore[union-attr]
 
     def error(this, values, jacobians):  # type: ignore[no-untyped-def]
         R = values.atPose3(kR).matrix()
         X = values.atPose3(kX).matrix()
         B = values.atPose3(kB).matrix()
         s = float(values.atVector(kS)[0])
-        c = None if kC is None else values.atVector(kC)
+        parts = [] if kC is None else [values.atVector(kC)]
+        if kF is not None:
+            parts.append(np.array([values.atCal3f(kF).fx() - 1.0]))
+        c = np.concatenate(parts) if parts else None
         e, J = calibrated_registration_error(qTp, R, X, B, s, jacobians is not None, Sm, c)
         if jacobians is not None:
-            for j, Jj in enumerate(J):
+            for j, Jj in enumerate(J[:4]):
                 jacobians[j] = Jj
+            if c is not None:
+                if kC is not None:
+                    jacobians[4] = np.ascontiguousarray(J[4][:, :nc])
+                if kF is not None:
+                    jacobians[len(keys) - 1] = np.ascontiguousarray(J[4][:, nc:])
         return e
 
     return gtsam.CustomFactor(noise, keys, error)
+
+
+def focal_prior_factor(noise, kF: int):  # type: ignore[no-untyped-def]
+    """The registration camera's focal (a Cal3f, in units of the survey's focal) held to 1 by
+    `noise` (GTSAM has no prior factor for Cal3f in Python): e = f - 1, d e / d f = 1."""
+    import gtsam
+
+    def error(this, values, jacobians):  # type: ignore[no-untyped-def]
+        if jacobians is not None:
+            jacobians[0] = np.ones((1, 1))
+        return np.array([values.atCal3f(kF).fx() - 1.0])
+
+    return gtsam.CustomFactor(noise, [kF], error)
 
 
 def scaled_odometry_factor(noise, ka: int, kb: int, kk: int, T: Array):  # type: ignore[no-untyped-def]

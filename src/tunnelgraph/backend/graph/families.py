@@ -73,6 +73,7 @@ from ...records import CycleInfo, FrontendResult, Gravity, LandmarkRays, MarkerB
 from .factors import (
     calibrated_bearing_factor,
     calibrated_factor,
+    focal_prior_factor,
     noise,
     robust,
     scaled_odometry_factor,
@@ -104,6 +105,7 @@ class Keys:
     scale: int
     odometry_scale: dict[str, int]  # "measurement" / "registration"
     fisheye: int  # Vector4: the fisheye's intrinsics correction (cameras.FISHEYE_PARAMETERS)
+    registration_focal: int  # Cal3f: the registration camera's focal, the survey's = 1
 
     @staticmethod
     def make() -> Keys:
@@ -114,6 +116,7 @@ class Keys:
             gtsam.symbol("s", 0),
             {"measurement": gtsam.symbol("k", 0), "registration": gtsam.symbol("k", 1)},
             gtsam.symbol("c", 0),
+            gtsam.symbol("f", 0),
         )
 
 
@@ -131,6 +134,7 @@ class Context:
     keys: Keys
     scales: dict[str, float] = field(default_factory=dict)  # sigma multiplier per factor kind
     fisheye: bool = False  # the fisheye's intrinsics are refined (`fisheye_on`)
+    registration_focal: bool = False  # the registration camera's focal length is refined
 
     def in_cycle(self, c: CycleInfo) -> NDArray[np.int64]:
         """The solved frames of cycle c."""
@@ -339,6 +343,10 @@ def add_calibration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     g.add("calibration_prior", gtsam.PriorFactorVector(k.fisheye, np.zeros(4), n_c))
     for kk in k.odometry_scale.values():
         v.insert(kk, np.array([1.0]))
+    if ctx.registration_focal:
+        v.insert(k.registration_focal, gtsam.Cal3f(1.0, 0.0, 0.0))
+        nf = gtsam.noiseModel.Isotropic.Sigma(1, cfg.registration_focal.sigma)
+        g.add("calibration_prior", focal_prior_factor(nf, k.registration_focal))
 
 
 def fisheye_on(data: GraphInput, cfg: GraphConfig) -> bool:
@@ -382,7 +390,8 @@ def add_registration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None
             k = ctx.keys
             S = None if res.qTp_dcam is None else res.qTp_dcam[i]
             kc = k.fisheye if ctx.fisheye and S is not None and np.all(np.isfinite(S)) else None
-            f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S)
+            kf = k.registration_focal if ctx.registration_focal else None
+            f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S, kf)
         else:
             f = gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n)
         g.add("registration", f)
@@ -579,6 +588,7 @@ def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
         for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)):
             d = lm.size_m * (np.sqrt(2.0) if (a + b) % 2 == 0 else 1.0)
             g.add("landmark_sizes", gtsam.RangeFactor3(keys[a], keys[b], float(d), ns))
+    kf = ctx.keys.registration_focal
     for row in rows:
         f, mid = int(lm.frame[row]), int(lm.id[row])
         if mid not in placed:
@@ -586,9 +596,12 @@ def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
         keys = [gtsam.symbol("l", 4 * mid + c) for c in range(4)]
         for c in range(4):
             uv = lm.corners[row, c].astype(float)
-            g.add(
-                "landmark_corners", gtsam.GenericProjectionFactorCal3_S2(uv, n, Rk(f), keys[c], K)
-            )
+            fc: Any
+            if ctx.registration_focal:  # the focal a variable: GTSAM's own SfM factor
+                fc = gtsam.GeneralSFMFactor2Cal3f(uv, n, Rk(f), keys[c], kf)
+            else:
+                fc = gtsam.GenericProjectionFactorCal3_S2(uv, n, Rk(f), keys[c], K)
+            g.add("landmark_corners", fc)
 
 
 def add_fisheye_markers(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
@@ -643,7 +656,13 @@ FAMILIES: dict[str, Builder] = {
     "fisheye_markers": add_fisheye_markers,
 }
 # families of calibration variables (`add_calibration`, `add_odometry_scale_priors`)
-CALIBRATION_FAMILIES = ("section_bias", "section_scale", "fisheye", "odometry_scale")
+CALIBRATION_FAMILIES = (
+    "section_bias",
+    "section_scale",
+    "fisheye",
+    "registration_focal",
+    "odometry_scale",
+)
 
 
 def ablation_switches() -> tuple[str, ...]:

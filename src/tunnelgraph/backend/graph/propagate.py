@@ -42,12 +42,15 @@ log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 
-def calibration_layout(units: list[str]) -> dict[str, slice]:
+def calibration_layout(units: list[str], n: int | None = None) -> dict[str, slice]:
     """Where each calibration block lies in the calibration's tangent vector (the order of
-    `calibration_keys`): B (6), s (1), the fisheye correction c (4), then one odometry scale
-    per UAV of `units` (sorted), keyed `odometry_scale_<uav>`."""
+    `calibration_keys`): B (6), s (1), the fisheye correction c (4), one odometry scale per
+    UAV of `units` (sorted), keyed `odometry_scale_<uav>`, then, when the vector's length `n`
+    has one more entry, the registration camera's relative focal (refined)."""
     dims = [("section_bias", 6), ("section_scale", 1), ("fisheye", 4)]
     dims += [(f"odometry_scale_{u}", 1) for u in sorted(units)]
+    if n is not None and n > 11 + len(units):
+        dims.append(("registration_focal", 1))
     out, start = {}, 0
     for name, n in dims:
         out[name] = slice(start, start + n)
@@ -59,13 +62,14 @@ def calibration_keys(b: Built) -> list[int]:
     """The calibration variables of a calibrating graph, in tangent order: B, s, c (the
     fisheye's intrinsics), k (by UAV)."""
     k = b.ctx.keys
-    return [k.bias, k.scale, k.fisheye] + [k.odometry_scale[u] for u in sorted(k.odometry_scale)]
+    keys = [k.bias, k.scale, k.fisheye] + [k.odometry_scale[u] for u in sorted(k.odometry_scale)]
+    return keys + ([k.registration_focal] if b.ctx.registration_focal else [])
 
 
 def calibration_covariance(b: Built, o: Optimized) -> Array:
-    """(6 + 1 + 4 + U, 6 + 1 + 4 + U) joint marginal covariance of the calibration at the
-    calibration stage's solution: B (right perturbation [rotation rad, translation m]), s, c,
-    each UAV's k (sorted by UAV)."""
+    """(N, N) joint marginal covariance of the calibration at the calibration stage's
+    solution: B (right perturbation [rotation rad, translation m]), s, c, each UAV's k (sorted
+    by UAV), the registration camera's relative focal when refined (N = 6 + 1 + 4 + U + 1)."""
     import gtsam
 
     keys = calibration_keys(b)
@@ -74,7 +78,9 @@ def calibration_covariance(b: Built, o: Optimized) -> Array:
     for key in keys:
         kv.append(key)
     joint = marg.jointMarginalCovariance(kv)
-    blocks = list(calibration_layout(list(b.ctx.keys.odometry_scale)).values())
+    units = list(b.ctx.keys.odometry_scale)
+    n = 11 + len(units) + int(b.ctx.registration_focal)
+    blocks = list(calibration_layout(units, n).values())
     cov = np.zeros((blocks[-1].stop, blocks[-1].stop))
     for ka, sa in zip(keys, blocks, strict=True):
         for kc, sc in zip(keys, blocks, strict=True):
@@ -86,14 +92,17 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
     """The calibration moved by tangent vector d (`calibration_covariance`'s order)."""
     import gtsam
 
-    at = calibration_layout(list(cal.odometry_scale))
     d = np.asarray(d, float)
+    at = calibration_layout(list(cal.odometry_scale), len(d))
     B = gtsam.Pose3(cal.section_bias).retract(d[at["section_bias"]]).matrix()
     odo = {u: k + float(d[at[f"odometry_scale_{u}"]][0]) for u, k in cal.odometry_scale.items()}
     c = np.asarray(cal.fisheye, float) + d[at["fisheye"]]
     fish = (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
     s = cal.section_scale + float(d[at["section_scale"]][0])
-    return Calibration(np.ascontiguousarray(B), s, odo, fish)
+    e = cal.registration_focal
+    if "registration_focal" in at:
+        e += float(d[at["registration_focal"]][0])
+    return Calibration(np.ascontiguousarray(B), s, odo, fish, e)
 
 
 MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")
@@ -104,21 +113,32 @@ class _Mover:
     calibration would have built it (`linear`): the factors that do not read the calibration
     are linearised once; each registration factor's measurement is recalibrated, each odometry
     factor's translation rescaled (a composed relative motion's translation scales with every
-    step's), every factor keeping its noise model (the odometry covariance's 1/k scaling, a
+    step's), with `focal` (the registration camera's focal refined) each marker corner view
+    rescaled, every factor keeping its noise model (the odometry covariance's 1/k scaling, a
     fraction of a percent, is left); the travel directions, which read the sections, are
     rebuilt from the recalibrated input (`cfg` the whole graph config)."""
 
     def __init__(
-        self, b: Built, data: GraphInput, cal0: Calibration, cfg: GraphConfig, x_hat: Any
+        self,
+        b: Built,
+        data: GraphInput,
+        cal0: Calibration,
+        cfg: GraphConfig,
+        x_hat: Any,
+        focal: bool = False,
     ) -> None:
         import gtsam
 
         self.b, self.data, self.cal0, self.cfg, self.x_hat = b, data, cal0, cfg, x_hat
         fixed = gtsam.NonlinearFactorGraph()
         self.moved: list[tuple[str, int, int, int, Array, Any]] = []
+        self.corners: list[tuple[int, int, Array, Any]] = []
         for i, kind in enumerate(b.kinds):
             f = b.graph.at(i)
-            if kind not in MOVED:
+            if kind == "landmark_corners" and focal:
+                ka, kb = f.keys()
+                self.corners.append((ka, kb, np.asarray(f.measured(), float), f.noiseModel()))
+            elif kind not in MOVED:
                 fixed.add(f)
             elif kind != "travel":
                 ka, kb = f.keys()
@@ -134,7 +154,12 @@ class _Mover:
 
         res = self.data.res
         qTp = apply_calibration(
-            res.qTp, cal.section_bias, cal.section_scale, res.qTp_dcam, cal.fisheye
+            res.qTp,
+            cal.section_bias,
+            cal.section_scale,
+            res.qTp_dcam,
+            cal.fisheye,
+            cal.registration_focal,
         )
         k0 = self.cal0.odometry_scale
         ratio = {f"odometry_{u}": k0[u] / cal.odometry_scale.get(u, 1.0) for u in k0}
@@ -146,6 +171,10 @@ class _Mover:
                 z = z.copy()
                 z[:3, 3] *= ratio[kind]
             graph.add(gtsam.BetweenFactorPose3(ka, kb, gtsam.Pose3(z), n))
+        K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+        rf = (1.0 + self.cal0.registration_focal) / (1.0 + cal.registration_focal)
+        for ka, kb, uv, n in self.corners:
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv * rf, n, ka, kb, K))
         if self.cfg.travel.enabled:
             data_j, stage2 = calibrated_input(self.data, cal, self.cfg)
             fresh = Factors()
@@ -178,7 +207,8 @@ def propagated_covariances(
     poses = [x_hat.atPose3(Xk(int(i))) for i in frames]
     add = np.zeros((len(frames), 6, 6))
     used = 0
-    mover = _Mover(b, data, cal, cfg, x_hat)
+    focal = cal_cov.shape[0] > 11 + len(cal.odometry_scale)
+    mover = _Mover(b, data, cal, cfg, x_hat, focal)
     for j in np.flatnonzero(w > 0):
         d = np.sqrt(w[j]) * U[:, j]
         step = mover.linear(perturbed(cal, d)).optimize(mover.ordering)

@@ -42,12 +42,14 @@ from ...records import (
     CycleInfo,
     FrontendResult,
     LandmarkEstimate,
+    LandmarkRays,
     LaserPlane,
     MarkerBearings,
     Odometry,
     Solution,
 )
 from ..sequential import chain, compose, unadjusted_joints
+from .factors import focal_sensitivity
 from .families import (
     CALIBRATION_FAMILIES,
     FAMILIES,
@@ -154,8 +156,9 @@ def build(
     X0, R0 = initial_values(res, cycles, frames, compose(rel))
     keys = Keys.make()
     fish = fisheye_on(data, cfg)
+    focal = cfg.calibrating and cfg.registration_focal.enabled
     ctx = Context(
-        data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}), fish
+        data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}), fish, focal
     )
     g = Factors()
     v = gtsam.Values()
@@ -507,11 +510,13 @@ def calibration_of(b: Built, o: Optimized) -> Calibration:
     if not b.ctx.calibrating:
         return Calibration(np.eye(4), 1.0, {u: 1.0 for u in k.odometry_scale})
     fish = o.result.atVector(k.fisheye) if b.ctx.fisheye else np.zeros(4)
+    focal = o.result.atCal3f(k.registration_focal).fx() - 1.0 if b.ctx.registration_focal else 0.0
     return Calibration(
         np.ascontiguousarray(o.result.atPose3(k.bias).matrix()),
         float(o.result.atVector(k.scale)[0]),
         {u: float(o.result.atVector(kk)[0]) for u, kk in k.odometry_scale.items()},
         (float(fish[0]), float(fish[1]), float(fish[2]), float(fish[3])),
+        float(focal),
     )
 
 
@@ -689,6 +694,8 @@ def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
     if cfg.fisheye.enabled and any(cal.fisheye):
         for name, d, sig in zip(FISHEYE_KEYS, cal.fisheye, cfg.fisheye.sigmas(), strict=True):
             out[f"fisheye_{name}"] = d / sig
+    if cfg.registration_focal.enabled:
+        out["registration_focal"] = cal.registration_focal / cfg.registration_focal.sigma
     for name, pull in out.items():
         if abs(pull) > 3.0:
             log.warning(
@@ -823,26 +830,40 @@ def calibration_sigma(cov: Array, units: list[str]) -> dict[str, object]:
     from .propagate import calibration_layout
 
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    at = calibration_layout(units)
+    at = calibration_layout(units, len(sd))
     bias, fish = sd[at["section_bias"]], sd[at["fisheye"]]
-    return {
+    out: dict[str, object] = {
         "section_bias_rotation_deg": [float(x) for x in np.degrees(bias[:3])],
         "section_bias_translation_m": [float(x) for x in bias[3:]],
         "section_scale": float(sd[at["section_scale"]][0]),
         "fisheye_correction": dict(zip(FISHEYE_KEYS, (float(x) for x in fish), strict=True)),
         "odometry_scale": {u: float(sd[at[f"odometry_scale_{u}"]][0]) for u in units},
     }
+    if "registration_focal" in at:
+        out["registration_focal_rel"] = float(sd[at["registration_focal"]][0])
+    return out
 
 
 def apply_calibration(
-    qTp: Array, B: Array, s: float, S: Array | None = None, c: ArrayLike | None = None
+    qTp: Array,
+    B: Array,
+    s: float,
+    S: Array | None = None,
+    c: ArrayLike | None = None,
+    focal: float = 0.0,
 ) -> Array:
-    """Registrations (F, 4, 4) corrected for the calibration: R^-1 X = S_s^-1(qTp Exp(S c))
-    B^-1, with S (F, 6, K) each registration's sensitivity to the fisheye's intrinsics and c
-    their correction (frames whose S is not finite are left uncorrected by it)."""
+    """Registrations (F, 4, 4) corrected for the calibration: R^-1 X = S_s^-1(qTp Exp(S c +
+    S_f e)) B^-1, with S (F, 6, K) each registration's sensitivity to the fisheye's intrinsics
+    and c their correction (frames whose S is not finite are left uncorrected by it), S_f its
+    sensitivity to the registration camera's relative focal correction e = `focal`
+    (`factors.focal_sensitivity`)."""
     out = np.array(qTp, float, copy=True)
+    xi = np.zeros(out.shape[:-2] + (6,))
     if S is not None and c is not None and np.any(np.asarray(c) != 0):
-        xi = np.nan_to_num(np.asarray(S, float) @ np.asarray(c, float))  # (F, 6)
+        xi += np.nan_to_num(np.asarray(S, float) @ np.asarray(c, float))  # (F, 6)
+    if focal:
+        xi += np.nan_to_num(focal * focal_sensitivity(out))
+    if np.any(xi != 0):
         out = out @ exp_se3(xi)
     out[..., :3, 3] /= s
     return out @ geo.invert_pose(B)
@@ -870,7 +891,14 @@ def calibrated_input(
     section bias and scale, each UAV's odometry by its scale, and the config without the
     calibration families."""
     res = data.res
-    qTp = apply_calibration(res.qTp, cal.section_bias, cal.section_scale, res.qTp_dcam, cal.fisheye)
+    qTp = apply_calibration(
+        res.qTp,
+        cal.section_bias,
+        cal.section_scale,
+        res.qTp_dcam,
+        cal.fisheye,
+        cal.registration_focal,
+    )
     fixed = calibrated_sections(replace(res, qTp=qTp), cal)
     odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = cfg
@@ -879,7 +907,16 @@ def calibrated_input(
     fm = data.fisheye_markers
     if fm is not None and fm.dcam is not None and any(cal.fisheye):
         fm = corrected_bearings(fm, cal.fisheye)
-    return replace(data, res=fixed, odometry=odo, fisheye_markers=fm), stage2
+    lm = data.landmarks
+    if lm is not None and cal.registration_focal:
+        lm = corrected_corners(lm, cal.registration_focal)
+    return replace(data, res=fixed, odometry=odo, fisheye_markers=fm, landmarks=lm), stage2
+
+
+def corrected_corners(lm: LandmarkRays, focal: float) -> LandmarkRays:
+    """The registration camera's marker corners (normalised image coordinates) as the camera
+    with its focal corrected by 1 + `focal` gives them: divided by 1 + focal."""
+    return replace(lm, corners=(lm.corners / (1.0 + focal)).astype(lm.corners.dtype))
 
 
 def corrected_bearings(fm: MarkerBearings, c: ArrayLike) -> MarkerBearings:
