@@ -875,9 +875,10 @@ class RegistrationFocalFamily(Family):
     the markers' alike, so the survey's length along the tunnel); observable where the
     measurement fisheye measures the same markers (`fisheye_markers`). The prior is the
     accuracy of the camera's own calibration (what `tunnelgraph calibrate camera` reports;
-    a factory calibration is good to ~0.5 %)."""
+    a factory calibration is good to ~0.5 %). On by default since session 33, decided on the
+    tuning sets: worst axis 30 m paper config 20.8 / 20.9 / 37.2 -> 14.3 / 18.2 / 16.5 mm, 8 m
+    straight protocol 10.5 / 12.8 / 30.6 -> 9.3 / 5.0 / 16.2 mm."""
 
-    enabled: bool = Field(False, description="build this family's factors")
     sigma: Pos = Field(
         0.005, description="prior sigma of the relative focal length (fx and fy together)"
     )

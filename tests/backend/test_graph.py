@@ -238,6 +238,7 @@ def test_section_scale_is_recovered_from_the_registration_uavs_motion():
             section_bias={"enabled": False},
             odometry_scale={"enabled": False},
             fisheye={"enabled": False},
+            registration_focal={"enabled": False},
         )
         sol = solve_graph(GraphInput(scaled, cycles, np.zeros(20, bool), od), s)
         d = geo.invert_pose(wTp[sol.frames]) @ sol.poses

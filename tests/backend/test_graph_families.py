@@ -19,6 +19,7 @@ NATIVE_ONLY = dict(
     section_scale={"enabled": False},
     odometry_scale={"enabled": False},
     fisheye={"enabled": False},
+    registration_focal={"enabled": False},
     marginals=False,
 )
 

@@ -23,6 +23,7 @@ GRAPH = {
     "section_bias": {"enabled": True},
     "section_scale": {"enabled": True},
     "odometry_scale": {"enabled": False},
+    "registration_focal": {"enabled": False},
     "fisheye": {
         "enabled": True,
         "sigma_focal": 0.005,

@@ -20,6 +20,7 @@ NO_CALIBRATION = {
     "section_scale": {"enabled": False},
     "odometry_scale": {"enabled": False},
     "fisheye": {"enabled": False},
+    "registration_focal": {"enabled": False},
     "marginals": False,
 }
 OUTLIERS = (3, 6, 13, 16)  # 4 of 20 registrations (neither the gauge nor a joint frame)

@@ -26,6 +26,7 @@ GRAPH = {
     "section_bias": {"enabled": False},
     "odometry_scale": {"enabled": False},
     "fisheye": {"enabled": False},
+    "registration_focal": {"enabled": False},
     "noise": {"self_check": False},
     "robust": {"loss": "none"},  # Gaussian noise: least squares is the estimator
 }

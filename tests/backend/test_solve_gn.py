@@ -26,6 +26,7 @@ NATIVE = {
     "section_scale": {"enabled": False},
     "odometry_scale": {"enabled": False},
     "fisheye": {"enabled": False},
+    "registration_focal": {"enabled": False},
     "noise": {"self_check": False},
 }
 SIG_ROT, SIG_T = 2e-3, 3e-3  # registration noise (rad, m)

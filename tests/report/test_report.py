@@ -372,3 +372,15 @@ def test_the_calibration_section_shows_the_fisheye_correction_when_there_is_one(
     assert rows["fisheye k1 correction"] == "+0.00100"
     held = calibration_section("graph", Calibration(np.eye(4), 0.99, {}), {})
     assert not any(r[0].startswith("fisheye") for r in held.tables[0][1])
+
+
+def test_the_calibration_section_shows_the_registration_focal_when_refined():
+    from tunnelgraph.records import Calibration
+    from tunnelgraph.report.sections import calibration_section
+
+    name = "registration camera focal length correction (%)"
+    cal = Calibration(np.eye(4), 1.0, {}, (0.0, 0.0, 0.0, 0.0), -0.0012)
+    rows = {r[0]: r[1] for r in calibration_section("graph", cal, {}).tables[0][1]}
+    assert rows[name] == "-0.120"
+    held = calibration_section("graph", Calibration(np.eye(4), 1.0, {}), {})
+    assert name not in {r[0] for r in held.tables[0][1]}

@@ -257,6 +257,9 @@ def calibration_section(name: str, cal: Calibration | None, pulls: object) -> Se
                 ["fisheye principal point correction (px)", _vec([f["cx_px"], f["cy_px"]], 2)],
                 ["fisheye k1 correction", f"{f['k1']:+.5f}"],
             ]
+        if c["registration_focal_rel"]:
+            e = c["registration_focal_rel"]
+            rows.append(["registration camera focal length correction (%)", f"{100 * e:+.3f}"])
         tables.append((["estimate", "value"], rows))
     if isinstance(pulls, dict) and pulls:
         tables.append((["parameter", "pull (prior σ)", "flag"], pull_rows(pulls)))
