@@ -149,7 +149,10 @@ def test_gnc_on_the_clean_sample_survey_is_close_to_huber(sample_measured):
         {"loss": "gnc", "gnc": {"calibration_loss": "huber"}},
         {"loss": "none"},
     ):
-        g = GraphConfig(robust=rob, marginals=False)
+        # the registration camera's focal held: on this sample's 1.5 m cycles it is weakly
+        # observed (stage σ 0.31 %) and lands 3 prior σ off (+1.5 % against a drawn -0.08 %),
+        # which moves the Huber solve itself; this test is about GNC against Huber
+        g = GraphConfig(robust=rob, marginals=False, registration_focal={"enabled": False})
         sol, _, _ = solve("graph", inputs.data, None, g, inputs.survey.fps)
         poses[rob["loss"]] = sol.poses
 
