@@ -11,6 +11,7 @@ from test_sequential import result, ring
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.backend.graph import GraphInput
+from tunnelgraph.config import GraphConfig
 from tunnelgraph.records import CycleInfo, LandmarkRays, MarkerBearings, Odometry
 
 
@@ -101,3 +102,22 @@ def constructed_survey(truth: Truth, radius: float | None = None):
         result(qTp, ring()), cycles, np.zeros(F, bool), odo, landmarks=lm, fisheye_markers=fm
     )
     return wTp, data
+
+
+def constructed_config(**families) -> GraphConfig:
+    """The graph config for a constructed survey: every frame in the calibration stage and
+    every marker view used, least squares, and the parts it cannot feed switched off: the
+    travel directions (its ring is one constant shape in P, not a lining the section moves
+    along), the noise-model estimation and self-check (noise-free residuals), the marginals
+    and the calibration's propagation (unless `families` asks for them); `families`: more
+    `GraphConfig` fields."""
+    base = {
+        "travel": {"enabled": False},
+        "landmarks": {"every": 1},
+        "fisheye_markers": {"every": 1},
+        "calibration": {"stride": 1, "propagate": False},
+        "robust": {"loss": "none"},
+        "noise": {"estimate": False, "self_check": False},
+        "marginals": "none",
+    }
+    return GraphConfig(**{**base, **families})

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from constructed_survey import Truth, constructed_survey
+from constructed_survey import Truth, constructed_config, constructed_survey
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.backend.graph import solve_graph
@@ -22,20 +22,9 @@ TRUTH = Truth(
 
 
 def config() -> GraphConfig:
-    """The defaults with the registration camera's focal refined, every frame in the
-    calibration stage, and the parts a constructed survey cannot feed switched off: the
-    travel directions (its ring is one constant shape in P, not a lining the section moves
-    along) and the noise-model estimation (noise-free residuals)."""
-    return GraphConfig(
-        registration_focal={"enabled": True},
-        travel={"enabled": False},
-        landmarks={"every": 1},
-        fisheye_markers={"every": 1},
-        calibration={"stride": 1, "propagate": False},
-        robust={"loss": "none"},
-        noise={"estimate": False, "self_check": False},
-        marginals="none",
-    )
+    """The defaults (the registration camera's focal refined among them) on a constructed
+    survey (`constructed_config`)."""
+    return constructed_config()
 
 
 @pytest.mark.parametrize(

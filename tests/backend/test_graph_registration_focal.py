@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from constructed_survey import Truth, constructed_survey
+from constructed_survey import Truth, constructed_config, constructed_survey
 from test_graph import factor_jacobians_match_numerical, rand_pose
 
 from tunnelgraph import geometry as geo
@@ -103,21 +103,16 @@ def focal_survey(eps: float):
 
 
 def focal_config(on: bool) -> GraphConfig:
-    return GraphConfig(
+    """The constructed survey's graph with the focal the only calibration variable."""
+    off = {"enabled": False}
+    return constructed_config(
         registration_focal={"enabled": on},
-        section_bias={"enabled": False},
-        section_scale={"enabled": False},
-        odometry_scale={"enabled": False},
-        fisheye={"enabled": False},
-        hover={"enabled": False},
-        handoff={"enabled": False},
-        travel={"enabled": False},
-        landmarks={"every": 1},
-        fisheye_markers={"every": 1},
-        calibration={"stride": 1, "propagate": False},
-        robust={"loss": "none"},
-        noise={"estimate": False, "self_check": False},
-        marginals="none",
+        section_bias=off,
+        section_scale=off,
+        odometry_scale=off,
+        fisheye=off,
+        hover=off,
+        handoff=off,
     )
 
 

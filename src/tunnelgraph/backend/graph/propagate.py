@@ -150,17 +150,9 @@ class _Mover:
     def linear(self, cal: Calibration) -> Any:
         import gtsam
 
-        from .solve import apply_calibration, calibrated_input
+        from .solve import calibrated_input, calibrated_registrations
 
-        res = self.data.res
-        qTp = apply_calibration(
-            res.qTp,
-            cal.section_bias,
-            cal.section_scale,
-            res.qTp_dcam,
-            cal.fisheye,
-            cal.registration_focal,
-        )
+        qTp = calibrated_registrations(self.data.res, cal)
         k0 = self.cal0.odometry_scale
         ratio = {f"odometry_{u}": k0[u] / cal.odometry_scale.get(u, 1.0) for u in k0}
         graph = gtsam.NonlinearFactorGraph()

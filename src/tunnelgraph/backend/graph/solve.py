@@ -869,6 +869,19 @@ def apply_calibration(
     return out @ geo.invert_pose(B)
 
 
+def calibrated_registrations(res: FrontendResult, cal: Calibration) -> Array:
+    """(F, 4, 4) the front-end's registrations corrected by every part of `cal`
+    (`apply_calibration`)."""
+    return apply_calibration(
+        res.qTp,
+        cal.section_bias,
+        cal.section_scale,
+        res.qTp_dcam,
+        cal.fisheye,
+        cal.registration_focal,
+    )
+
+
 def exp_se3(xi: Array) -> Array:
     """(F, 4, 4) GTSAM's Pose3 Expmap of tangent vectors xi (F, 6) = (omega, v)."""
     import gtsam
@@ -891,15 +904,7 @@ def calibrated_input(
     section bias and scale, each UAV's odometry by its scale, and the config without the
     calibration families."""
     res = data.res
-    qTp = apply_calibration(
-        res.qTp,
-        cal.section_bias,
-        cal.section_scale,
-        res.qTp_dcam,
-        cal.fisheye,
-        cal.registration_focal,
-    )
-    fixed = calibrated_sections(replace(res, qTp=qTp), cal)
+    fixed = calibrated_sections(replace(res, qTp=calibrated_registrations(res, cal)), cal)
     odo = {u: scale_odometry(od, cal.odometry_scale.get(u, 1.0)) for u, od in data.odometry.items()}
     stage2 = cfg
     for f in CALIBRATION_FAMILIES:
