@@ -325,14 +325,14 @@ def case_data(
 
 
 def survey_key(cfg: Config) -> str:
-    """Hash of everything a survey and its front-end output depend on."""
-    blob = json.dumps(
-        {
-            "simulation": cfg.simulation.model_dump(mode="json"),
-            "frontend": cfg.frontend.model_dump(mode="json"),
-        },
-        sort_keys=True,
-    )
+    """Hash of everything a survey and its front-end output depend on; a design profile file by
+    its content, not its path (a snapshot of the repository elsewhere reuses the surveys)."""
+    sim = cfg.simulation.model_dump(mode="json")
+    profile = sim["tunnel"]["profile"]
+    if profile.get("path") and Path(profile["path"]).is_file():
+        profile["path"] = hashlib.sha256(Path(profile["path"]).read_bytes()).hexdigest()
+    fe = cfg.frontend.model_dump(mode="json")
+    blob = json.dumps({"simulation": sim, "frontend": fe}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
