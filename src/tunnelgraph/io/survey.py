@@ -373,23 +373,43 @@ def _check_frames(
 CHECKPOINT_ARRAYS = ("ck_frame", "ck_id", "ck_px")
 
 
-def _optional_group(
-    src: str, arrays: dict[str, np.ndarray], names: tuple[str, ...], kinds: tuple[str, ...]
-) -> list[np.ndarray] | None:
-    """An optional group of frames.npz arrays that go together: None when none is there, a
-    one-line error naming the missing one or a wrong dtype kind, else the arrays in order."""
+def _detection_group(
+    src: str,
+    arrays: dict[str, np.ndarray],
+    names: tuple[str, str, str],
+    shape: tuple[int, ...],
+    ids: str,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """An optional group of frames.npz detections, frame (K,) int >= 0, id (K,) int >= 0 and
+    points (K, *shape) finite, which go together: None when none is there, else the three
+    arrays; a one-line error naming the array for a missing one, a wrong dtype kind, a wrong
+    shape, a non-finite point or a negative index (`ids`: what the ids number)."""
     if not any(k in arrays for k in names):
         return None
     for name in names:
         if name not in arrays:
             together = ", ".join(names[:-1]) + f" and {names[-1]}"
             raise SurveyFormatError(f"{src}: {name}: missing array ({together} go together)")
-    for name, kind in zip(names, kinds, strict=True):
+    for name, kind in zip(names, ("iu", "iu", "f"), strict=True):
         if arrays[name].dtype.kind not in kind:
             raise SurveyFormatError(
                 f"{src}: {name}: expected dtype kind '{kind[0]}', got {arrays[name].dtype}"
             )
-    return [arrays[k] for k in names]
+    f, i, p = (arrays[k] for k in names)
+    k = f.shape[0] if f.ndim == 1 else -1
+    if k < 0 or i.shape != (k,) or p.shape != (k, *shape):
+        want = ", ".join(str(x) for x in shape)
+        raise SurveyFormatError(
+            f"{src}: {names[0]}: expected {names[0]} (K,), {names[1]} (K,), {names[2]} (K, "
+            f"{want}), got {f.shape}, {i.shape}, {p.shape}"
+        )
+    if not np.all(np.isfinite(p)):
+        raise SurveyFormatError(f"{src}: {names[2]}: contains NaN or infinite values")
+    if k and f.min() < 0:
+        raise SurveyFormatError(f"{src}: {names[0]}: frame indices must be non-negative")
+    if k and i.min() < 0:
+        raise SurveyFormatError(f"{src}: {names[1]}: {ids} ids must be non-negative")
+    return f, i, p
 
 
 def _check_checkpoints(
@@ -400,20 +420,10 @@ def _check_checkpoints(
     pixels; None when absent (surveys of the earlier format, surveys without markers).
     Detections of frames >= n (a survey cut from a longer one) are kept with a warning: no
     frame of this survey matches them, so the evaluation never uses them."""
-    group = _optional_group(src, arrays, CHECKPOINT_ARRAYS, ("iu", "iu", "f"))
+    group = _detection_group(src, arrays, CHECKPOINT_ARRAYS, (2,), "checkpoint")
     if group is None:
         return None
     f, i, px = group
-    k = f.shape[0] if f.ndim == 1 else -1
-    if k < 0 or i.shape != (k,) or px.shape != (k, 2):
-        raise SurveyFormatError(
-            f"{src}: ck_frame: expected ck_frame (K,), ck_id (K,), ck_px (K, 2), got "
-            f"{f.shape}, {i.shape}, {px.shape}"
-        )
-    if not np.all(np.isfinite(px)):
-        raise SurveyFormatError(f"{src}: ck_px: contains NaN or infinite values")
-    if k and f.min() < 0:
-        raise SurveyFormatError(f"{src}: ck_frame: frame indices must be non-negative")
     beyond = int(np.count_nonzero(f >= n))
     if beyond:  # e.g. a survey cut from a longer one: kept, and never matched to a frame
         log.warning(
@@ -423,8 +433,6 @@ def _check_checkpoints(
             beyond,
             n,
         )
-    if k and i.min() < 0:
-        raise SurveyFormatError(f"{src}: ck_id: checkpoint ids must be non-negative")
     return CheckpointDetections(f.astype(np.int32), i.astype(np.int32), px.astype(np.float64))
 
 
@@ -438,22 +446,10 @@ def _check_fisheye_markers(
     (`records.MarkerDetections`): all or none of fm_frame (K,) int >= 0, fm_id (K,) int >= 0,
     fm_corners (K, 4, 2) finite pixels; None when absent. Detections of frames >= n (a survey
     cut from a longer one) are left out with a warning."""
-    group = _optional_group(src, arrays, FISHEYE_MARKER_ARRAYS, ("iu", "iu", "f"))
+    group = _detection_group(src, arrays, FISHEYE_MARKER_ARRAYS, (4, 2), "marker")
     if group is None:
         return None
     f, i, c = group
-    k = f.shape[0] if f.ndim == 1 else -1
-    if k < 0 or i.shape != (k,) or c.shape != (k, 4, 2):
-        raise SurveyFormatError(
-            f"{src}: fm_frame: expected fm_frame (K,), fm_id (K,), fm_corners (K, 4, 2), got "
-            f"{f.shape}, {i.shape}, {c.shape}"
-        )
-    if not np.all(np.isfinite(c)):
-        raise SurveyFormatError(f"{src}: fm_corners: contains NaN or infinite values")
-    if k and f.min() < 0:
-        raise SurveyFormatError(f"{src}: fm_frame: frame indices must be non-negative")
-    if k and i.min() < 0:
-        raise SurveyFormatError(f"{src}: fm_id: marker ids must be non-negative")
     keep = f < n
     if not keep.all():  # e.g. a survey cut from a longer one: those frames are not in it
         log.warning(

@@ -132,7 +132,7 @@ def calibrated_factor(  # type: ignore[no-untyped-def]
     if kF is not None:
         cols.append(focal_sensitivity(qTp).reshape(6, 1))
     Sm = np.hstack(cols) if cols else None
-    nc = 0 if kC is None else Sm.shape[1] - (kF is not None)  # type: ignore[union-attr]
+    nc = 0 if kC is None else cols[0].shape[1]  # the fisheye's columns of Sm
 
     def error(this, values, jacobians):  # type: ignore[no-untyped-def]
         R = values.atPose3(kR).matrix()
