@@ -884,6 +884,24 @@ class RegistrationFocalFamily(Family):
     )
 
 
+class RegistrationDistortionFamily(Family):
+    """The registration camera's radial distortion refined with the survey (calibration): the
+    k1 error kappa of its calibration on the normalised plane (a ray at radius r seen at
+    r (1 + kappa r^2)), which bends the ring's registered depth with the ring's size in the
+    image and the markers' corners with their place in it. Its variable shares the focal's
+    (a Cal3Bundler instead of a Cal3f; `registration_focal`'s sigma stays the focal's; with
+    that family off the focal is held). Needs the front-end's sensitivity of each
+    registration to it (measurements' `qTp_dqcam`); surveys measured before it hold it."""
+
+    enabled: bool = False
+    sigma: Pos = Field(
+        0.002,
+        description="prior sigma of the k1 correction on the normalised plane (0.002: 1.9 px at "
+        "the side edge of an 80 deg camera of 1621 px focal; a lab calibration's residual is "
+        "of the order of a pixel there)",
+    )
+
+
 class OdometryScaleFamily(Family):
     """Each UAV's optical-flow (odometry translation) scale."""
 
@@ -1112,6 +1130,9 @@ class GraphConfig(Model):
     section_scale: SectionScaleFamily = Field(default_factory=SectionScaleFamily)
     fisheye: FisheyeFamily = Field(default_factory=FisheyeFamily)
     registration_focal: RegistrationFocalFamily = Field(default_factory=RegistrationFocalFamily)
+    registration_distortion: RegistrationDistortionFamily = Field(
+        default_factory=RegistrationDistortionFamily
+    )
     odometry_scale: OdometryScaleFamily = Field(default_factory=OdometryScaleFamily)
     joint_linearity: JointLinearityFamily = Field(default_factory=JointLinearityFamily)
     travel: TravelFamily = Field(default_factory=TravelFamily)
@@ -1196,12 +1217,13 @@ class GraphConfig(Model):
     @property
     def calibrating(self) -> bool:
         """Whether any calibration family (section bias, section scale, fisheye intrinsics,
-        registration focal length, odometry scale) is on."""
+        registration focal length and distortion, odometry scale) is on."""
         return (
             self.section_bias.enabled
             or self.section_scale.enabled
             or self.fisheye.enabled
             or self.registration_focal.enabled
+            or self.registration_distortion.enabled
             or self.odometry_scale.enabled
         )
 

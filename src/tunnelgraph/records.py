@@ -408,6 +408,9 @@ class FrontendResult:
     # (F, 6, 4) each registration's sensitivity to the fisheye's intrinsics
     # (`cameras.FISHEYE_PARAMETERS`; NaN where none): d xi / d c, tangent at qTp
     qTp_dcam: Array | None = None
+    # (F, 6, 1) its sensitivity to the registration camera's radial distortion correction
+    # kappa (`registration.ray_distortion_jacobian`; NaN where none)
+    qTp_dqcam: Array | None = None
     # (F, 6) the tangent direction each registration left unobserved and held (roll about the
     # ring's axis, `registration.RegistrationResult.free`; zeros where none); its covariance
     # says so (sigma `free_sigma_deg` along it)
@@ -623,6 +626,8 @@ class Calibration:
     dc being the estimate (`cameras.fisheye_with`).
     registration_focal: the registration camera's relative focal correction e (its focal
     length is the survey's times 1 + e): it saw every depth 1 / (1 + e) times the true one.
+    registration_k1: the registration camera's radial distortion correction kappa on the
+    normalised plane (it saw the true ray x at x (1 + kappa |x|^2), after the focal's scaling).
     """
 
     section_bias: Array = field(default_factory=lambda: np.eye(4))
@@ -630,6 +635,7 @@ class Calibration:
     odometry_scale: dict[str, float] = field(default_factory=dict)
     fisheye: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     registration_focal: float = 0.0
+    registration_k1: float = 0.0
 
     @property
     def sections_unchanged(self) -> bool:
@@ -657,6 +663,7 @@ class Calibration:
                 zip(FISHEYE_KEYS, (float(x) for x in self.fisheye), strict=True)
             ),
             "registration_focal_rel": float(self.registration_focal),
+            "registration_k1": float(self.registration_k1),
         }
 
     @classmethod
@@ -674,15 +681,18 @@ class Calibration:
         fish = tuple(float(fc.get(n, 0.0)) for n in FISHEYE_KEYS)
         if not all(np.isfinite(fish)):
             raise TunnelgraphError("fisheye_correction: expected finite numbers")
-        e = d.get("registration_focal_rel", 0.0)
-        if isinstance(e, bool) or not isinstance(e, int | float) or not np.isfinite(e):
-            raise TunnelgraphError(f"registration_focal_rel: expected a finite number, got {e!r}")
+        reg = []
+        for key in ("registration_focal_rel", "registration_k1"):  # absent in older files
+            e = d.get(key, 0.0)
+            if isinstance(e, bool) or not isinstance(e, int | float) or not np.isfinite(e):
+                raise TunnelgraphError(f"{key}: expected a finite number, got {e!r}")
+            reg.append(float(e))
         return cls(
             B,
             float(d.get("section_scale", 1.0)),
             {str(u): float(v) for u, v in k.items()},
             cast(tuple[float, float, float, float], fish),
-            float(e),
+            *reg,
         )
 
 

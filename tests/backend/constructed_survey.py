@@ -4,13 +4,14 @@ calibration estimate can be checked against the truth (no noise, no simulator)."
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from test_sequential import result, ring
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.backend.graph import GraphInput
+from tunnelgraph.backend.graph.factors import focal_sensitivity
 from tunnelgraph.config import GraphConfig
 from tunnelgraph.records import CycleInfo, LandmarkRays, MarkerBearings, Odometry
 
@@ -22,6 +23,7 @@ class Truth:
     section_scale: float = 1.0  # the ring s times too large (a fisheye focal error)
     bias_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the section's rotation error B
     focal: float = 0.0  # the registration camera's focal, 1 + focal times the survey's
+    kappa: float = 0.0  # its radial distortion (Cal3Bundler k1 on the normalised plane)
     odometry_scale: tuple[float, float] = (1.0, 1.0)  # measurement, registration
 
     @property
@@ -49,9 +51,10 @@ def constructed_survey(truth: Truth, radius: float | None = None):
     right and 0.2 m below the axis, rolling 0.01 rad per frame. Two wall markers 4 m either
     side at chainage 13, two at 19, each hover seeing its cycle's pair, the fisheye every
     marker from every frame. Measured exactly through `truth`: registrations S_s(qTp B) with
-    the depth 1 / (1 + focal) (the registration camera's), marker corners (1 + focal) times
-    their normalised coordinates, odometry translations times their scale, fisheye bearings
-    exact. Returns (truth world <- P (F, 4, 4), the graph's input)."""
+    the depth 1 / (1 + focal) (the registration camera's; 1 / (1 + kappa r^2) more with its
+    distortion), marker corners (1 + focal)(1 + kappa r^2) times their normalised
+    coordinates, odometry translations times their scale, fisheye bearings exact. Returns
+    (truth world <- P (F, 4, 4), the graph's input)."""
     F = 20
     z = np.r_[7.0 + 0.6 * np.arange(10), 12.4 + 0.6 * np.arange(10)]
     wTp = np.stack(
@@ -66,7 +69,11 @@ def constructed_survey(truth: Truth, radius: float | None = None):
     wTq = np.stack([hovers[c] for c in cyc])
     qTp = np.stack([geo.invert_pose(wTq[i]) @ wTp[i] @ truth.bias for i in range(F)])
     qTp[:, :3, 3] *= truth.section_scale
-    qTp[:, 2, 3] /= 1.0 + truth.focal
+    # the distortion: the ring at normalised radius r seen (1 + kappa r^2) times larger, i.e.
+    # as a ring that much nearer (the front-end's sensitivity to it, S_f r^2, here exact)
+    r2 = np.array([_ring_r2(T) for T in qTp])
+    qTp[:, 2, 3] /= (1.0 + truth.focal) * (1.0 + truth.kappa * r2)
+    dqcam = (focal_sensitivity(qTp) * r2[:, None])[:, :, None]
     h = 0.2
     markers = []
     for sm in (13.0, 19.0):
@@ -84,7 +91,8 @@ def constructed_survey(truth: Truth, radius: float | None = None):
             pp = geo.transform_points(geo.invert_pose(wTp[i]), markers_w[mid])
             lm_f.append(i)
             lm_id.append(mid)
-            lm_c.append((1.0 + truth.focal) * pq[:, :2] / pq[:, 2:3])
+            x = pq[:, :2] / pq[:, 2:3]
+            lm_c.append((1.0 + truth.focal) * (1.0 + truth.kappa * np.sum(x * x, 1))[:, None] * x)
             fm_b.append(pp / np.linalg.norm(pp, axis=1, keepdims=True))
     lm = LandmarkRays(np.array(lm_f), np.array(lm_id), np.array(lm_c), 2 * h, 2.5e-4)
     fm = MarkerBearings(np.array(lm_f), np.array(lm_id), np.array(fm_b), 2.5e-4)
@@ -98,10 +106,15 @@ def constructed_survey(truth: Truth, radius: float | None = None):
         cov = np.tile(np.diag([1e-6] * 3 + [1e-4] * 3), (F - 1, 1, 1))
         odo[uav] = Odometry(rel, cov, np.ones(F - 1, bool))
     cycles = (CycleInfo(1, 0, 9), CycleInfo(2, 10, 19))
-    data = GraphInput(
-        result(qTp, ring()), cycles, np.zeros(F, bool), odo, landmarks=lm, fisheye_markers=fm
-    )
+    res = replace(result(qTp, ring()), qTp_dqcam=dqcam)
+    data = GraphInput(res, cycles, np.zeros(F, bool), odo, landmarks=lm, fisheye_markers=fm)
     return wTp, data
+
+
+def _ring_r2(qTp: np.ndarray) -> float:
+    """The mean squared normalised radius at which the registration camera sees the ring."""
+    p = geo.transform_points(qTp, ring())
+    return float(np.mean(np.sum((p[:, :2] / p[:, 2:3]) ** 2, axis=1)))
 
 
 def constructed_config(**families) -> GraphConfig:

@@ -15,6 +15,7 @@ from tunnelgraph.frontend.registration import (
     _residuals,
     initial_guess,
     pose_sensitivity,
+    ray_distortion_jacobian,
     register,
     ring_shape,
     roll_basis,
@@ -159,6 +160,49 @@ def test_pose_sensitivity_matches_re_registering_the_moved_section(clean):
         num = np.r_[geo.log_so3(E[:3, :3]), E[:3, 3]] / (2 * h)
         assert np.linalg.norm(num) > 1e-3
         assert np.linalg.norm(S[:, j] - num) < 0.02 * np.linalg.norm(num), (S[:, j], num)
+
+
+def test_distortion_sensitivity_matches_re_registering_corrected_rays(clean):
+    """The registered pose's move per unit of the registration camera's radial distortion
+    correction kappa (`pose_sensitivity(distortion=True)`'s last column) against registering
+    the rays corrected by +-h (q (1 -+ h |q|^2)) from the same start: within 2 % of the move;
+    the other columns are the same as without it."""
+    q, p, phi, qTp = frame(clean, 150)
+    st = RegistrationSettings(
+        focal_px=clean.survey.registration_camera.fx, tol=1e-12, max_iterations=200
+    )
+    res = register(q, p, phi, qTp, st)
+    fields = (p * 0.01)[None]
+    S = pose_sensitivity(q, p, phi, res.qTp, fields, st, distortion=True)
+    assert S.shape == (6, 2)
+    alone = pose_sensitivity(q, p, phi, res.qTp, fields, st)
+    np.testing.assert_allclose(S[:, :1], alone, rtol=1e-9, atol=1e-12)
+    h = 1e-3
+    dq = ray_distortion_jacobian(q)
+    a = register(q + h * dq, p, phi, res.qTp, st, anneal=(1.0,))
+    b = register(q - h * dq, p, phi, res.qTp, st, anneal=(1.0,))
+    E = geo.invert_pose(b.qTp) @ a.qTp
+    num = np.r_[geo.log_so3(E[:3, :3]), E[:3, 3]] / (2 * h)
+    assert np.linalg.norm(num[3:]) > 0.1  # a depth move of the order of the standoff
+    assert np.linalg.norm(S[:, 1] - num) < 0.02 * np.linalg.norm(num), (S[:, 1], num)
+
+
+def test_ray_distortion_jacobian_undoes_cal3bundler_k1():
+    """The rays a camera with GTSAM's Cal3Bundler k1 = kappa (f = 1) gives (as the landmark
+    corners' GeneralSFMFactor2Cal3Bundler predicts them: PinholeCamera.project; the Python
+    binding's Cal3Bundler.uncalibrate leaves the distortion out), corrected by kappa times
+    `ray_distortion_jacobian`, are the true rays to second order in kappa."""
+    import gtsam
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.8, 0.8, (50, 2))
+    for kappa in (1e-3, -2e-3):
+        K = gtsam.Cal3Bundler(1.0, kappa, 0.0, 0.0, 0.0)
+        cam = gtsam.PinholeCameraCal3Bundler(gtsam.Pose3(), K)
+        q = np.array([cam.project(np.r_[xi, 1.0]) for xi in x])
+        back = q + kappa * ray_distortion_jacobian(q)
+        assert np.abs(back - x).max() < 10 * kappa**2
+        assert np.abs(q - x).max() > 0.2 * abs(kappa)  # the distortion itself is seen
 
 
 # --- the degenerate roll of a rotationally symmetric ring ---------------------------------------

@@ -46,6 +46,7 @@ solve:
     section_scale: {enabled: true, sigma: 0.05}
     fisheye: {enabled: true, sigma_focal: 0.003, sigma_principal_px: 2.0, sigma_k1: 0.003}
     registration_focal: {enabled: true, sigma: 0.005}
+    registration_distortion: {enabled: false, sigma: 0.002}
     odometry_scale: {enabled: true, sigma: 0.05}
     joint_linearity: {enabled: false, mode: straight, length_m: 1.0, step_m: 0.25, sigma_deg: 0.1, sigma_m: 0.005,
       axial_sigma_m: 0.02}

@@ -228,15 +228,19 @@ def model_sensitivity(
     c: float,
     model_jacobian: Array,
     hold: Array | None = None,
+    ray_jacobian: Array | None = None,
 ) -> Array:
     """(6, K) first-order move of the registered pose T (right tangent, GTSAM order) when the
     model's points move by model_jacobian (K, M, 3) per unit of K parameters: the implicit
     function theorem at the optimum, d xi / d c = -H^-1 J^T W d r / d c, with the Cauchy
     weights W of scale c held (their own change is second order at a zero-residual fit).
-    `hold`: the (6, 6) basis of a held direction (`roll_basis`; it does not move)."""
+    `hold`: the (6, 6) basis of a held direction (`roll_basis`; it does not move).
+    `ray_jacobian` (L, N, 2): the observed rays' own move per unit of L more parameters (e.g.
+    the registration camera's distortion), whose L columns follow the K (6, K + L)."""
+    n_out = model_jacobian.shape[0] + (0 if ray_jacobian is None else ray_jacobian.shape[0])
     res = _residuals(T, q_xy, *segments, with_vertices=True)
     if res is None:
-        return np.full((6, model_jacobian.shape[0]), np.nan)
+        return np.full((6, n_out), np.nan)
     r, nrm, foot, v, lam = res
     w = 1.0 / (1.0 + (r / c) ** 2)
     J = _jacobian(T, foot, nrm)
@@ -246,6 +250,8 @@ def model_sensitivity(
     ] * model_jacobian[:, v[:, 1]]  # (K, N, 3)
     g = np.einsum("ni,nij->nj", nrm, _dpi(T, foot) @ T[:3, :3])  # (N, 3): d r / d foot = -g
     dr = -np.einsum("nj,knj->nk", g, dfoot)  # (N, K)
+    if ray_jacobian is not None:  # r = n . (q - pi): d r / d q = n
+        dr = np.hstack([dr, np.einsum("ni,lni->nl", nrm, ray_jacobian)])
     B = np.eye(6) if hold is None else hold
     Hy, rhs = B.T @ H @ B, B.T @ (J.T @ (w[:, None] * dr))
     if hold is not None:
@@ -253,7 +259,7 @@ def model_sensitivity(
     try:
         return cast(Array, -(B @ np.linalg.solve(Hy, rhs)))
     except np.linalg.LinAlgError:
-        return np.full((6, model_jacobian.shape[0]), np.nan)
+        return np.full((6, n_out), np.nan)
 
 
 def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
@@ -497,19 +503,32 @@ def pose_sensitivity(
     model_jacobian: Array,
     settings: RegistrationSettings = RegistrationSettings(),
     held: bool = False,
+    distortion: bool = False,
 ) -> Array:
     """(6, K) how the pose `register` found (qTp, at the final robust scale) moves per unit of
     each of K model parameters whose effect on the section's points is `model_jacobian`
     (K, M, 3), e.g. the fisheye's intrinsics (`lightsection.section_jacobian`); the same rays
     and segments as `register` (data to model); `held`: `register` held the roll about the
-    ring's axis (its result's `free`), which then does not move either."""
+    ring's axis (its result's `free`), which then does not move either. `distortion`: one
+    column more (6, K + 1), the move per unit of the registration camera's radial distortion
+    correction kappa (`ray_distortion_jacobian`)."""
     q_xy = np.asarray(q_xy, dtype=float)
     if q_xy.shape[0] > settings.max_rays:
         q_xy = q_xy[np.linspace(0, q_xy.shape[0] - 1, settings.max_rays).astype(int)]
     segments = _model_segments(p_y, phi, settings.max_gap_factor)
     c = settings.anneal[-1] * settings.robust_scale_px / settings.focal_px
     hold = roll_basis(ring_shape(p_y, settings.shape_harmonics)) if held else None
-    return model_sensitivity(qTp, q_xy, segments, c, np.asarray(model_jacobian, float), hold)
+    rays = ray_distortion_jacobian(q_xy)[None] if distortion else None
+    return model_sensitivity(qTp, q_xy, segments, c, np.asarray(model_jacobian, float), hold, rays)
+
+
+def ray_distortion_jacobian(q_xy: Array) -> Array:
+    """(N, 2) the move of the rays q (N, 2) on z = 1 per unit of the registration camera's
+    radial distortion correction kappa: a camera that images the true ray x at x (1 + kappa
+    |x|^2) (GTSAM's Cal3Bundler k1 on the normalised plane) leaves the rays it gave
+    q = x (1 + kappa |x|^2), so the corrected rays are q (1 - kappa |q|^2) to first order."""
+    q = np.asarray(q_xy, float)
+    return -q * np.sum(q * q, axis=1, keepdims=True)
 
 
 def _lm(

@@ -87,6 +87,9 @@ class FrameResult:
     # (6, 4) the registered pose's sensitivity to the fisheye's intrinsics
     # (`registration.pose_sensitivity`); None without a good registration
     sensitivity: Array | None = None
+    # (6, 1) its sensitivity to the registration camera's radial distortion correction
+    # (`registration.ray_distortion_jacobian`); None without a good registration
+    distortion_sensitivity: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -136,16 +139,17 @@ def track_chunk(job: ChunkInput) -> list[FrameResult]:
             res = initial_guess(q, cs.p_y, cs.phi, reg_s, job.qRp_nominal)
         else:
             res = register(q, cs.p_y, cs.phi, last, reg_s, anneal=(1.0,))
-        sens = None
+        sens = dist = None
         if res.ok:
             jac = section_jacobian(job.p_px[k], cs, job.p_cam, job.laser, job.lightsection)
-            sens = pose_sensitivity(
-                q, cs.p_y, cs.phi, res.qTp, jac, reg_s, held=res.free is not None
+            both = pose_sensitivity(
+                q, cs.p_y, cs.phi, res.qTp, jac, reg_s, res.free is not None, distortion=True
             )
+            sens, dist = both[:, : jac.shape[0]], both[:, jac.shape[0] :]
         status = res.status
         if res.ok and last is not None and since <= tr.reinit_after and _is_jump(last, res.qTp, tr):
             status = "jump"
-        out.append(FrameResult(cs.p_y, cs.phi, res, status, sens))
+        out.append(FrameResult(cs.p_y, cs.phi, res, status, sens, dist))
         if status == "ok":
             last, since = res.qTp, 0
         else:
@@ -236,16 +240,19 @@ def run_tracking(
         rms_px=np.array([r.reg.rms_px for r in results], dtype=np.float32),
         iterations=np.array([r.reg.iterations for r in results], dtype=np.int32),
         coverage=np.array([r.reg.coverage for r in results], dtype=np.float32),
-        qTp_dcam=np.array([_sensitivity(r) for r in results]).reshape(n, 6, 4),
+        qTp_dcam=np.array([_sensitivity(r.sensitivity, 4) for r in results]).reshape(n, 6, 4),
+        qTp_dqcam=np.array([_sensitivity(r.distortion_sensitivity, 1) for r in results]).reshape(
+            n, 6, 1
+        ),
         qTp_free=np.array(
             [np.zeros(6) if r.reg.free is None else r.reg.free for r in results]
         ).reshape(n, 6),
     )
 
 
-def _sensitivity(r: FrameResult) -> Array:
-    """A frame's (6, 4) registration sensitivity to the fisheye's intrinsics (NaN without)."""
-    return np.full((6, 4), np.nan) if r.sensitivity is None else r.sensitivity
+def _sensitivity(s: Array | None, k: int) -> Array:
+    """A frame's (6, k) registration sensitivity (NaN without)."""
+    return np.full((6, k), np.nan) if s is None else s
 
 
 def registration_rays(survey: Survey) -> list[NDArray]:

@@ -56,6 +56,8 @@ def measurement_arrays(m: Measurements) -> dict[str, np.ndarray]:
             out[f"{prefix}_{k}"] = getattr(res, k)
         if res.qTp_dcam is not None:
             out[f"{prefix}_qTp_dcam"] = res.qTp_dcam
+        if res.qTp_dqcam is not None:
+            out[f"{prefix}_qTp_dqcam"] = res.qTp_dqcam
         if res.qTp_free is not None:
             out[f"{prefix}_qTp_free"] = res.qTp_free
     for variant, wins in m.directions.items():
@@ -150,7 +152,12 @@ def _result(z: dict[str, np.ndarray], prefix: str) -> FrontendResult | None:
         z["p_y"], z["p_phi"], z["p_offsets"], *(z[f"{prefix}_{k}"] for k in _RESULT_FIELDS)
     )
     # absent in measurements of earlier versions
-    return replace(res, qTp_dcam=z.get(f"{prefix}_qTp_dcam"), qTp_free=z.get(f"{prefix}_qTp_free"))
+    return replace(
+        res,
+        qTp_dcam=z.get(f"{prefix}_qTp_dcam"),
+        qTp_dqcam=z.get(f"{prefix}_qTp_dqcam"),
+        qTp_free=z.get(f"{prefix}_qTp_free"),
+    )
 
 
 def load_measurement_arrays(survey_root: str | Path, prefix: str = "") -> dict[str, np.ndarray]:
@@ -183,12 +190,13 @@ def results_from_arrays(
         raise SurveyFormatError(f"{path}: raw_qTp: missing array")
     stab = _result(z, "stab")
     for prefix, res in (("raw", raw), ("stab", stab)):
-        d = None if res is None else res.qTp_dcam
-        if res is not None and d is not None and d.shape != (res.qTp.shape[0], 6, 4):
-            raise SurveyFormatError(
-                f"{path}: {prefix}_qTp_dcam: shape {d.shape}, expected "
-                f"({res.qTp.shape[0]}, 6, 4) (frames x pose x fisheye intrinsics)"
-            )
+        for name, k, what in (("dcam", 4, "fisheye intrinsics"), ("dqcam", 1, "distortion")):
+            d = None if res is None else getattr(res, f"qTp_{name}")
+            if res is not None and d is not None and d.shape != (res.qTp.shape[0], 6, k):
+                raise SurveyFormatError(
+                    f"{path}: {prefix}_qTp_{name}: shape {d.shape}, expected "
+                    f"({res.qTp.shape[0]}, 6, {k}) (frames x pose x {what})"
+                )
         u = None if res is None else res.qTp_free
         if res is not None and u is not None and u.shape != (res.qTp.shape[0], 6):
             raise SurveyFormatError(

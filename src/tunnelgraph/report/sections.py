@@ -260,6 +260,8 @@ def calibration_section(name: str, cal: Calibration | None, pulls: object) -> Se
         if c["registration_focal_rel"]:
             e = c["registration_focal_rel"]
             rows.append(["registration camera focal length correction (%)", f"{100 * e:+.3f}"])
+        if c["registration_k1"]:
+            rows.append(["registration camera k1 correction", f"{c['registration_k1']:+.6f}"])
         tables.append((["estimate", "value"], rows))
     if isinstance(pulls, dict) and pulls:
         tables.append((["parameter", "pull (prior σ)", "flag"], pull_rows(pulls)))

@@ -110,6 +110,26 @@ def focal_sensitivity(qTp: Array) -> Array:
     return out
 
 
+def registration_camera_value(distortion: bool):  # type: ignore[no-untyped-def]
+    """The registration camera's intrinsics variable at the survey's calibration, in units of
+    its focal on the normalised plane: a Cal3f (f = 1 + e), or with its radial distortion
+    refined a Cal3Bundler (f = 1 + e, k1 = kappa, k2 held at 0; principal point 0, fixed)."""
+    import gtsam
+
+    if distortion:
+        return gtsam.Cal3Bundler(1.0, 0.0, 0.0, 0.0, 0.0)
+    return gtsam.Cal3f(1.0, 0.0, 0.0)
+
+
+def registration_camera_params(values, kF: int, distortion: bool) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """(e, kappa) of the registration camera's intrinsics variable (`registration_camera_value`)
+    in `values`; kappa 0 for a Cal3f."""
+    if distortion:
+        c = values.atCal3Bundler(kF)
+        return float(c.fx() - 1.0), float(c.k1())
+    return float(values.atCal3f(kF).fx() - 1.0), 0.0
+
+
 def calibrated_factor(  # type: ignore[no-untyped-def]
     noise,
     kR: int,
@@ -120,17 +140,24 @@ def calibrated_factor(  # type: ignore[no-untyped-def]
     kC: int | None = None,
     S=None,
     kF: int | None = None,
+    Sk=None,
 ):
     """The registration with the section's calibration (B, s) and, with `kC`, the fisheye's
     intrinsics correction c (a VectorK) moving it by its sensitivity S (6, K); with `kF`, the
-    registration camera's focal (a Cal3f, f = 1 + e) moving it by `focal_sensitivity` e. Both
-    corrections enter one Exp: qTp Exp(S c + S_f e)."""
+    registration camera's intrinsics (`registration_camera_value`): its focal f = 1 + e moving
+    it by `focal_sensitivity` e and, with `Sk` (6, 1) (the front-end's sensitivity to the
+    camera's radial distortion; the variable then a Cal3Bundler), its k1 = kappa moving it by
+    Sk kappa. Every correction enters one Exp: qTp Exp(S c + S_f e + S_k kappa); the
+    Cal3Bundler's k2 moves nothing (a zero column)."""
     import gtsam
 
     keys = [kR, kX, kB, kS] + ([] if kC is None else [kC]) + ([] if kF is None else [kF])
     cols = [] if kC is None else [np.asarray(S, float)]
+    dist = kF is not None and Sk is not None
     if kF is not None:
         cols.append(focal_sensitivity(qTp).reshape(6, 1))
+    if dist:
+        cols.append(np.nan_to_num(np.asarray(Sk, float).reshape(6, 1)))
     Sm = np.hstack(cols) if cols else None
     nc = 0 if kC is None else cols[0].shape[1]  # the fisheye's columns of Sm
 
@@ -141,7 +168,8 @@ def calibrated_factor(  # type: ignore[no-untyped-def]
         s = float(values.atVector(kS)[0])
         parts = [] if kC is None else [values.atVector(kC)]
         if kF is not None:
-            parts.append(np.array([values.atCal3f(kF).fx() - 1.0]))
+            e_f, kappa = registration_camera_params(values, kF, dist)
+            parts.append(np.array([e_f, kappa]) if dist else np.array([e_f]))
         c = np.concatenate(parts) if parts else None
         e, J = calibrated_registration_error(qTp, R, X, B, s, jacobians is not None, Sm, c)
         if jacobians is not None:
@@ -151,7 +179,10 @@ def calibrated_factor(  # type: ignore[no-untyped-def]
                 if kC is not None:
                     jacobians[4] = np.ascontiguousarray(J[4][:, :nc])
                 if kF is not None:
-                    jacobians[len(keys) - 1] = np.ascontiguousarray(J[4][:, nc:])
+                    Jf = J[4][:, nc:]
+                    if dist:  # (f, k1, k2)
+                        Jf = np.hstack([Jf, np.zeros((6, 1))])
+                    jacobians[len(keys) - 1] = np.ascontiguousarray(Jf)
         return e
 
     return gtsam.CustomFactor(noise, keys, error)

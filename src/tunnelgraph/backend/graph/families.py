@@ -75,6 +75,7 @@ from .factors import (
     calibrated_factor,
     focal_prior_factor,
     noise,
+    registration_camera_value,
     robust,
     scaled_odometry_factor,
     smoothness_factor,
@@ -134,7 +135,8 @@ class Context:
     keys: Keys
     scales: dict[str, float] = field(default_factory=dict)  # sigma multiplier per factor kind
     fisheye: bool = False  # the fisheye's intrinsics are refined (`fisheye_on`)
-    registration_focal: bool = False  # the registration camera's focal length is refined
+    registration_focal: bool = False  # the registration camera's intrinsics variable exists
+    registration_distortion: bool = False  # ... as a Cal3Bundler: its distortion refined too
 
     def in_cycle(self, c: CycleInfo) -> NDArray[np.int64]:
         """The solved frames of cycle c."""
@@ -343,10 +345,29 @@ def add_calibration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     g.add("calibration_prior", gtsam.PriorFactorVector(k.fisheye, np.zeros(4), n_c))
     for kk in k.odometry_scale.values():
         v.insert(kk, np.array([1.0]))
-    if ctx.registration_focal:
-        v.insert(k.registration_focal, gtsam.Cal3f(1.0, 0.0, 0.0))
+    if ctx.registration_distortion:  # (f, k1, k2): GTSAM's own prior
+        kf = k.registration_focal
+        v.insert(kf, registration_camera_value(True))
+        sf = cfg.registration_focal.sigma if cfg.registration_focal.enabled else 1e-9
+        nd = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([sf, cfg.registration_distortion.sigma, 1e-9])
+        )
+        g.add(
+            "calibration_prior",
+            gtsam.PriorFactorCal3Bundler(kf, registration_camera_value(True), nd),
+        )
+    elif ctx.registration_focal:
+        v.insert(k.registration_focal, registration_camera_value(False))
         nf = gtsam.noiseModel.Isotropic.Sigma(1, cfg.registration_focal.sigma)
         g.add("calibration_prior", focal_prior_factor(nf, k.registration_focal))
+
+
+def distortion_on(data: GraphInput, cfg: GraphConfig) -> bool:
+    """Whether the registration camera's distortion is refined: the family on and the
+    front-end's sensitivities to it in the measurements (earlier surveys hold it)."""
+    return (
+        cfg.calibrating and cfg.registration_distortion.enabled and (data.res.qTp_dqcam is not None)
+    )
 
 
 def fisheye_on(data: GraphInput, cfg: GraphConfig) -> bool:
@@ -391,7 +412,13 @@ def add_registration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None
             S = None if res.qTp_dcam is None else res.qTp_dcam[i]
             kc = k.fisheye if ctx.fisheye and S is not None and np.all(np.isfinite(S)) else None
             kf = k.registration_focal if ctx.registration_focal else None
-            f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S, kf)
+            Sk = None
+            if ctx.registration_distortion:
+                assert res.qTp_dqcam is not None  # `distortion_on`
+                Sk = res.qTp_dqcam[i]
+            f = calibrated_factor(
+                n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S, kf, Sk
+            )
         else:
             f = gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n)
         g.add("registration", f)
@@ -597,7 +624,9 @@ def add_landmarks(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
         for c in range(4):
             uv = lm.corners[row, c].astype(float)
             fc: Any
-            if ctx.registration_focal:  # the focal a variable: GTSAM's own SfM factor
+            if ctx.registration_distortion:  # focal and distortion variables: GTSAM's SfM
+                fc = gtsam.GeneralSFMFactor2Cal3Bundler(uv, n, Rk(f), keys[c], kf)
+            elif ctx.registration_focal:  # the focal a variable: GTSAM's own SfM factor
                 fc = gtsam.GeneralSFMFactor2Cal3f(uv, n, Rk(f), keys[c], kf)
             else:
                 fc = gtsam.GenericProjectionFactorCal3_S2(uv, n, Rk(f), keys[c], K)
@@ -661,6 +690,7 @@ CALIBRATION_FAMILIES = (
     "section_scale",
     "fisheye",
     "registration_focal",
+    "registration_distortion",
     "odometry_scale",
 )
 

@@ -46,11 +46,15 @@ def calibration_layout(units: list[str], n: int | None = None) -> dict[str, slic
     """Where each calibration block lies in the calibration's tangent vector (the order of
     `calibration_keys`): B (6), s (1), the fisheye correction c (4), one odometry scale per
     UAV of `units` (sorted), keyed `odometry_scale_<uav>`, then, when the vector's length `n`
-    has one more entry, the registration camera's relative focal (refined)."""
+    has one more entry, the registration camera's relative focal (refined), or with three more
+    its focal, k1 and k2 (a Cal3Bundler: its distortion refined too; k2 held)."""
     dims = [("section_bias", 6), ("section_scale", 1), ("fisheye", 4)]
     dims += [(f"odometry_scale_{u}", 1) for u in sorted(units)]
-    if n is not None and n > 11 + len(units):
+    extra = 0 if n is None else n - 11 - len(units)
+    if extra >= 1:
         dims.append(("registration_focal", 1))
+    if extra >= 3:
+        dims += [("registration_k1", 1), ("registration_k2", 1)]
     out, start = {}, 0
     for name, n in dims:
         out[name] = slice(start, start + n)
@@ -79,8 +83,10 @@ def calibration_covariance(b: Built, o: Optimized) -> Array:
         kv.append(key)
     joint = marg.jointMarginalCovariance(kv)
     units = list(b.ctx.keys.odometry_scale)
-    n = 11 + len(units) + int(b.ctx.registration_focal)
-    blocks = list(calibration_layout(units, n).values())
+    reg = (3 if b.ctx.registration_distortion else 1) if b.ctx.registration_focal else 0
+    dims = [6, 1, 4] + [1] * len(units) + ([reg] if reg else [])  # by key
+    stops = np.cumsum(dims)
+    blocks = [slice(int(e - d), int(e)) for d, e in zip(dims, stops, strict=True)]
     cov = np.zeros((blocks[-1].stop, blocks[-1].stop))
     for ka, sa in zip(keys, blocks, strict=True):
         for kc, sc in zip(keys, blocks, strict=True):
@@ -99,10 +105,12 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
     c = np.asarray(cal.fisheye, float) + d[at["fisheye"]]
     fish = (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
     s = cal.section_scale + float(d[at["section_scale"]][0])
-    e = cal.registration_focal
+    e, kappa = cal.registration_focal, cal.registration_k1
     if "registration_focal" in at:
         e += float(d[at["registration_focal"]][0])
-    return Calibration(np.ascontiguousarray(B), s, odo, fish, e)
+    if "registration_k1" in at:
+        kappa += float(d[at["registration_k1"]][0])
+    return Calibration(np.ascontiguousarray(B), s, odo, fish, e, kappa)
 
 
 MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")
@@ -113,10 +121,11 @@ class _Mover:
     calibration would have built it (`linear`): the factors that do not read the calibration
     are linearised once; each registration factor's measurement is recalibrated, each odometry
     factor's translation rescaled (a composed relative motion's translation scales with every
-    step's), with `focal` (the registration camera's focal refined) each marker corner view
-    rescaled, every factor keeping its noise model (the odometry covariance's 1/k scaling, a
-    fraction of a percent, is left); the travel directions, which read the sections, are
-    rebuilt from the recalibrated input (`cfg` the whole graph config)."""
+    step's), with `focal` (the registration camera's intrinsics refined) each marker corner
+    view re-imaged through the other camera, every factor keeping its noise model (the
+    odometry covariance's 1/k scaling, a fraction of a percent, is left); the travel
+    directions, which read the sections, are rebuilt from the recalibrated input (`cfg` the
+    whole graph config)."""
 
     def __init__(
         self,
@@ -150,7 +159,12 @@ class _Mover:
     def linear(self, cal: Calibration) -> Any:
         import gtsam
 
-        from .solve import calibrated_input, calibrated_registrations
+        from .solve import (
+            calibrated_input,
+            calibrated_registrations,
+            registration_camera_distort,
+            registration_camera_undistort,
+        )
 
         qTp = calibrated_registrations(self.data.res, cal)
         k0 = self.cal0.odometry_scale
@@ -164,9 +178,13 @@ class _Mover:
                 z[:3, 3] *= ratio[kind]
             graph.add(gtsam.BetweenFactorPose3(ka, kb, gtsam.Pose3(z), n))
         K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
-        rf = (1.0 + self.cal0.registration_focal) / (1.0 + cal.registration_focal)
-        for ka, kb, uv, n in self.corners:
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv * rf, n, ka, kb, K))
+        if self.corners:  # back to the camera's measurement, then through `cal`'s camera
+            c0, c1 = self.cal0, cal
+            uv = np.array([c[2] for c in self.corners])
+            m = registration_camera_distort(uv, c0.registration_focal, c0.registration_k1)
+            uv = registration_camera_undistort(m, c1.registration_focal, c1.registration_k1)
+            for (ka, kb, _, n), z in zip(self.corners, uv, strict=True):
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(z, n, ka, kb, K))
         if self.cfg.travel.enabled:
             data_j, stage2 = calibrated_input(self.data, cal, self.cfg)
             fresh = Factors()

@@ -49,7 +49,7 @@ from ...records import (
     Solution,
 )
 from ..sequential import chain, compose, unadjusted_joints
-from .factors import focal_sensitivity
+from .factors import focal_sensitivity, registration_camera_params
 from .families import (
     CALIBRATION_FAMILIES,
     FAMILIES,
@@ -61,6 +61,7 @@ from .families import (
     add_calibration,
     add_odometry_scale_priors,
     count_kinds,
+    distortion_on,
     fisheye_on,
     in_cycle,
 )
@@ -156,9 +157,21 @@ def build(
     X0, R0 = initial_values(res, cycles, frames, compose(rel))
     keys = Keys.make()
     fish = fisheye_on(data, cfg)
-    focal = cfg.calibrating and cfg.registration_focal.enabled
+    dist = distortion_on(data, cfg)
+    focal = (cfg.calibrating and cfg.registration_focal.enabled) or dist
     ctx = Context(
-        data, frames, X0, R0, joint_ab, fps, cfg.calibrating, keys, dict(scales or {}), fish, focal
+        data,
+        frames,
+        X0,
+        R0,
+        joint_ab,
+        fps,
+        cfg.calibrating,
+        keys,
+        dict(scales or {}),
+        fish,
+        focal,
+        dist,
     )
     g = Factors()
     v = gtsam.Values()
@@ -510,13 +523,18 @@ def calibration_of(b: Built, o: Optimized) -> Calibration:
     if not b.ctx.calibrating:
         return Calibration(np.eye(4), 1.0, {u: 1.0 for u in k.odometry_scale})
     fish = o.result.atVector(k.fisheye) if b.ctx.fisheye else np.zeros(4)
-    focal = o.result.atCal3f(k.registration_focal).fx() - 1.0 if b.ctx.registration_focal else 0.0
+    focal, kappa = 0.0, 0.0
+    if b.ctx.registration_focal:
+        focal, kappa = registration_camera_params(
+            o.result, k.registration_focal, b.ctx.registration_distortion
+        )
     return Calibration(
         np.ascontiguousarray(o.result.atPose3(k.bias).matrix()),
         float(o.result.atVector(k.scale)[0]),
         {u: float(o.result.atVector(kk)[0]) for u, kk in k.odometry_scale.items()},
         (float(fish[0]), float(fish[1]), float(fish[2]), float(fish[3])),
         float(focal),
+        float(kappa),
     )
 
 
@@ -696,6 +714,8 @@ def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
             out[f"fisheye_{name}"] = d / sig
     if cfg.registration_focal.enabled:
         out["registration_focal"] = cal.registration_focal / cfg.registration_focal.sigma
+    if cfg.registration_distortion.enabled:
+        out["registration_k1"] = cal.registration_k1 / cfg.registration_distortion.sigma
     for name, pull in out.items():
         if abs(pull) > 3.0:
             log.warning(
@@ -841,6 +861,8 @@ def calibration_sigma(cov: Array, units: list[str]) -> dict[str, object]:
     }
     if "registration_focal" in at:
         out["registration_focal_rel"] = float(sd[at["registration_focal"]][0])
+    if "registration_k1" in at:
+        out["registration_k1"] = float(sd[at["registration_k1"]][0])
     return out
 
 
@@ -851,18 +873,23 @@ def apply_calibration(
     S: Array | None = None,
     c: ArrayLike | None = None,
     focal: float = 0.0,
+    Sk: Array | None = None,
+    kappa: float = 0.0,
 ) -> Array:
     """Registrations (F, 4, 4) corrected for the calibration: R^-1 X = S_s^-1(qTp Exp(S c +
-    S_f e)) B^-1, with S (F, 6, K) each registration's sensitivity to the fisheye's intrinsics
-    and c their correction (frames whose S is not finite are left uncorrected by it), S_f its
-    sensitivity to the registration camera's relative focal correction e = `focal`
-    (`factors.focal_sensitivity`)."""
+    S_f e + S_k kappa)) B^-1, with S (F, 6, K) each registration's sensitivity to the
+    fisheye's intrinsics and c their correction (frames whose S is not finite are left
+    uncorrected by it), S_f its sensitivity to the registration camera's relative focal
+    correction e = `focal` (`factors.focal_sensitivity`), S_k (F, 6, 1) to its radial
+    distortion correction `kappa` (front-end)."""
     out = np.array(qTp, float, copy=True)
     xi = np.zeros(out.shape[:-2] + (6,))
     if S is not None and c is not None and np.any(np.asarray(c) != 0):
         xi += np.nan_to_num(np.asarray(S, float) @ np.asarray(c, float))  # (F, 6)
     if focal:
         xi += np.nan_to_num(focal * focal_sensitivity(out))
+    if kappa and Sk is not None:
+        xi += np.nan_to_num(kappa * np.asarray(Sk, float)[..., 0])
     if np.any(xi != 0):
         out = out @ exp_se3(xi)
     out[..., :3, 3] /= s
@@ -879,6 +906,8 @@ def calibrated_registrations(res: FrontendResult, cal: Calibration) -> Array:
         res.qTp_dcam,
         cal.fisheye,
         cal.registration_focal,
+        res.qTp_dqcam,
+        cal.registration_k1,
     )
 
 
@@ -913,15 +942,39 @@ def calibrated_input(
     if fm is not None and fm.dcam is not None and any(cal.fisheye):
         fm = corrected_bearings(fm, cal.fisheye)
     lm = data.landmarks
-    if lm is not None and cal.registration_focal:
-        lm = corrected_corners(lm, cal.registration_focal)
+    if lm is not None and (cal.registration_focal or cal.registration_k1):
+        lm = corrected_corners(lm, cal.registration_focal, cal.registration_k1)
     return replace(data, res=fixed, odometry=odo, fisheye_markers=fm, landmarks=lm), stage2
 
 
-def corrected_corners(lm: LandmarkRays, focal: float) -> LandmarkRays:
+def registration_camera_undistort(m: Array, focal: float, kappa: float) -> Array:
+    """(..., 2) the true normalised rays x whose image the registration camera with focal
+    correction `focal` and distortion correction `kappa` gave as m = (1 + focal)(1 + kappa
+    |x|^2) x (GTSAM's Cal3Bundler on the normalised plane; `registration_camera_distort`
+    inverts it), by fixed-point iteration."""
+    y = np.asarray(m, float) / (1.0 + focal)
+    x = y
+    for _ in range(60):  # contracts by ~2 |kappa| r^2 << 1 per step
+        nxt = y / (1.0 + kappa * np.sum(x * x, axis=-1, keepdims=True))
+        done = not np.any(np.abs(nxt - x) > 1e-15)
+        x = nxt
+        if done:
+            break
+    return x
+
+
+def registration_camera_distort(x: Array, focal: float, kappa: float) -> Array:
+    """(..., 2) m = (1 + focal)(1 + kappa |x|^2) x (`registration_camera_undistort`)."""
+    x = np.asarray(x, float)
+    return (1.0 + focal) * (1.0 + kappa * np.sum(x * x, axis=-1, keepdims=True)) * x
+
+
+def corrected_corners(lm: LandmarkRays, focal: float, kappa: float = 0.0) -> LandmarkRays:
     """The registration camera's marker corners (normalised image coordinates) as the camera
-    with its focal corrected by 1 + `focal` gives them: divided by 1 + focal."""
-    return replace(lm, corners=(lm.corners / (1.0 + focal)).astype(lm.corners.dtype))
+    with its focal corrected by 1 + `focal` and its distortion by `kappa` gives them
+    (`registration_camera_undistort`)."""
+    x = registration_camera_undistort(lm.corners, focal, kappa)
+    return replace(lm, corners=x.astype(lm.corners.dtype))
 
 
 def corrected_bearings(fm: MarkerBearings, c: ArrayLike) -> MarkerBearings:
