@@ -73,7 +73,8 @@ def calibration_keys(b: Built) -> list[int]:
 def calibration_covariance(b: Built, o: Optimized) -> Array:
     """(N, N) joint marginal covariance of the calibration at the calibration stage's
     solution: B (right perturbation [rotation rad, translation m]), s, c, each UAV's k (sorted
-    by UAV), the registration camera's relative focal when refined (N = 6 + 1 + 4 + U + 1)."""
+    by UAV), the registration camera's intrinsics when refined (its focal, or its focal, k1
+    and k2: N = 6 + 1 + 4 + U + 1 or 3; `calibration_layout`)."""
     import gtsam
 
     keys = calibration_keys(b)
@@ -82,11 +83,8 @@ def calibration_covariance(b: Built, o: Optimized) -> Array:
     for key in keys:
         kv.append(key)
     joint = marg.jointMarginalCovariance(kv)
-    units = list(b.ctx.keys.odometry_scale)
-    reg = (3 if b.ctx.registration_distortion else 1) if b.ctx.registration_focal else 0
-    dims = [6, 1, 4] + [1] * len(units) + ([reg] if reg else [])  # by key
-    stops = np.cumsum(dims)
-    blocks = [slice(int(e - d), int(e)) for d, e in zip(dims, stops, strict=True)]
+    stops = np.cumsum([joint.at(k, k).shape[0] for k in keys])  # each variable's dimension
+    blocks = [slice(int(a), int(e)) for a, e in zip(np.r_[0, stops[:-1]], stops, strict=True)]
     cov = np.zeros((blocks[-1].stop, blocks[-1].stop))
     for ka, sa in zip(keys, blocks, strict=True):
         for kc, sc in zip(keys, blocks, strict=True):
