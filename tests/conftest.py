@@ -40,6 +40,21 @@ def load_module(path: Path, name: str):
     return mod
 
 
+def tool_fixture(name: str):  # type: ignore[no-untyped-def]
+    """A module-scoped pytest fixture giving tools/`name`.py as a module (`load_module`),
+    unregistered again after the module's tests: `tool = tool_fixture("diag_axial")`."""
+    import sys
+
+    import pytest
+
+    @pytest.fixture(scope="module")
+    def tool():  # type: ignore[no-untyped-def]
+        yield load_module(ROOT / "tools" / f"{name}.py", name)
+        sys.modules.pop(name, None)
+
+    return tool
+
+
 def merge(a, b):
     """a updated recursively with b (dicts merged key by key)."""
     out = dict(a)

@@ -134,3 +134,13 @@ def constructed_config(**families) -> GraphConfig:
         "marginals": "none",
     }
     return GraphConfig(**{**base, **families})
+
+
+def camera_only_config(**families) -> GraphConfig:
+    """`constructed_config` with the registration camera's intrinsics (`families`:
+    `registration_focal`, `registration_distortion`) the only calibration variables: the
+    section's bias and scale, the odometry scales and the fisheye held, the hover and
+    hand-off priors off."""
+    off = {"enabled": False}
+    held = ("section_bias", "section_scale", "odometry_scale", "fisheye", "hover", "handoff")
+    return constructed_config(**{**{f: off for f in held}, **families})

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from constructed_survey import Truth, constructed_config, constructed_survey
+from constructed_survey import Truth, camera_only_config, constructed_survey
 from test_graph import factor_jacobians_match_numerical, rand_pose
+from test_graph_registration_focal import calibrated_values, camera_jacobians_match_numerical
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.backend.graph import solve_graph
@@ -25,23 +26,6 @@ KAPPA = 0.01  # the camera's true k1 minus the survey's (normalised plane)
 FOCAL = 0.003
 
 
-def cal3bundler_jacobians_match_numerical(factor, values, key, eps=1e-6) -> None:
-    """The factor's Jacobian by the Cal3Bundler at `key` (its last key, 3 columns: f, k1, k2)
-    against central differences (Cal3Bundler retracts as (f, k1, k2) + d)."""
-    A, _ = factor.linearize(values).jacobian()
-    c0 = values.atCal3Bundler(key)
-    for j in range(3):
-        out = []
-        for sgn in (1, -1):
-            d = np.zeros(3)
-            d[j] = sgn * eps
-            v = type(values)(values)
-            v.update(key, c0.retract(d))
-            out.append(factor.whitenedError(v))
-        num = (out[0] - out[1]) / (2 * eps)
-        assert np.allclose(A[:, A.shape[1] - 3 + j], num, atol=1e-5), (j, A[:, -3 + j], num)
-
-
 def test_the_registration_factor_with_the_distortion_jacobians_through_gtsam() -> None:
     """With the camera a Cal3Bundler (focal and k1; k2 moves nothing), alone and with the
     fisheye correction: every Jacobian against central differences; at the survey's camera the
@@ -51,23 +35,17 @@ def test_the_registration_factor_with_the_distortion_jacobians_through_gtsam() -
     rng = np.random.default_rng(11)
     n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 0.05)])
     for _ in range(3):
-        v = gtsam.Values()
-        for k in range(2):
-            v.insert(k, gtsam.Pose3(rand_pose(rng)))
-        v.insert(3, gtsam.Pose3(rand_pose(rng, 0.05, 0.1)))
-        v.insert(4, np.array([1.03]))
-        v.insert(5, rng.normal(0, 0.01, 4))
         cam = gtsam.Cal3Bundler(1.0 + rng.normal(0, 0.01), rng.normal(0, 0.01), 0.0, 0.0, 0.0)
-        v.insert(6, cam)
+        v = calibrated_values(rng, cam)
         qTp = rand_pose(rng)
         S = rng.normal(0, 0.5, (6, 4))
         Sk = rng.normal(0, 2.0, (6, 1))
         alone = calibrated_factor(n, 0, 1, 3, 4, qTp, None, None, 6, Sk)
         v_no_fish = gtsam.Values(v)
         v_no_fish.erase(5)
-        cal3bundler_jacobians_match_numerical(alone, v_no_fish, 6)
+        camera_jacobians_match_numerical(alone, v_no_fish, 6, "Cal3Bundler")
         both = calibrated_factor(n, 0, 1, 3, 4, qTp, 5, S, 6, Sk)
-        cal3bundler_jacobians_match_numerical(both, v, 6)
+        camera_jacobians_match_numerical(both, v, 6, "Cal3Bundler")
         A, _ = both.linearize(v).jacobian()
         assert np.allclose(A[:, -1], 0.0)  # k2
         assert np.linalg.norm(A[:, -2]) > 1e-3  # k1 moves the registration
@@ -105,16 +83,9 @@ def distortion_config(focal: bool, distortion: bool) -> GraphConfig:
     """The constructed survey's graph with the registration camera's intrinsics the only
     calibration variables, their priors wide (0.1: the data's information, not the priors',
     decides them; on this short survey the two are strongly correlated)."""
-    off = {"enabled": False}
-    return constructed_config(
+    return camera_only_config(
         registration_focal={"enabled": focal, "sigma": 0.1},
         registration_distortion={"enabled": distortion, "sigma": 0.1},
-        section_bias=off,
-        section_scale=off,
-        odometry_scale=off,
-        fisheye=off,
-        hover=off,
-        handoff=off,
     )
 
 

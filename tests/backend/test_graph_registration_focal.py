@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from constructed_survey import Truth, constructed_config, constructed_survey
+from constructed_survey import Truth, camera_only_config, constructed_survey
 from test_graph import factor_jacobians_match_numerical, rand_pose
 
 from tunnelgraph import geometry as geo
@@ -41,19 +41,40 @@ def test_the_focal_sensitivity_moves_the_depth_in_the_camera_frame() -> None:
     assert stacked.shape == (2, 6) and np.allclose(stacked[1], focal_sensitivity(qTp))
 
 
-def cal3f_jacobians_match_numerical(factor, values, key, eps=1e-6) -> None:
-    """The factor's Jacobian by the Cal3f at `key` (its last key) against central
-    differences (Cal3f retracts as f + d)."""
+def camera_jacobians_match_numerical(factor, values, key, kind="Cal3f", eps=1e-6) -> None:
+    """The factor's Jacobian by the registration camera's variable at `key` (its last key, a
+    GTSAM `kind`: Cal3f or Cal3Bundler, whose last dim() columns these are) against central
+    differences along each of its tangent directions (`retract`)."""
     import gtsam
 
     A, _ = factor.linearize(values).jacobian()
-    f0 = values.atCal3f(key)
-    out = []
-    for sgn in (1, -1):
-        v = gtsam.Values(values)
-        v.update(key, gtsam.Cal3f(f0.fx() + sgn * eps, 0.0, 0.0))
-        out.append(factor.whitenedError(v))
-    assert np.allclose(A[:, -1], (out[0] - out[1]) / (2 * eps), atol=1e-5)
+    c0 = getattr(values, f"at{kind}")(key)
+    m = c0.dim()
+    for j in range(m):
+        out = []
+        for sgn in (1, -1):
+            d = np.zeros(m)
+            d[j] = sgn * eps
+            v = gtsam.Values(values)
+            v.update(key, c0.retract(d))
+            out.append(factor.whitenedError(v))
+        num = (out[0] - out[1]) / (2 * eps)
+        assert np.allclose(A[:, A.shape[1] - m + j], num, atol=1e-5), (j, num)
+
+
+def calibrated_values(rng, camera):  # type: ignore[no-untyped-def]
+    """Random values of a calibrated registration factor's keys: R 0, X 1, B 3, s 4, the
+    fisheye correction 5, the registration camera `camera` 6."""
+    import gtsam
+
+    v = gtsam.Values()
+    for k in range(2):
+        v.insert(k, gtsam.Pose3(rand_pose(rng)))
+    v.insert(3, gtsam.Pose3(rand_pose(rng, 0.05, 0.1)))
+    v.insert(4, np.array([1.03]))
+    v.insert(5, rng.normal(0, 0.01, 4))
+    v.insert(6, camera)
+    return v
 
 
 def test_the_registration_factor_with_the_focal_jacobians_through_gtsam() -> None:
@@ -64,21 +85,15 @@ def test_the_registration_factor_with_the_focal_jacobians_through_gtsam() -> Non
     rng = np.random.default_rng(8)
     n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 0.05)])
     for _ in range(3):
-        v = gtsam.Values()
-        for k in range(2):
-            v.insert(k, gtsam.Pose3(rand_pose(rng)))
-        v.insert(3, gtsam.Pose3(rand_pose(rng, 0.05, 0.1)))
-        v.insert(4, np.array([1.03]))
-        v.insert(5, rng.normal(0, 0.01, 4))
-        v.insert(6, gtsam.Cal3f(1.0 + rng.normal(0, 0.01), 0.0, 0.0))
+        v = calibrated_values(rng, gtsam.Cal3f(1.0 + rng.normal(0, 0.01), 0.0, 0.0))
         qTp = rand_pose(rng)
         S = rng.normal(0, 0.5, (6, 4))
         with_focal = calibrated_factor(n, 0, 1, 3, 4, qTp, None, None, 6)
         v_no_fish = gtsam.Values(v)
         v_no_fish.erase(5)
-        cal3f_jacobians_match_numerical(with_focal, v_no_fish, 6)
+        camera_jacobians_match_numerical(with_focal, v_no_fish, 6)
         both = calibrated_factor(n, 0, 1, 3, 4, qTp, 5, S, 6)
-        cal3f_jacobians_match_numerical(both, v, 6)
+        camera_jacobians_match_numerical(both, v, 6)
         # the Pose3 / Vector blocks: the focal's column(s) checked above, the rest here
         A, _ = both.linearize(v).jacobian()
         plain = calibrated_factor(n, 0, 1, 3, 4, qTp, 5, S)
@@ -92,7 +107,7 @@ def test_the_registration_factor_with_the_focal_jacobians_through_gtsam() -> Non
         A1, _ = both.linearize(v1).jacobian()
         assert np.allclose(A1[:, :-1], Ap, atol=1e-9)
     prior = focal_prior_factor(gtsam.noiseModel.Isotropic.Sigma(1, 0.005), 6)
-    cal3f_jacobians_match_numerical(prior, v, 6)
+    camera_jacobians_match_numerical(prior, v, 6)
     assert np.isclose(prior.error(v), 0.5 * ((v.atCal3f(6).fx() - 1.0) / 0.005) ** 2)
 
 
@@ -104,16 +119,7 @@ def focal_survey(eps: float):
 
 def focal_config(on: bool) -> GraphConfig:
     """The constructed survey's graph with the focal the only calibration variable."""
-    off = {"enabled": False}
-    return constructed_config(
-        registration_focal={"enabled": on},
-        section_bias=off,
-        section_scale=off,
-        odometry_scale=off,
-        fisheye=off,
-        hover=off,
-        handoff=off,
-    )
+    return camera_only_config(registration_focal={"enabled": on})
 
 
 def test_the_focal_is_recovered_where_the_fisheye_measures_the_markers() -> None:

@@ -2,20 +2,12 @@
 
 from __future__ import annotations
 
-import sys
+from conftest import TEST_DATA, tool_fixture
 
-import pytest
-
-from conftest import ROOT, TEST_DATA, load_module
-
-TOOL = ROOT / "tools" / "bench_generalization.py"
 PROFILE = TEST_DATA / "tunnel_profiles" / "maoliling_design_first_lining.txt"
 
 
-@pytest.fixture(scope="module")
-def tool():
-    yield load_module(TOOL, "bench_generalization")
-    sys.modules.pop("bench_generalization", None)
+tool = tool_fixture("bench_generalization")
 
 
 def _cfg(path, seed=101):

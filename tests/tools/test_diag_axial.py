@@ -3,20 +3,12 @@ depth-proportional part, the rotation error's axes, and the tool on the sample s
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 
-from conftest import ROOT, load_module
+from conftest import tool_fixture
 
-TOOL = ROOT / "tools" / "diag_axial.py"
-
-
-@pytest.fixture(scope="module")
-def tool():
-    yield load_module(TOOL, "diag_axial")
-    sys.modules.pop("diag_axial", None)
+tool = tool_fixture("diag_axial")
 
 
 def test_the_split_recovers_each_cycles_offset_and_depth_scale(tool) -> None:

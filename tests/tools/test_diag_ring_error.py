@@ -4,22 +4,16 @@ fisheye and laser plane, on the sample survey and on a copy whose calibration er
 from __future__ import annotations
 
 import shutil
-import sys
 
 import numpy as np
-import pytest
 import yaml
 
-from conftest import ROOT, load_module
+from conftest import ROOT, tool_fixture
 
-TOOL = ROOT / "tools" / "diag_ring_error.py"
 SAMPLE = ROOT / "datasets" / "sample_tiny"
 
 
-@pytest.fixture(scope="module")
-def tool():
-    yield load_module(TOOL, "diag_ring_error")
-    sys.modules.pop("diag_ring_error", None)
+tool = tool_fixture("diag_ring_error")
 
 
 def test_the_sample_rings_are_off_and_an_exact_calibration_gives_zero(tool, tmp_path) -> None:

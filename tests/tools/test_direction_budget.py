@@ -4,21 +4,14 @@ inputs swapped in, so the noise-free inputs give the smaller direction errors.""
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import ROOT, load_module
+from conftest import ROOT, tool_fixture
 
-TOOL = ROOT / "tools" / "direction_budget.py"
-
-
-@pytest.fixture(scope="module")
-def tool():
-    yield load_module(TOOL, "direction_budget")
-    sys.modules.pop("direction_budget", None)
+tool = tool_fixture("direction_budget")
 
 
 @pytest.mark.slow  # simulates and registers the tiny survey per row (~8 s)

@@ -4,19 +4,9 @@ only that group."""
 
 from __future__ import annotations
 
-import sys
+from conftest import tool_fixture
 
-import pytest
-
-from conftest import ROOT, load_module
-
-TOOL = ROOT / "tools" / "bench_generalization.py"
-
-
-@pytest.fixture(scope="module")
-def tool():
-    yield load_module(TOOL, "bench_generalization")
-    sys.modules.pop("bench_generalization", None)
+tool = tool_fixture("bench_generalization")
 
 
 def test_budget_cases_keep_one_group_each(tool):
