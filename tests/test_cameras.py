@@ -117,3 +117,21 @@ def test_fisheye_with_moves_the_intrinsics():
     assert m.fx == pytest.approx(cam.fx * 1.001) and m.fy == pytest.approx(cam.fy * 1.001)
     assert (m.cx, m.cy) == (cam.cx + 0.5, cam.cy - 0.25)
     assert m.k == (cam.k[0] + 0.002, *cam.k[1:]) and m.width == cam.width
+
+
+def test_fisheye_corrections_compose_and_invert():
+    """Two corrections in turn equal their composition, and a correction's inverse undoes
+    it (the relinearised passes' bookkeeping, `relinearize.py`)."""
+    from tunnelgraph.cameras import compose_fisheye, fisheye_with, invert_fisheye
+
+    cam = sp360()
+    a, b = np.array([0.003, 0.5, -0.25, 0.002]), np.array([-0.0012, -0.1, 0.7, -0.0005])
+    twice, once = fisheye_with(fisheye_with(cam, a), b), fisheye_with(cam, compose_fisheye(a, b))
+    for name in ("fx", "fy", "cx", "cy"):
+        assert getattr(twice, name) == pytest.approx(getattr(once, name), rel=1e-14)
+    np.testing.assert_allclose(twice.k, once.k, atol=1e-15)
+    assert compose_fisheye(a, b)[0] != pytest.approx(a[0] + b[0], abs=1e-7)  # focals multiply
+    np.testing.assert_allclose(compose_fisheye(a, invert_fisheye(a)), 0.0, atol=1e-15)
+    np.testing.assert_allclose(compose_fisheye(invert_fisheye(a), a), 0.0, atol=1e-15)
+    back = fisheye_with(fisheye_with(cam, a), invert_fisheye(a))
+    assert (back.fx, back.cx, back.cy) == pytest.approx((cam.fx, cam.cx, cam.cy), rel=1e-14)

@@ -140,6 +140,20 @@ def fisheye_with(camera: FisheyeCamera, dc: ArrayLike) -> FisheyeCamera:
     )
 
 
+def compose_fisheye(a: ArrayLike, b: ArrayLike) -> Array:
+    """The correction c with `fisheye_with(fisheye_with(cam, a), b) == fisheye_with(cam, c)`
+    (`FISHEYE_PARAMETERS` order): the relative focals multiply, the rest add."""
+    x = np.asarray(a, dtype=float).reshape(4)
+    y = np.asarray(b, dtype=float).reshape(4)
+    return np.r_[(1.0 + x[0]) * (1.0 + y[0]) - 1.0, x[1:] + y[1:]]
+
+
+def invert_fisheye(a: ArrayLike) -> Array:
+    """The correction that undoes `a`: `compose_fisheye(a, invert_fisheye(a)) == 0`."""
+    x = np.asarray(a, dtype=float).reshape(4)
+    return np.r_[-x[0] / (1.0 + x[0]), -x[1:]]
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     """OpenCV pinhole model with distortion (k1, k2, p1, p2, k3) on the normalised plane z = 1."""

@@ -976,6 +976,37 @@ class FisheyeMarkersFamily(Family):
     )
 
 
+class RelinearizeConfig(Model):
+    """Outer passes of the measurement fisheye's calibration (`relinearize.py`): the graph's
+    fisheye correction enters its registrations to first order (each registration's
+    sensitivity, computed by the front-end about the survey's camera), and on grazing rays
+    that first order overshoots. Each pass re-runs the front-end's light-section and
+    registrations through the survey's camera corrected so far (moved by `damping` times
+    the last pass's correction) and solves the graph again, its fisheye prior still on the
+    total correction, until a pass's correction is below `tolerance` of its sigma."""
+
+    passes: int = Field(
+        0,
+        ge=0,
+        le=10,
+        description="front-end passes after the first solve (0 = off); each costs one "
+        "front-end run (light-section and registrations) and one graph solve",
+    )
+    damping: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="fraction of a pass's correction the next pass's camera takes (1 = the "
+        "full Gauss-Newton step; measured on the tuning seed 9 of the Maoliling profile: the "
+        "undamped steps overshoot 1.4-2.8x and oscillate)",
+    )
+    tolerance: Pos = Field(
+        0.1,
+        description="stop when every component of a pass's fisheye correction is below this "
+        "many of its sigmas (the calibration stage's marginal; the prior's without one)",
+    )
+
+
 class CalibrationStageConfig(Model):
     """The calibration stage (section bias and scale, odometry scales): estimated first on a
     thinned graph with custom factors, then applied before the full-rate native solve."""
@@ -999,6 +1030,10 @@ class CalibrationStageConfig(Model):
         "~4 s on the paper survey). On by default, decided on the tuning seeds 7-9 "
         "(tools/tune_noise.py --variants defaults propagate): NEES 391 / 843 / 1034 -> 79 / "
         "124 / 123, no axis's 3-sigma coverage lower on any seed, the poses unchanged",
+    )
+    relinearize: RelinearizeConfig = Field(
+        default_factory=RelinearizeConfig,
+        description="outer passes relinearising the fisheye calibration (off by default)",
     )
 
 

@@ -529,6 +529,9 @@ class SolveInput:
     camera: FisheyeCamera | None = None
     laser: LaserPlane | None = None
     fisheye_markers: MarkerBearings | None = None  # the landmarks in the measurement fisheye
+    # the graph's prior mean of the fisheye correction (None = 0): a relinearised pass's
+    # `camera` is the user's already corrected (`relinearize.py`)
+    fisheye_prior: Array | None = None
 
     def registrations(self, variant: str) -> FrontendResult:
         """The raw or the landmark-stabilised registrations ("raw" / "stab")."""

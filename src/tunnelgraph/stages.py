@@ -250,7 +250,12 @@ def evaluation_settings(cfg: Config) -> EvaluationSettings:
 
 def load_solve_input(survey: Survey) -> SolveInput:
     """The front-end's registrations and travel-direction windows of a survey."""
-    z = load_measurement_arrays(survey.root)
+    return solve_input(survey, load_measurement_arrays(survey.root))
+
+
+def solve_input(survey: Survey, z: dict[str, np.ndarray]) -> SolveInput:
+    """`load_solve_input` on measurement arrays already in memory (measurements.npz's, or
+    `io.measurements.measurement_arrays` of a front-end just run)."""
     raw, stab = results_from_arrays(z, survey.root)
     n = survey.frames.n
     if raw.qTp.shape[0] != n:
@@ -395,6 +400,8 @@ def solve_survey(
 
     t0 = time.perf_counter()
     survey, data = inputs.survey, inputs.data
+    if method == "graph":
+        check_relinearize(cfg, survey.root)
     seq = sequential_settings(cfg)
     partial: list[Solution] = []
     sol, variant, seconds = solve(
@@ -406,6 +413,10 @@ def solve_survey(
         incremental=incremental,
         on_cycle=(lambda k, p, s: partial.append(p)) if incremental else None,
     )
+    if method == "graph" and cfg.solve.graph.calibration.relinearize.passes and not incremental:
+        data, sol, extra = relinearized_solve(cfg, inputs, sol)
+        inputs = replace(inputs, data=data)
+        seconds += extra
     sections = solution_sections(data, sol, variant)  # once, for the cloud and the metrics
     cloud = None
     cyc, sec = frame_labels(survey)
@@ -461,6 +472,54 @@ def solve_survey(
         out,
     )
     return method_result(method, sol, metrics, pe, cloud[0] if cloud is not None else None)
+
+
+def check_relinearize(cfg: Config, root: str | Path | None = None) -> None:
+    """The relinearised passes re-run the front-end on the survey's pixel lists: not with
+    `frontend.media.source: media`, nor on a survey (`root`) whose measurements came from its
+    media (frontend/media.yaml)."""
+    if not cfg.solve.graph.calibration.relinearize.passes:
+        return
+    media = root is not None and (Path(root) / "frontend" / "media.yaml").is_file()
+    if cfg.frontend.media.source == "media" or media:
+        raise TunnelgraphError(
+            f"{root or cfg.survey}: solve.graph.calibration.relinearize.passes: the relinearised "
+            "passes re-run the front-end on the survey's pixel lists, and this survey's "
+            "measurements came from its media (not supported yet; set passes: 0)"
+        )
+
+
+def relinearized_solve(
+    cfg: Config, inputs: SurveyInputs, sol: Solution
+) -> tuple[SolveInput, Solution, float]:
+    """The graph's fisheye calibration relinearised by front-end passes (`relinearize.py`)
+    after its ordinary solve `sol`: (the input and solution in the survey camera's terms, the
+    passes' seconds). Each pass runs the front-end in memory (the survey's own measurements
+    stay as they are)."""
+    from .backend.solve import solve
+    from .cameras import fisheye_with, invert_fisheye
+    from .frontend.run import run_frontend, settings_from_config
+    from .io.measurements import measurement_arrays
+    from .relinearize import finish, relinearize
+
+    survey0 = inputs.survey
+    camera = survey0.measurement_camera
+    rc = cfg.solve.graph.calibration.relinearize
+    settings = settings_from_config(cfg.frontend)
+
+    def run_pass(lin: np.ndarray) -> tuple[SolveInput, Solution]:
+        survey = replace(survey0, measurement_camera=fisheye_with(camera, lin))
+        m = run_frontend(survey, settings)
+        data = replace(
+            solve_input(survey, measurement_arrays(m)), fisheye_prior=invert_fisheye(lin)
+        )
+        return data, solve("graph", data, None, cfg.solve.graph, survey.fps)[0]
+
+    data, last, passes = relinearize(
+        inputs.data, sol, run_pass, rc, cfg.solve.graph.fisheye.sigmas()
+    )
+    data, last = finish(data, last, passes, camera, rc, inputs.data)
+    return data, last, sum(p.seconds for p in passes)
 
 
 def write_incremental(out: Path, partial: list[Solution], cycles: tuple[CycleInfo, ...]) -> None:

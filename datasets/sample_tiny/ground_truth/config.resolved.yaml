@@ -53,7 +53,11 @@ solve:
     travel: {enabled: false, every: 30, sigma_m: 0.003, points: 300}
     landmarks: {enabled: true, every: 10, size_sigma_m: 0.0005}
     fisheye_markers: {enabled: true, every: 10}
-    calibration: {stride: 30, cycles: 5, propagate: true}
+    calibration:
+      stride: 30
+      cycles: 5
+      propagate: true
+      relinearize: {passes: 0, damping: 0.5, tolerance: 0.1}
     robust:
       loss: huber
       k: 1.345

@@ -60,6 +60,7 @@ def solve(
             data.gravity,
             data.landmarks,
             data.fisheye_markers,
+            data.fisheye_prior,
         )
         if incremental:
             from .graph.incremental import solve_incremental

@@ -96,6 +96,10 @@ class GraphInput:
     gravity: dict[str, Gravity] = field(default_factory=dict)
     landmarks: LandmarkRays | None = None
     fisheye_markers: MarkerBearings | None = None  # the landmarks in the measurement fisheye
+    # the prior mean of the fisheye's correction (`cameras.FISHEYE_PARAMETERS`), None = 0: a
+    # relinearised pass's front-end used the user's camera already corrected by some c, so
+    # the prior on the total correction is one on this pass's increment about c^-1
+    fisheye_prior: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -342,7 +346,9 @@ def add_calibration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     v.insert(k.fisheye, np.zeros(4))
     sc = np.array(cfg.fisheye.sigmas()) if ctx.fisheye else np.full(4, 1e-9)
     n_c = gtsam.noiseModel.Diagonal.Sigmas(sc)
-    g.add("calibration_prior", gtsam.PriorFactorVector(k.fisheye, np.zeros(4), n_c))
+    prior = ctx.data.fisheye_prior
+    c0 = np.asarray(prior, float) if ctx.fisheye and prior is not None else np.zeros(4)
+    g.add("calibration_prior", gtsam.PriorFactorVector(k.fisheye, c0, n_c))
     for kk in k.odometry_scale.values():
         v.insert(kk, np.array([1.0]))
     if ctx.registration_distortion:  # (f, k1, k2): GTSAM's own prior

@@ -319,7 +319,7 @@ def calibrate_first(
     info: dict[str, object] = {
         "calibration_seconds": round(time.perf_counter() - t0, 3),
         "calibration_iterations": st.iterations,
-        "calibration_pulls": calibration_pulls(cal, cfg),
+        "calibration_pulls": calibration_pulls(cal, cfg, data.fisheye_prior),
     }
     if st.sigma:
         info["calibration_sigma"] = st.sigma

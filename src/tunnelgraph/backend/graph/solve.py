@@ -692,10 +692,12 @@ def self_check(
     return tests
 
 
-def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
+def calibration_pulls(
+    cal: Calibration, cfg: GraphConfig, fisheye_prior: ArrayLike | None = None
+) -> dict[str, float]:
     """Each calibration estimate's distance from its prior in prior sigmas (the families that
-    are on): a pull beyond 3 says the calibration absorbed something it should not have (or
-    the prior is wrong)."""
+    are on; the fisheye's prior mean `fisheye_prior`, 0 when None): a pull beyond 3 says the
+    calibration absorbed something it should not have (or the prior is wrong)."""
     out: dict[str, float] = {}
     if cfg.section_scale.enabled:
         out["section_scale"] = (cal.section_scale - 1.0) / cfg.section_scale.sigma
@@ -710,8 +712,10 @@ def calibration_pulls(cal: Calibration, cfg: GraphConfig) -> dict[str, float]:
         for u, k in cal.odometry_scale.items():
             out[f"odometry_scale_{u}"] = (k - 1.0) / cfg.odometry_scale.sigma
     if cfg.fisheye.enabled and any(cal.fisheye):
-        for name, d, sig in zip(FISHEYE_KEYS, cal.fisheye, cfg.fisheye.sigmas(), strict=True):
-            out[f"fisheye_{name}"] = d / sig
+        c0 = np.zeros(4) if fisheye_prior is None else np.asarray(fisheye_prior, float)
+        d = np.asarray(cal.fisheye, float) - c0
+        for name, dk, sig in zip(FISHEYE_KEYS, d, cfg.fisheye.sigmas(), strict=True):
+            out[f"fisheye_{name}"] = dk / sig
     if cfg.registration_focal.enabled:
         out["registration_focal"] = cal.registration_focal / cfg.registration_focal.sigma
     if cfg.registration_distortion.enabled:
@@ -1006,13 +1010,23 @@ def calibrated_sections(
     if any(cal.fisheye) and camera is not None and laser is not None and p.shape[0]:
         from ...cameras import fisheye_with
 
-        uv, _ = camera.project(p)
-        ray = fisheye_with(camera, cal.fisheye).unproject(uv)
-        cos = ray @ np.asarray(laser.normal, float)
-        ok = cos * np.sign(laser.offset) > 1e-6
-        p = np.where(ok[:, None], ray * (laser.offset / np.where(ok, cos, 1.0))[:, None], p)
+        p = retriangulated(p, camera, fisheye_with(camera, cal.fisheye), laser)
     p = geo.transform_points(B, p / s).astype(np.float32)
     return replace(res, p_y=p)
+
+
+def retriangulated(
+    p: Array, camera: FisheyeCamera, other: FisheyeCamera, laser: LaserPlane
+) -> Array:
+    """Ring points (N, 3) in P (m) that `camera` triangulated on the `laser` plane, as the
+    `other` fisheye triangulates the same pixels: each point projected back to its pixel
+    through `camera` (the exact inverse of the triangulation), its ray through `other`
+    intersected with the plane; a ray that misses the plane keeps its point."""
+    uv, _ = camera.project(p)
+    ray = other.unproject(uv)
+    cos = ray @ np.asarray(laser.normal, float)
+    ok = cos * np.sign(laser.offset) > 1e-6
+    return np.where(ok[:, None], ray * (laser.offset / np.where(ok, cos, 1.0))[:, None], p)
 
 
 def screen_registrations(
@@ -1155,7 +1169,7 @@ def _solve_graph(
     info["calibration_seconds"] = round(t_cal, 3)
     info["graph_seconds"] = round(time.perf_counter() - t0, 3)
     info["calibration_iterations"] = st.iterations
-    info["calibration_pulls"] = calibration_pulls(cal, cfg)
+    info["calibration_pulls"] = calibration_pulls(cal, cfg, data.fisheye_prior)
     if cfg.robust.loss == "gnc" and cfg.robust.gnc.calibration_loss == "screened":
         info["calibration_screened_registrations"] = screened
     return replace(sol, info=info, calibration=cal)
