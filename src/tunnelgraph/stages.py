@@ -495,7 +495,7 @@ def relinearized_solve(
     """The graph's fisheye calibration relinearised by front-end passes (`relinearize.py`)
     after its ordinary solve `sol`: (the input and solution in the survey camera's terms, the
     passes' seconds). Each pass runs the front-end in memory (the survey's own measurements
-    stay as they are)."""
+    stay as they are), without the stabilised registrations: the last pass's input has none."""
     from .backend.solve import solve
     from .cameras import fisheye_with, invert_fisheye
     from .frontend.run import run_frontend, settings_from_config
@@ -505,7 +505,9 @@ def relinearized_solve(
     survey0 = inputs.survey
     camera = survey0.measurement_camera
     rc = cfg.solve.graph.calibration.relinearize
-    settings = settings_from_config(cfg.frontend)
+    # the graph reads the raw registrations only: the landmark-stabilised pass (half the
+    # front-end's time) is left out
+    settings = replace(settings_from_config(cfg.frontend), stabilize=False)
 
     def run_pass(lin: np.ndarray) -> tuple[SolveInput, Solution]:
         survey = replace(survey0, measurement_camera=fisheye_with(camera, lin))
