@@ -133,6 +133,14 @@ def finish(
     from .backend.graph.solve import retriangulated
 
     last = passes[-1]
+    if len(passes) > 1 and not converged(passes, cfg):
+        log.info(
+            "relinearised passes: the last pass's fisheye correction is still %.1f sigma "
+            "(tolerance %.2f) after %d pass(es): not converged",
+            last.step_sigmas,
+            cfg.tolerance,
+            len(passes) - 1,
+        )
     record = {
         "passes": [p.to_dict() for p in passes],
         "converged": converged(passes, cfg),

@@ -384,3 +384,16 @@ def test_the_calibration_section_shows_the_registration_focal_when_refined():
     assert rows[name] == "-0.120"
     held = calibration_section("graph", Calibration(np.eye(4), 1.0, {}), {})
     assert name not in {r[0] for r in held.tables[0][1]}
+
+
+def test_the_calibration_section_shows_the_relinearised_passes():
+    from tunnelgraph.records import Calibration
+    from tunnelgraph.report.sections import calibration_section
+
+    name = "fisheye relinearised: front-end passes (each pass's correction, σ)"
+    cal = Calibration(np.eye(4), 1.0, {}, (0.002, 0.5, -0.25, 0.001))
+    rec = {"passes": [{"step_sigmas": 15.54}, {"step_sigmas": 7.07}], "converged": False}
+    rows = {r[0]: r[1] for r in calibration_section("graph", cal, {}, rec).tables[0][1]}
+    assert rows[name] == "1 (15.5, 7.1; not converged)"
+    plain = calibration_section("graph", cal, {})
+    assert name not in {r[0] for r in plain.tables[0][1]}

@@ -362,9 +362,10 @@ def _quality_sections(
     )
     out += [links] if links is not None else []
     for r in results:
-        pulls = poses[r.name].info.get("calibration_pulls") if r.name in poses else None
+        info = poses[r.name].info if r.name in poses else {}
+        pulls = info.get("calibration_pulls")
         if r.name == "graph" or pulls:
-            cal = calibration_section(r.name, r.calibration, pulls)
+            cal = calibration_section(r.name, r.calibration, pulls, info.get("relinearization"))
             out += [cal] if cal is not None else []
     return out
 

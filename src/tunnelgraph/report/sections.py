@@ -237,9 +237,12 @@ def _vec(v: list[float] | None, d: int) -> str:
     return "—" if v is None else "[" + ", ".join(f"{x:.{d}f}" for x in v) + "]"
 
 
-def calibration_section(name: str, cal: Calibration | None, pulls: object) -> Section | None:
+def calibration_section(
+    name: str, cal: Calibration | None, pulls: object, relinearization: object = None
+) -> Section | None:
     """The method's calibration estimates and their pulls (distance from the prior in prior
-    sigmas, solution.yaml `calibration_pulls`); None when it has neither."""
+    sigmas, solution.yaml `calibration_pulls`), and the fisheye's relinearised passes
+    (solution.yaml `relinearization`) when it ran them; None when it has neither."""
     tables: list[Table] = []
     if cal is not None:
         c = cal.to_dict()
@@ -257,6 +260,16 @@ def calibration_section(name: str, cal: Calibration | None, pulls: object) -> Se
                 ["fisheye principal point correction (px)", _vec([f["cx_px"], f["cy_px"]], 2)],
                 ["fisheye k1 correction", f"{f['k1']:+.5f}"],
             ]
+        if isinstance(relinearization, dict) and relinearization.get("passes"):
+            ps = relinearization["passes"]
+            steps = ", ".join(f"{p['step_sigmas']:.1f}" for p in ps)
+            done = "converged" if relinearization.get("converged") else "not converged"
+            rows.append(
+                [
+                    "fisheye relinearised: front-end passes (each pass's correction, σ)",
+                    f"{len(ps) - 1} ({steps}; {done})",
+                ]
+            )
         if c["registration_focal_rel"]:
             e = c["registration_focal_rel"]
             rows.append(["registration camera focal length correction (%)", f"{100 * e:+.3f}"])
