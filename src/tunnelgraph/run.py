@@ -232,12 +232,11 @@ def run(
     config_path: Path | None = None,
 ) -> RunResult:
     """Config to report: survey, front-end, solve every method, report (module doc)."""
-    from .stages import check_deliver_inputs, check_relinearize
+    from .stages import check_deliver_inputs
 
     out = Path(out)
     check_output_dir(out, "--out")
     check_deliver_inputs(cfg)
-    check_relinearize(cfg, cfg.survey)
     given = None  # a config's own survey: read (and so checked) before anything is written
     if cfg.survey is not None:
         from .io.survey import load_survey

@@ -400,8 +400,6 @@ def solve_survey(
 
     t0 = time.perf_counter()
     survey, data = inputs.survey, inputs.data
-    if method == "graph":
-        check_relinearize(cfg, survey.root)
     seq = sequential_settings(cfg)
     partial: list[Solution] = []
     sol, variant, seconds = solve(
@@ -413,7 +411,7 @@ def solve_survey(
         incremental=incremental,
         on_cycle=(lambda k, p, s: partial.append(p)) if incremental else None,
     )
-    if method == "graph" and cfg.solve.graph.calibration.relinearize.passes and not incremental:
+    if method == "graph" and not incremental and relinearizable(cfg, survey.root):
         data, sol, extra = relinearized_solve(cfg, inputs, sol)
         inputs = replace(inputs, data=data)
         seconds += extra
@@ -474,19 +472,23 @@ def solve_survey(
     return method_result(method, sol, metrics, pe, cloud[0] if cloud is not None else None)
 
 
-def check_relinearize(cfg: Config, root: str | Path | None = None) -> None:
-    """The relinearised passes re-run the front-end on the survey's pixel lists: not with
-    `frontend.media.source: media`, nor on a survey (`root`) whose measurements came from its
-    media (frontend/media.yaml)."""
+def relinearizable(cfg: Config, root: str | Path) -> bool:
+    """Whether a graph solve runs the relinearised passes: asked for (`passes` > 0) and on a
+    survey whose measurements came from its pixel lists. The passes re-run the front-end on
+    those lists, so with media (`frontend.media.source: media`, or frontend/media.yaml in the
+    survey `root`) a warning says they are skipped (re-extracting the frames per pass: not
+    supported yet)."""
     if not cfg.solve.graph.calibration.relinearize.passes:
-        return
-    media = root is not None and (Path(root) / "frontend" / "media.yaml").is_file()
-    if cfg.frontend.media.source == "media" or media:
-        raise TunnelgraphError(
-            f"{root or cfg.survey}: solve.graph.calibration.relinearize.passes: the relinearised "
-            "passes re-run the front-end on the survey's pixel lists, and this survey's "
-            "measurements came from its media (not supported yet; set passes: 0)"
+        return False
+    if cfg.frontend.media.source == "media" or (Path(root) / "frontend" / "media.yaml").is_file():
+        log.warning(
+            "%s: solve.graph.calibration.relinearize: skipped, the survey's measurements came "
+            "from its media and the passes re-run the front-end on pixel lists (not supported "
+            "yet); the fisheye correction stays first order",
+            root,
         )
+        return False
+    return True
 
 
 def relinearized_solve(

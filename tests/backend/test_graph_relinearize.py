@@ -165,12 +165,14 @@ def test_the_graph_prior_is_on_the_total_correction():
 
 
 @pytest.mark.slow
-def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path):
+def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path, caplog):
     """`tunnelgraph solve` with one relinearised pass on the sample: solution.yaml records
     both passes, its fisheye correction is the last pass's total, the second pass ran about
     half the first's correction, and the survey's own measurements are left as they were;
-    with media input the key is refused before any solve."""
+    with media the passes are skipped, with a warning."""
     import hashlib
+    import logging
+    import shutil
 
     import yaml
 
@@ -195,25 +197,18 @@ def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path)
     first = rec["passes"][0]["correction"]
     assert rec["passes"][1]["linearization"]["focal_rel"] == pytest.approx(0.5 * first["focal_rel"])
     assert hashlib.sha256(npz.read_bytes()).hexdigest() == before
-    # media input: one line naming the key, exit code 2, before any solve
-    bad = tmp_path / "m.yaml"
-    bad.write_text(
-        "frontend: {media: {source: media}}\n"
+    # media input: the passes are skipped with a warning naming the key, the solve goes on
+    media = tmp_path / "m.yaml"
+    media.write_text(
+        "frontend: {workers: 1, media: {source: media}}\n"
         "solve: {graph: {calibration: {relinearize: {passes: 1}}}}\n"
     )
-    assert (
-        main(
-            [
-                "solve",
-                str(bad),
-                "--survey",
-                str(sample_measured),
-                "--method",
-                "graph",
-                "--out",
-                str(tmp_path / "m"),
-            ]
-        )
-        == 2
-    )
-    assert not (tmp_path / "m" / "solution.yaml").exists()
+    root = tmp_path / "copy"
+    shutil.copytree(sample_measured, root)
+    (root / "frontend" / "media.yaml").write_text("frames: {}\n")
+    with caplog.at_level(logging.WARNING):
+        args = ["solve", str(media), "--survey", str(root), "--method", "graph"]
+        assert main([*args, "--out", str(tmp_path / "m"), "-q"]) == 0
+    assert "solve.graph.calibration.relinearize: skipped" in caplog.text
+    doc = yaml.safe_load((tmp_path / "m" / "solution.yaml").read_text())
+    assert "relinearization" not in doc
