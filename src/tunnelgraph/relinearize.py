@@ -69,6 +69,11 @@ class Pass:
         }
 
 
+def fisheye_of(sol: Solution) -> Array:
+    """A solution's fisheye correction (4,); zeros without a calibration."""
+    return np.asarray(sol.calibration.fisheye if sol.calibration else np.zeros(4), float)
+
+
 def correction_sigma(sol: Solution, prior: tuple[float, float, float, float]) -> Array:
     """The sigma of a solution's fisheye correction: the calibration stage's marginal
     (solution info `calibration_sigma`), the `prior`'s where there is none."""
@@ -91,15 +96,14 @@ def relinearize(
     pass's input and solution (its correction relative to its linearisation point) and every
     pass; `finish` turns them into the survey camera's terms."""
     lin = np.zeros(4)
-    c = np.asarray(sol.calibration.fisheye if sol.calibration else np.zeros(4), float)
-    passes = [Pass(lin, c, correction_sigma(sol, prior_sigmas), 0.0)]
+    passes = [Pass(lin, fisheye_of(sol), correction_sigma(sol, prior_sigmas), 0.0)]
     for k in range(1, cfg.passes + 1):
-        if passes[-1].step_sigmas < cfg.tolerance:
+        if converged(passes, cfg):
             break
         lin = compose_fisheye(lin, cfg.damping * passes[-1].correction)
         t0 = time.perf_counter()
         data, sol = run_pass(lin)
-        c = np.asarray(sol.calibration.fisheye if sol.calibration else np.zeros(4), float)
+        c = fisheye_of(sol)
         passes.append(Pass(lin, c, correction_sigma(sol, prior_sigmas), time.perf_counter() - t0))
         log.info(
             "relinearised pass %d: fisheye focal %+.4f %%, correction %.2f sigma (%.0f s)",
@@ -126,7 +130,7 @@ def finish(
 ) -> tuple[SolveInput, Solution]:
     """The last pass in the survey camera's terms: its sections re-triangulated from the
     pass's camera back to the survey's `camera` (the pixels they came from, the same laser
-    plane), the prior offset and the fisheye markers of the `original` input, and the
+    plane), no prior offset, the fisheye markers of the `original` input, and the
     solution's fisheye correction composed onto the pass's linearisation point (its pulls,
     taken against the pass's prior mean, are already those of the total to first order).
     Solution info `relinearization` records every pass."""
