@@ -983,14 +983,18 @@ class RelinearizeConfig(Model):
     that first order overshoots. Each pass re-runs the front-end's light-section and
     registrations through the survey's camera corrected so far (moved by `damping` times
     the last pass's correction) and solves the graph again, its fisheye prior still on the
-    total correction, until a pass's correction is below `tolerance` of its sigma."""
+    total correction, until a pass's correction is below `tolerance` of its sigma. On by
+    default since session 36 (rule 10, decided on the tuning seeds 7-9, mean worst-axis
+    checkpoint error: 8 m Maoliling 56.6 -> 16.5 mm, 8 m circle 20.9 -> 16.1, 8 m straight
+    10.2 -> 9.9, 30 m paper config 16.4 -> 11.3; docs/generalization.md, "Session 35")."""
 
     passes: int = Field(
-        0,
+        2,
         ge=0,
         le=10,
         description="front-end passes after the first solve (0 = off); each costs one "
-        "front-end run (light-section and registrations) and one graph solve",
+        "front-end run (light-section and registrations) and one graph solve (on the 30 m "
+        "paper survey ~8 min per pass on 2 cores)",
     )
     damping: float = Field(
         0.5,

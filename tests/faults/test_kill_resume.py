@@ -16,7 +16,11 @@ from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 METHODS = ("none", "sequential", "graph")
-TINY = (ROOT / "configs/sim/tiny.yaml").read_text() + "frontend: {workers: 1}\n"
+# passes 0: the graph's relinearised fisheye passes are not what this module tests, and in a
+# subprocess the suite's pin (tests/conftest.py) does not reach them
+TINY = (ROOT / "configs/sim/tiny.yaml").read_text() + (
+    "frontend: {workers: 1}\nsolve: {graph: {calibration: {relinearize: {passes: 0}}}}\n"
+)
 
 
 def _run(cfg: Path, out: Path) -> subprocess.Popen:

@@ -57,7 +57,7 @@ solve:
       stride: 30
       cycles: 5
       propagate: true
-      relinearize: {passes: 0, damping: 0.5, tolerance: 0.1}
+      relinearize: {passes: 2, damping: 0.5, tolerance: 0.1}
     robust:
       loss: huber
       k: 1.345
