@@ -148,7 +148,7 @@ def finish(
     record = {
         "passes": [p.to_dict() for p in passes],
         "converged": converged(passes, cfg),
-        "front_end_seconds": round(sum(p.seconds for p in passes), 2),
+        "seconds": round(sum(p.seconds for p in passes), 2),  # front-end and graph, all passes
     }
     if len(passes) == 1 or sol.calibration is None:
         return data, replace(sol, info={**sol.info, "relinearization": record})

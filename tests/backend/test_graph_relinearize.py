@@ -190,7 +190,7 @@ def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path,
     assert main([*args, "--out", str(out), "-q"]) == 0
     doc = yaml.safe_load((out / "solution.yaml").read_text())
     rec = doc["relinearization"]
-    assert len(rec["passes"]) == 2 and rec["front_end_seconds"] > 0
+    assert len(rec["passes"]) == 2 and rec["seconds"] > 0
     total = rec["passes"][-1]["total"]
     got = doc["fisheye_correction"]
     assert got == pytest.approx(total, abs=1e-12)
