@@ -143,14 +143,15 @@ def tiny_noise_free():
     return cfg, simulate(cfg)
 
 
-@pytest.fixture(autouse=True)
-def _relinearize_only_when_asked(monkeypatch):
+@pytest.fixture(scope="session", autouse=True)
+def _relinearize_only_when_asked():
     """The suite's surveys are 3 m long: too short to observe the measurement fisheye (on the
     sample the relinearised passes move its focal away from the truth, session 35), and each
     pass costs a front-end run. So a test's graph solve runs the passes of
     `solve.graph.calibration.relinearize` only when its config sets `passes` itself
     (tests/backend/test_graph_relinearize.py does); the shipped default (2) is not run by the
-    other tests. Solves in a subprocess are not affected."""
+    other tests. Session-scoped, so that module- and session-scoped fixtures (a `run` shared
+    by a module's tests) solve as their tests do. Solves in a subprocess are not affected."""
     import tunnelgraph.stages as stages
 
     real = stages.relinearizable
@@ -160,4 +161,6 @@ def _relinearize_only_when_asked(monkeypatch):
             return False
         return real(cfg, root)
 
-    monkeypatch.setattr(stages, "relinearizable", relinearizable)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stages, "relinearizable", relinearizable)
+        yield
