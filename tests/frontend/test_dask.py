@@ -35,6 +35,14 @@ def _square_minus(x: int) -> tuple[int, float]:
     return x, float(x) ** 2 - 0.1
 
 
+def _blas_threads(_: int) -> list[int]:
+    """The thread counts of the BLAS libraries loaded in the process that runs this job."""
+    import numpy  # noqa: F401  (loads numpy's BLAS)
+    from threadpoolctl import threadpool_info
+
+    return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+
 def _fails(x: int) -> int:
     raise ValueError(f"job {x} failed")
 
@@ -96,6 +104,13 @@ def test_every_executor_returns_the_results_in_job_order(settings):
     out = run_ordered(settings, _square_minus, jobs, seen.append)
     assert out == [(x, float(x) ** 2 - 0.1) for x in jobs]
     assert seen == jobs  # progress in job order, once per job
+
+
+def test_pool_workers_run_one_blas_thread_each():
+    """Forked workers would inherit the parent's BLAS pool (a thread per core) and
+    oversubscribe the cores (2 workers on 2 cores: 16 frames/s against 39, session 37)."""
+    out = run_ordered(ExecutorSettings("processes", 2), _blas_threads, list(range(4)))
+    assert all(counts and set(counts) == {1} for counts in out), out
 
 
 def test_an_error_in_a_dask_task_reaches_the_caller():

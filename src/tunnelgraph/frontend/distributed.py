@@ -9,8 +9,9 @@ worker count (tests/frontend/test_dask.py).
 
 Modes (`ExecutorSettings.mode`):
 - ``serial``: in this process, one job after the other;
-- ``processes``: a `concurrent.futures.ProcessPoolExecutor` of `workers` processes (falls back
-  to serial for one worker or one job, as before this module);
+- ``processes``: a `concurrent.futures.ProcessPoolExecutor` of `workers` processes
+  (`process_pool`: each worker's BLAS / OpenMP pools held to one thread) (falls back to
+  serial for one worker or one job, as before this module);
 - ``dask``: a `distributed.Client`, either on a `LocalCluster(n_workers=workers,
   threads_per_worker=1, processes=True)` created and closed around the stage, or on an
   existing scheduler given by its address (``tcp://HOST:PORT``), which we connect to and
@@ -81,6 +82,26 @@ class Executor(Protocol):
         ...
 
 
+def _one_thread() -> None:
+    """A pool worker's initialiser: its BLAS and OpenMP thread pools held to one thread.
+
+    The workers are forked from a process whose BLAS already sized its pool to every core,
+    so without this `workers` processes each run that many threads: on 2 cores two workers
+    registered 16 frames/s, fewer than one process alone (23), and 39 frames/s with the
+    limit (session 37). One thread per worker is also what Dask's workers get (Dask sets
+    OMP / MKL / OPENBLAS_NUM_THREADS=1 for the processes it spawns). The results do not
+    change: each output of a BLAS call is computed by one thread either way."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """A process pool of `workers` processes, each with one BLAS / OpenMP thread (`_one_thread`);
+    the one pool every parallel stage uses (front-end chunks, simulation, rendering)."""
+    return ProcessPoolExecutor(max_workers=workers, initializer=_one_thread)
+
+
 class _Serial:
     def map(self, fn: Callable[[J], R], jobs: Sequence[J]) -> Iterator[R]:
         return (fn(j) for j in jobs)
@@ -145,7 +166,7 @@ def executor(settings: ExecutorSettings, n_jobs: int | None = None) -> Iterator[
     ):
         yield _Serial()
     elif mode == "processes":
-        with ProcessPoolExecutor(max_workers=settings.workers) as pool:
+        with process_pool(settings.workers) as pool:
             yield _Pool(pool)
     elif settings.scheduler:
         with _quiet_dask():

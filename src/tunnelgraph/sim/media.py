@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,6 +22,7 @@ from numpy.typing import NDArray
 from .. import geometry as geo
 from ..cameras import FisheyeCamera, PinholeCamera
 from ..config import RenderConfig, SimulationConfig
+from ..frontend.distributed import process_pool
 from ..io import media as mio
 from ..records import LaserPlane, csr
 from ..tunnel import Tunnel, line_of_sight_clear
@@ -355,7 +355,7 @@ def render_media(
             progress(sum(jobs[k].wTp.shape[0] for k in done))
     todo = [job for job in jobs if job.index not in done]
     if cfg.workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=cfg.workers) as ex:
+        with process_pool(cfg.workers) as ex:
             for job, res in zip(todo, ex.map(render_chapter, todo), strict=True):
                 done[job.index] = res
                 if progress:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
@@ -33,6 +32,7 @@ from .. import geometry as geo
 from ..cameras import FisheyeCamera, PinholeCamera, fisheye_focal_for_fov, pinhole_focal_for_hfov
 from ..config import SimulationConfig, WanderConfig
 from ..errors import TunnelgraphError
+from ..frontend.distributed import process_pool
 from ..io.tlog import TelemetryLog, tlog_bytes
 from ..records import (
     CheckpointDetections,
@@ -1001,7 +1001,7 @@ def simulate(
     q_list: list[Array] = []
     p_true_pts: list[Array] = []
     if cfg.workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=cfg.workers) as ex:
+        with process_pool(cfg.workers) as ex:
             results = ex.map(simulate_chunk, jobs)
             for job, (p, q, pt) in zip(jobs, results, strict=True):
                 p_list += p
