@@ -24,14 +24,13 @@ import io
 import os
 import pstats
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import astuple, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from tunnelgraph.config import FrontendConfig
-from tunnelgraph.frontend.distributed import ExecutorSettings, executor
+from tunnelgraph.frontend.distributed import ExecutorSettings, executor, process_pool
 from tunnelgraph.frontend.run import (
     ChunkInput,
     FrameResult,
@@ -85,7 +84,7 @@ def _digest(chunks: list[list[FrameResult]]) -> bytes:
 
 def _time_pool(jobs: list[ChunkInput], workers: int) -> tuple[float, float, bytes]:
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with process_pool(workers) as pool:  # the front-end's own pool (one BLAS thread each)
         list(pool.map(int, [0] * workers))  # start the processes
         t1 = time.perf_counter()
         out = list(pool.map(track_chunk, jobs))
