@@ -9,9 +9,9 @@ worker count (tests/frontend/test_dask.py).
 
 Modes (`ExecutorSettings.mode`):
 - ``serial``: in this process, one job after the other;
-- ``processes``: a `concurrent.futures.ProcessPoolExecutor` of `workers` processes
-  (`process_pool`: each worker's BLAS / OpenMP pools held to one thread) (falls back to
-  serial for one worker or one job, as before this module);
+- ``processes``: a `concurrent.futures.ProcessPoolExecutor` of `workers` processes, each
+  worker's BLAS / OpenMP held to one thread (`process_pool`); serial for one worker or one
+  job, as before this module;
 - ``dask``: a `distributed.Client`, either on a `LocalCluster(n_workers=workers,
   threads_per_worker=1, processes=True)` created and closed around the stage, or on an
   existing scheduler given by its address (``tcp://HOST:PORT``), which we connect to and
@@ -90,7 +90,8 @@ def _one_thread() -> None:
     registered 16 frames/s, fewer than one process alone (23), and 39 frames/s with the
     limit (session 37). One thread per worker is also what Dask's workers get (Dask sets
     OMP / MKL / OPENBLAS_NUM_THREADS=1 for the processes it spawns). The results do not
-    change: each output of a BLAS call is computed by one thread either way."""
+    change: on 2,048 frames of the 30 m survey the pool's registrations are the same bytes as
+    those of the serial path, whose BLAS runs a thread per core (tools/bench_dask.py)."""
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
