@@ -994,7 +994,7 @@ class RelinearizeConfig(Model):
         le=10,
         description="front-end passes after the first solve (0 = off); each costs one "
         "front-end run (light-section and registrations) and one graph solve (on the 30 m "
-        "paper survey ~8 min per pass on 2 cores)",
+        "paper survey ~5 min per pass on 2 cores)",
     )
     damping: float = Field(
         0.5,

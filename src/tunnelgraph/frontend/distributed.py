@@ -99,7 +99,8 @@ def _one_thread() -> None:
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
     """A process pool of `workers` processes, each with one BLAS / OpenMP thread (`_one_thread`);
-    the one pool every parallel stage uses (front-end chunks, simulation, rendering)."""
+    the pool of the ``processes`` mode, which every parallel stage runs on through
+    `executor` / `run_ordered` (front-end chunks, media extraction, simulation, rendering)."""
     return ProcessPoolExecutor(max_workers=workers, initializer=_one_thread)
 
 

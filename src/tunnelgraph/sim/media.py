@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from .. import geometry as geo
 from ..cameras import FisheyeCamera, PinholeCamera
 from ..config import RenderConfig, SimulationConfig
-from ..frontend.distributed import process_pool
+from ..frontend.distributed import ExecutorSettings, run_ordered
 from ..io import media as mio
 from ..records import LaserPlane, csr
 from ..tunnel import Tunnel, line_of_sight_clear
@@ -354,17 +354,10 @@ def render_media(
         if progress:
             progress(sum(jobs[k].wTp.shape[0] for k in done))
     todo = [job for job in jobs if job.index not in done]
-    if cfg.workers > 1 and len(todo) > 1:
-        with process_pool(cfg.workers) as ex:
-            for job, res in zip(todo, ex.map(render_chapter, todo), strict=True):
-                done[job.index] = res
-                if progress:
-                    progress(job.wTp.shape[0])
-    else:
-        for job in todo:
-            done[job.index] = render_chapter(job)
-            if progress:
-                progress(job.wTp.shape[0])
+    tick = (lambda job: progress(job.wTp.shape[0])) if progress else None
+    pool = ExecutorSettings("processes", cfg.workers)  # serial for one worker or one chapter
+    for job, res in zip(todo, run_ordered(pool, render_chapter, todo, tick), strict=True):
+        done[job.index] = res
     results = [done[job.index] for job in jobs]
 
     p_px, p_off = csr([x for res in results for x in res.p_line])

@@ -32,7 +32,7 @@ from .. import geometry as geo
 from ..cameras import FisheyeCamera, PinholeCamera, fisheye_focal_for_fov, pinhole_focal_for_hfov
 from ..config import SimulationConfig, WanderConfig
 from ..errors import TunnelgraphError
-from ..frontend.distributed import process_pool
+from ..frontend.distributed import ExecutorSettings, run_ordered
 from ..io.tlog import TelemetryLog, tlog_bytes
 from ..records import (
     CheckpointDetections,
@@ -1000,23 +1000,12 @@ def simulate(
     p_list: list[Array] = []
     q_list: list[Array] = []
     p_true_pts: list[Array] = []
-    if cfg.workers > 1 and len(jobs) > 1:
-        with process_pool(cfg.workers) as ex:
-            results = ex.map(simulate_chunk, jobs)
-            for job, (p, q, pt) in zip(jobs, results, strict=True):
-                p_list += p
-                q_list += q
-                p_true_pts += pt
-                if progress:
-                    progress(job.wTp.shape[0])
-    else:
-        for job in jobs:
-            p, q, pt = simulate_chunk(job)
-            p_list += p
-            q_list += q
-            p_true_pts += pt
-            if progress:
-                progress(job.wTp.shape[0])
+    tick = (lambda job: progress(job.wTp.shape[0])) if progress else None
+    pool = ExecutorSettings("processes", cfg.workers)  # serial for one worker or one chunk
+    for p, q, pt in run_ordered(pool, simulate_chunk, jobs, tick):
+        p_list += p
+        q_list += q
+        p_true_pts += pt
 
     ids, wTm, corners = place_landmarks(cfg, tunnel, tl)
     lm_f, lm_id, lm_c = observe_landmarks(cfg, tunnel, q_true, wTq, ids, wTm, corners)
