@@ -138,3 +138,17 @@ def test_section_jacobian_matches_the_retriangulated_section(clean):
         num = (a.p_y - b.p_y) / (2 * h)
         assert np.abs(num).max() > 1e-4
         np.testing.assert_allclose(J[j], num, atol=0.01 * np.abs(num).max())
+
+
+@pytest.mark.parametrize("n,w", [(11, 11), (12, 11), (40, 7), (300, 11)])
+def test_the_ring_smoothing_filter_is_scipys_savgol(n, w):
+    """`smooth_ring`'s filter (fixed weights per window length) against scipy's own
+    Savitzky-Golay filter with polynomial edge fits, on noisy points."""
+    from scipy.signal import savgol_filter
+
+    from tunnelgraph.frontend.lightsection import _savgol_quadratic
+
+    rng = np.random.default_rng(n)
+    x = np.cumsum(rng.normal(size=(n, 2)), axis=0) + 10.0
+    want = savgol_filter(x, w, 2, axis=0, mode="interp")
+    assert np.abs(_savgol_quadratic(x, w) - want).max() < 1e-12

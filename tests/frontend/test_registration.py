@@ -13,6 +13,7 @@ from tunnelgraph.frontend.registration import (
     _jacobian,
     _model_segments,
     _residuals,
+    _se3_exp,
     initial_guess,
     pose_sensitivity,
     ray_distortion_jacobian,
@@ -307,3 +308,18 @@ def test_ring_shape_tangents_of_an_ellipse():
     want = np.stack([-a * np.sin(phi), b * np.cos(phi), np.zeros_like(phi)], axis=1)
     want /= np.linalg.norm(want, axis=1)[:, None]
     assert np.abs(np.abs(np.einsum("ij,ij->i", t, want)) - 1.0).max() < 1e-3
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-4, 0.05, 1.5])
+def test_the_lm_step_is_the_se3_exponential(scale):
+    """`_se3_exp` (the LM step) against the SE(3) exponential from its definition:
+    (Exp(omega), J_l(omega) v), J_l = sum_k [omega]x^k / (k + 1)! (the series, to convergence)."""
+    rng = np.random.default_rng(3)
+    xi = rng.normal(size=6) * scale
+    K = geo.skew(xi[:3])
+    J, term = np.zeros((3, 3)), np.eye(3)
+    for k in range(60):
+        J += term
+        term = term @ K / (k + 2)
+    want = geo.make_pose(geo.exp_so3(xi[:3]), J @ xi[3:])
+    assert np.allclose(_se3_exp(xi), want, rtol=0, atol=1e-14)

@@ -9,12 +9,13 @@ points off the ring and are removed by a running-median test on the ring radius.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.ndimage import median_filter
-from scipy.signal import savgol_filter
+from scipy.ndimage import convolve1d, median_filter
+from scipy.signal import savgol_coeffs
 
 from ..cameras import FisheyeCamera
 from ..records import LaserPlane
@@ -124,6 +125,27 @@ def section_jacobian(
     return cast(Array, t[None, :, None] * (dray - ray[None] * ((dray @ n) / cos[None])[:, :, None]))
 
 
+@cache
+def _savgol_rows(w: int) -> Array:
+    """(w, w): row i gives the value at position i of the quadratic least-squares fit to a
+    window of w points (row w // 2 is the Savitzky-Golay smoothing kernel, reversed for
+    convolution; it is symmetric)."""
+    return np.stack([savgol_coeffs(w, 2, pos=i, use="dot") for i in range(w)])
+
+
+def _savgol_quadratic(x: Array, w: int) -> Array:
+    """scipy's `savgol_filter(x, w, 2, axis=0, mode="interp")` for x (n >= w, d): the
+    quadratic fit over each window of w points, evaluated at its centre; the first and last
+    w // 2 points take the values of the fit to the first and last windows. The fit is linear
+    in x, so both are fixed (w, w) weights (`_savgol_rows`, computed once per w) instead of a
+    polynomial fit per call."""
+    rows, h = _savgol_rows(w), w // 2
+    y = convolve1d(x, rows[h], axis=0, mode="constant")
+    y[:h] = rows[:h] @ x[:w]
+    y[-h:] = rows[w - h :] @ x[-w:]
+    return cast(Array, y)
+
+
 def smooth_ring(pts: Array, phi: Array, plane: LaserPlane, window: int, gap: float = 4.0) -> Array:
     """Denoise a cross-section along the ring: quadratic Savitzky-Golay fit of the in-plane
     coordinates over `window` neighbouring points, run separately on each stretch between gaps
@@ -139,7 +161,7 @@ def smooth_ring(pts: Array, phi: Array, plane: LaserPlane, window: int, gap: flo
     if closed and cuts.size == 0:
         # One closed loop: pad circularly.
         pad = np.concatenate([uv[-w:], uv, uv[:w]])
-        out = savgol_filter(pad, w, 2, axis=0)[w:-w]
+        out = convolve1d(pad, _savgol_rows(w)[w // 2], axis=0, mode="constant")[w:-w]
     else:
         if closed:  # join the stretch across -pi/pi
             roll = cuts[-1]
@@ -153,6 +175,6 @@ def smooth_ring(pts: Array, phi: Array, plane: LaserPlane, window: int, gap: flo
         sm = uv_r.copy()
         for p in parts:
             if p.size >= w:
-                sm[p] = savgol_filter(uv_r[p], w, 2, axis=0, mode="interp")
+                sm[p] = _savgol_quadratic(uv_r[p], w)
         out = np.roll(sm, roll, axis=0)
     return plane.offset * n_vec + out[:, :1] * e1 + out[:, 1:] * e2

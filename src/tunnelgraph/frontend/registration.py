@@ -34,6 +34,7 @@ drift but is biased where the model extends past the observed arcs, so it is not
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
@@ -176,25 +177,36 @@ def _residuals(
     if np.any(A[:, 2] <= 1e-3):
         return None
     pa = A[:, :2] / A[:, 2:3]
-    m, n = a.shape[0], q_xy.shape[0]
+    m = a.shape[0]
     _, k = cKDTree(pa, balanced_tree=False, compact_nodes=False).query(q_xy)
-    # The two segments at the nearest vertex: (k-1, k) and (k, k+1), done in one pass.
-    seg = np.stack([k, (k - 1) % m], axis=1)  # (N, 2) segment start indices
-    nxt = (seg + 1) % m
-    ex, ey = pa[nxt, 0] - pa[seg, 0], pa[nxt, 1] - pa[seg, 1]  # (N, 2) each
-    rx, ry = q_xy[:, 0:1] - pa[seg, 0], q_xy[:, 1:2] - pa[seg, 1]
-    L2 = np.maximum(ex * ex + ey * ey, 1e-18)
-    lam = np.clip((rx * ex + ry * ey) / L2, 0.0, 1.0)
-    dx, dy = rx - lam * ex, ry - lam * ey
-    d2 = np.where(seg_ok[seg], dx * dx + dy * dy, np.inf)
-    j = (d2[:, 1] < d2[:, 0]).astype(np.intp)
-    rows = np.arange(n)
-    best, lam_b = seg[rows, j], lam[rows, j]
-    inv = 1.0 / np.sqrt(L2[rows, j])
-    nrm = np.stack([-ey[rows, j] * inv, ex[rows, j] * inv], axis=1)
+    # Every model segment's image edge (vertex s to s + 1) once, then the two segments at
+    # each ray's nearest vertex: (k - 1, k) and (k, k + 1).
+    px, py = pa[:, 0], pa[:, 1]
+    e_all = np.empty_like(pa)
+    e_all[:-1] = pa[1:] - pa[:-1]
+    e_all[-1] = pa[0] - pa[-1]
+    ex_all, ey_all = e_all[:, 0], e_all[:, 1]
+    L2_all = np.maximum(ex_all * ex_all + ey_all * ey_all, 1e-18)
+    qx, qy = q_xy[:, 0], q_xy[:, 1]
+
+    def candidate(s: NDArray[np.intp]) -> tuple[Array, Array, Array, Array, Array]:
+        ex, ey, L2 = ex_all[s], ey_all[s], L2_all[s]
+        rx, ry = qx - px[s], qy - py[s]
+        lam = np.clip((rx * ex + ry * ey) / L2, 0.0, 1.0)
+        dx, dy = rx - lam * ex, ry - lam * ey
+        return ex, ey, L2, lam, np.where(seg_ok[s], dx * dx + dy * dy, np.inf)
+
+    km = (k - 1) % m
+    ex0, ey0, L20, lam0, d20 = candidate(k)
+    ex1, ey1, L21, lam1, d21 = candidate(km)
+    j = d21 < d20  # the segment before the nearest vertex is nearer
+    best = np.where(j, km, k)
+    lam_b = np.where(j, lam1, lam0)
+    inv = 1.0 / np.sqrt(np.where(j, L21, L20))
+    nrm = np.stack([-np.where(j, ey1, ey0) * inv, np.where(j, ex1, ex0) * inv], axis=1)
     foot = a[best] + lam_b[:, None] * (b[best] - a[best])
     # Rays whose nearest segments are both gaps: fall back to the nearest vertex.
-    gap = ~np.isfinite(d2[rows, j])
+    gap = ~np.isfinite(np.where(j, d21, d20))
     if np.any(gap):
         foot[gap] = a[k[gap]]
         dv = q_xy[gap] - pa[k[gap]]
@@ -263,13 +275,17 @@ def model_sensitivity(
 
 
 def _jacobian(T: Array, foot: Array, nrm: Array) -> Array:
-    """d r / d xi (N, 6) for r = n . (x_obs - pi(T Exp(xi) p)), xi = (omega, v)."""
+    """d r / d xi (N, 6) for r = n . (x_obs - pi(T Exp(xi) p)), xi = (omega, v).
+
+    With g = n^T d pi / d X at X = R p + t and h = R^T g: d X / d xi = [-R [p]x, R], so
+    d r / d omega = h^T [p]x = (h x p)^T and d r / d v = -h^T."""
     R = T[:3, :3]
-    # d X / d xi = [-R [p]x, R]
-    dX = np.concatenate(
-        [-R[None] @ geo.skew(foot), np.broadcast_to(R, (foot.shape[0], 3, 3))], axis=2
-    )
-    return -np.einsum("ni,nij,njk->nk", nrm, _dpi(T, foot), dX)
+    X = foot @ R.T + T[:3, 3]
+    iz = 1.0 / X[:, 2]
+    nx, ny = nrm[:, 0] * iz, nrm[:, 1] * iz
+    g = np.stack([nx, ny, -(nx * X[:, 0] + ny * X[:, 1]) * iz], axis=1)
+    h = g @ R
+    return np.concatenate([np.cross(h, foot), -h], axis=1)
 
 
 def register(
@@ -543,7 +559,6 @@ def _lm(
     along it).
 
     Returns the pose, status, iterations and the residuals (r, normals, feet) at the pose."""
-    B = np.eye(6) if hold is None else hold
 
     def evaluate(T: Array) -> tuple[float, Array, Array, Array] | None:
         res = resid(T)
@@ -559,7 +574,9 @@ def _lm(
     for it in range(1, settings.max_iterations + 1):
         cost, r, nrm, foot = cur
         w = 1.0 / (1.0 + (r / c) ** 2)  # Cauchy IRLS weights
-        J = _jacobian(T, foot, nrm) @ B
+        J = _jacobian(T, foot, nrm)
+        if hold is not None:
+            J = J @ hold
         H = J.T @ (w[:, None] * J)
         g = J.T @ (w * r)
         if hold is not None:
@@ -568,12 +585,10 @@ def _lm(
         while lam <= 1e6:
             try:
                 y = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
-                step = cast(Array, -(B @ y))
+                step = -y if hold is None else cast(Array, -(hold @ y))
             except np.linalg.LinAlgError:
                 break
-            T_new = T @ geo.make_pose(
-                geo.exp_so3(step[:3]), _so3_left_jacobian(step[:3]) @ step[3:]
-            )
+            T_new = T @ _se3_exp(step)
             new = evaluate(T_new)
             if new is not None and new[0] <= cost:
                 T, cur, accepted = T_new, new, True
@@ -587,13 +602,23 @@ def _lm(
     return T, status, it, cur[1:]
 
 
-def _so3_left_jacobian(omega: Array) -> Array:
-    """Left Jacobian of SO(3), so that Exp((omega, v)) = (Exp(omega), J(omega) v) on SE(3)."""
-    th = float(np.linalg.norm(omega))
-    K = geo.skew(omega)
+def _se3_exp(xi: Array) -> Array:
+    """(4, 4) Exp((omega, v)) on SE(3) = (Exp(omega), J(omega) v), J the left Jacobian of
+    SO(3); Rodrigues' coefficients computed once for both (one 6-vector, the LM step)."""
+    w0, w1, w2 = float(xi[0]), float(xi[1]), float(xi[2])
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    th = math.sqrt(th2)
+    K = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    K2 = K @ K
     if th < 1e-8:
-        return np.eye(3) + 0.5 * K
-    return np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+        a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0
+    else:
+        s, co = math.sin(th), math.cos(th)
+        a, b, c = s / th, (1.0 - co) / th2, (th - s) / (th2 * th)
+    T = np.eye(4)
+    T[:3, :3] += a * K + b * K2
+    T[:3, 3] = xi[3:] + (b * K + c * K2) @ xi[3:]
+    return T
 
 
 def _robust_cost(

@@ -286,48 +286,73 @@ class FrontendSettings:
     clock_span_margin_s: float = 1.0
 
 
-def _windows(
+@dataclass(frozen=True)
+class WindowJob:
+    """One joint window's travel-direction estimation (a task for a worker): the window's
+    sections only (`sec` indexes the cycle's frames)."""
+
+    cycle: int
+    side: str
+    idx: NDArray[np.int64]  # (S,) the cycle's frame indices
+    sec: NDArray[np.int64]  # the window's sections, positions in idx
+    p_y: list[Array]  # the window's sections' points, in the order of sec
+    qTp: Array  # (len(sec), 4, 4)
+    direction: DirectionSettings
+
+
+def _window_jobs(
     survey: Survey, res: FrontendResult, settings: FrontendSettings
-) -> tuple[DirectionWindow, ...]:
-    out = []
+) -> list[WindowJob]:
+    jobs = []
     ds = settings.direction
     for c in survey.cycles:
         idx = np.arange(c.first_frame, c.last_frame + 1)
         qTp = res.qTp[idx]
         valid = res.ok[idx]
-        p_y = [res.section(int(i)) for i in idx]
         for side in ("begin", "end"):
             sec = window_sections(qTp[:, :3, 3], valid, ds.window_m, side)  # type: ignore[arg-type]
             if sec.size > settings.max_pairs_per_window:
                 sec = sec[:: int(np.ceil(sec.size / settings.max_pairs_per_window))]
-            empty = DirectionWindow(
-                c.index,
-                side,
-                np.zeros((0, 2), np.int64),
-                np.zeros((0, 3)),
-                np.zeros((0, 3)),
-                np.zeros(0, bool),
-                np.full(3, np.nan),
-            )
-            if sec.size < 2:
-                out.append(empty)
-                continue
-            try:
-                cd = cycle_directions(p_y, qTp, valid, ds, sections=sec)
-            except TunnelgraphError as exc:
-                log.warning("cycle %d %s: no travel directions (%s)", c.index, side, exc)
-                out.append(empty)
-                continue
-            if cd.n < ds.min_pairs:
-                out.append(empty)
-                continue
-            inl = knn_inliers(cd.d, ds.k, ds.max_angle_rad)
-            out.append(
-                DirectionWindow(
-                    c.index, side, idx[cd.pairs], cd.d, cd.t, inl, mean_direction(cd.d, inl)
-                )
-            )
-    return tuple(out)
+            p_y = [res.section(int(i)) for i in idx[sec]]
+            jobs.append(WindowJob(c.index, side, idx, sec, p_y, qTp[sec], ds))
+    return jobs
+
+
+def window_direction(job: WindowJob) -> DirectionWindow:
+    """The travel directions of one joint window (`cycle_directions` on its sections)."""
+    ds = job.direction
+    empty = DirectionWindow(
+        job.cycle,
+        job.side,
+        np.zeros((0, 2), np.int64),
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        np.zeros(0, bool),
+        np.full(3, np.nan),
+    )
+    if job.sec.size < 2:
+        return empty
+    try:
+        cd = cycle_directions(job.p_y, job.qTp, None, ds)
+    except TunnelgraphError as exc:
+        log.warning("cycle %d %s: no travel directions (%s)", job.cycle, job.side, exc)
+        return empty
+    if cd.n < ds.min_pairs:
+        return empty
+    inl = knn_inliers(cd.d, ds.k, ds.max_angle_rad)
+    pairs = job.idx[job.sec[cd.pairs]]
+    return DirectionWindow(job.cycle, job.side, pairs, cd.d, cd.t, inl, mean_direction(cd.d, inl))
+
+
+def _windows(
+    survey: Survey,
+    res: FrontendResult,
+    settings: FrontendSettings,
+    pool: Executor | None = None,
+) -> tuple[DirectionWindow, ...]:
+    """Every cycle's two joint windows' travel directions, one task per window."""
+    jobs = _window_jobs(survey, res, settings)
+    return tuple(run_ordered(settings.tracking.run_on(), window_direction, jobs, pool=pool))
 
 
 def _stabilization(
@@ -545,6 +570,11 @@ def run_frontend(
                 pool,
             )
             secs["registration_stabilized"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        directions = {"raw": _windows(survey, raw, settings, pool)}
+        if stab is not None:
+            directions["stab"] = _windows(survey, stab, settings, pool)
+        secs["directions"] = time.perf_counter() - t2
     if held := int(raw.held.sum()):
         log.info(
             "registration: %d of %d frames left the roll about the ring's axis free (a "
@@ -553,11 +583,6 @@ def run_frontend(
             held,
             f.n,
         )
-    t2 = time.perf_counter()
-    directions = {"raw": _windows(survey, raw, settings)}
-    if stab is not None:
-        directions["stab"] = _windows(survey, stab, settings)
-    secs["directions"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     tele: dict[str, TelemetryPriors] = {}
     source: dict[str, str] = {}
