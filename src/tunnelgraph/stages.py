@@ -24,7 +24,7 @@ from .errors import SurveyFormatError, TunnelgraphError
 from .evaluation.metrics import EvaluationSettings, evaluate, merged_cloud
 from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
 from .io.results import load_solution, write_metrics, write_solution
-from .io.survey import TRUTH_NPZ, load_survey, load_truth
+from .io.survey import MEDIA_FRAMES, TRUTH_NPZ, load_media_frames, load_survey, load_truth
 from .records import (
     CycleInfo,
     FrontendResult,
@@ -161,7 +161,7 @@ def _frontend_locked(
     import yaml
 
     from .frontend.run import run_frontend, settings_from_config
-    from .io.atomic import write_bytes_atomic
+    from .io.atomic import npz_bytes, write_bytes_atomic
     from .io.measurements import write_measurements
 
     src = cfg.frontend.media.source
@@ -199,10 +199,14 @@ def _frontend_locked(
     resolved = cfg.model_copy(update={"survey": Path(survey.root)})
     write_measurements(survey.root, m, config_to_yaml(resolved))
     media_yaml = Path(survey.root) / "frontend" / "media.yaml"
+    media_frames = Path(survey.root) / MEDIA_FRAMES
     if record is not None:
+        # the extracted pixels, for the relinearised passes (they re-run the front-end)
+        write_bytes_atomic(media_frames, npz_bytes(survey.frames.to_arrays()))
         write_bytes_atomic(media_yaml, yaml.safe_dump(record, sort_keys=False).encode())
     else:
         media_yaml.unlink(missing_ok=True)
+        media_frames.unlink(missing_ok=True)
     return m
 
 
@@ -472,20 +476,28 @@ def solve_survey(
     return method_result(method, sol, metrics, pe, cloud[0] if cloud is not None else None)
 
 
+def from_media(cfg: Config, root: str | Path) -> bool:
+    """Whether the survey's measurements came from its media (`frontend.media.source: media`,
+    or frontend/media.yaml written by the last front-end run)."""
+    return (
+        cfg.frontend.media.source == "media" or (Path(root) / "frontend" / "media.yaml").is_file()
+    )
+
+
 def relinearizable(cfg: Config, root: str | Path) -> bool:
-    """Whether a graph solve runs the relinearised passes: asked for (`passes` > 0) and on a
-    survey whose measurements came from its pixel lists. The passes re-run the front-end on
-    those lists, so with media (`frontend.media.source: media`, or frontend/media.yaml in the
-    survey `root`) a warning says they are skipped (re-extracting the frames per pass: not
-    supported yet)."""
+    """Whether a graph solve runs the relinearised passes: asked for (`passes` > 0), and on a
+    survey measured from its media only when the front-end kept the pixels it extracted
+    (frontend/media_frames.npz, written since session 38): the passes re-run the front-end
+    on them. Without them a warning says the passes are skipped."""
     if not cfg.solve.graph.calibration.relinearize.passes:
         return False
-    if cfg.frontend.media.source == "media" or (Path(root) / "frontend" / "media.yaml").is_file():
+    if from_media(cfg, root) and not (Path(root) / MEDIA_FRAMES).is_file():
         log.warning(
             "%s: solve.graph.calibration.relinearize: skipped, the survey's measurements came "
-            "from its media and the passes re-run the front-end on pixel lists (not supported "
-            "yet); the fisheye correction stays first order",
+            "from its media and %s is missing (written by a front-end run since session 38; "
+            "run `tunnelgraph frontend` again); the fisheye correction stays first order",
             root,
+            MEDIA_FRAMES,
         )
         return False
     return True
@@ -497,7 +509,9 @@ def relinearized_solve(
     """The graph's fisheye calibration relinearised by front-end passes (`relinearize.py`)
     after its ordinary solve `sol`: (the input and solution in the survey camera's terms, the
     passes' seconds). Each pass runs the front-end in memory (the survey's own measurements
-    stay as they are), without the stabilised registrations: the last pass's input has none."""
+    stay as they are), without the stabilised registrations: the last pass's input has none.
+    On a survey measured from its media the passes start from the pixels the front-end
+    extracted (`load_media_frames`), not from frames.npz."""
     from .backend.solve import solve
     from .cameras import fisheye_with, invert_fisheye
     from .frontend.run import run_frontend, settings_from_config
@@ -505,6 +519,8 @@ def relinearized_solve(
     from .relinearize import finish, relinearize
 
     survey0 = inputs.survey
+    if from_media(cfg, survey0.root):  # the pixels the front-end extracted from the media
+        survey0 = replace(survey0, frames=load_media_frames(survey0))
     camera = survey0.measurement_camera
     rc = cfg.solve.graph.calibration.relinearize
     # the graph reads the raw registrations only: the landmark-stabilised pass (half the

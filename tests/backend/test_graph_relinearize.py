@@ -169,7 +169,8 @@ def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path,
     """`tunnelgraph solve` with one relinearised pass on the sample: solution.yaml records
     both passes, its fisheye correction is the last pass's total, the second pass ran about
     half the first's correction, and the survey's own measurements are left as they were;
-    with media the passes are skipped, with a warning."""
+    with media the passes run on the pixels the front-end extracted (frontend/media_frames.npz)
+    and are skipped, with a warning, when those are missing."""
     import hashlib
     import logging
     import shutil
@@ -197,11 +198,12 @@ def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path,
     first = rec["passes"][0]["correction"]
     assert rec["passes"][1]["linearization"]["focal_rel"] == pytest.approx(0.5 * first["focal_rel"])
     assert hashlib.sha256(npz.read_bytes()).hexdigest() == before
-    # media input: the passes are skipped with a warning naming the key, the solve goes on
+    # media input without the extracted pixels (a front-end run before session 38): the
+    # passes are skipped with a warning naming the key, the solve goes on
     media = tmp_path / "m.yaml"
     media.write_text(
         "frontend: {workers: 1, media: {source: media}}\n"
-        "solve: {graph: {calibration: {relinearize: {passes: 1}}}}\n"
+        "solve: {graph: {calibration: {relinearize: {passes: 1, tolerance: 1.0e-6}}}}\n"
     )
     root = tmp_path / "copy"
     shutil.copytree(sample_measured, root)
@@ -212,3 +214,28 @@ def test_solve_with_relinearised_passes_on_the_sample(sample_measured, tmp_path,
     assert "solve.graph.calibration.relinearize: skipped" in caplog.text
     doc = yaml.safe_load((tmp_path / "m" / "solution.yaml").read_text())
     assert "relinearization" not in doc
+    # with them (here: the sample's own pixels, as if extracted) the passes run on them, not
+    # on frames.npz: blanking frames.npz's pixels changes nothing
+    import numpy as np
+
+    from tunnelgraph.io.atomic import npz_bytes
+
+    with np.load(root / "frames.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    (root / "frontend" / "media_frames.npz").write_bytes(npz_bytes(arrays))
+    blanked = tmp_path / "blanked"
+    shutil.copytree(root, blanked)
+    blank = dict(arrays, p_px=arrays["p_px"][:0], p_offsets=np.zeros_like(arrays["p_offsets"]))
+    blank.pop("p_points", None)
+    (blanked / "frames.npz").write_bytes(npz_bytes(blank))
+    got = {}
+    for name, r in (("intact", root), ("blanked", blanked)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            args = ["solve", str(media), "--survey", str(r), "--method", "graph"]
+            assert main([*args, "--out", str(tmp_path / name), "-q"]) == 0
+        assert "relinearize: skipped" not in caplog.text
+        doc = yaml.safe_load((tmp_path / name / "solution.yaml").read_text())
+        assert len(doc["relinearization"]["passes"]) == 2
+        got[name] = doc["fisheye_correction"]
+    assert got["blanked"] == got["intact"]

@@ -16,9 +16,9 @@ from tunnelgraph.config import MediaConfig, load_config
 from tunnelgraph.frontend.landmarks import detect_markers
 from tunnelgraph.frontend.laserline import laser_centres
 from tunnelgraph.frontend.media import extract_media, line_settings
-from tunnelgraph.io.measurements import load_measurement_arrays
+from tunnelgraph.io.measurements import load_measurement_arrays, measurement_arrays
 from tunnelgraph.io.media import index_media, read_frames
-from tunnelgraph.io.survey import load_survey
+from tunnelgraph.io.survey import MEDIA_FRAMES, load_media_frames, load_survey
 from tunnelgraph.sim.render import densify
 
 from conftest import ROOT
@@ -196,10 +196,25 @@ def test_frontend_on_media_matches_the_pixel_list_path(rendered, tmp_path):
         rates[source] = float(np.mean(a["raw_status"] == 0))
         media_yaml = root / "frontend" / "media.yaml"
         assert media_yaml.exists() == (source == "media")
+        assert (root / MEDIA_FRAMES).exists() == (source == "media")
     rec = yaml.safe_load(media_yaml.read_text())
     assert rec["registration_offset_frames"] in (-10, -11)
     assert rec["landmark_detections"] > 100
     assert rates["media"] > rates["pixels"] - 0.05, rates
+    # the extracted pixels kept for the relinearised passes: the front-end run on them gives
+    # the measurements the media run wrote
+    from dataclasses import replace
+
+    from tunnelgraph.frontend.run import run_frontend, settings_from_config
+
+    survey = load_survey(root)
+    extracted = replace(survey, frames=load_media_frames(survey))
+    assert extracted.frames.lm_id.size == rec["landmark_detections"]
+    m = run_frontend(extracted, settings_from_config(load_config(cfg).frontend))
+    want, got = load_measurement_arrays(root), measurement_arrays(m)
+    assert set(got) <= set(want) and "raw_qTp" in got
+    for k in got:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
 
 
 def test_image_folders_give_the_same_pixels_as_video(rendered, tmp_path):

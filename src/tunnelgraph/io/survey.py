@@ -51,6 +51,9 @@ FORMAT_VERSION = 1
 MANIFEST = "survey.yaml"
 FRAMES = "frames.npz"
 TRUTH_NPZ = "ground_truth/truth.npz"
+# the frames' per-frame pixels as the front-end extracted them from the survey's media (the
+# frames.npz arrays; written by `stages.frontend_survey`, read by the relinearised passes)
+MEDIA_FRAMES = "frontend/media_frames.npz"
 TRUTH_YAML = "ground_truth/truth.yaml"
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -367,6 +370,17 @@ def _check_frames(
         lm_id=arrays["lm_id"].astype(np.int32),
         lm_corners=arrays["lm_corners"].astype(np.float32),
         p_points=arrays["p_points"].astype(np.float32) if "p_points" in arrays else None,
+    )
+
+
+def load_media_frames(survey: Survey) -> Frames:
+    """SURVEY/frontend/media_frames.npz (`MEDIA_FRAMES`): the frames as the front-end extracted
+    them from the survey's media, validated like frames.npz against the survey's cycles."""
+    path = Path(survey.root) / MEDIA_FRAMES
+    if not path.is_file():
+        raise SurveyFormatError(f"{path}: file not found (run the front-end on the media again)")
+    return _check_frames(
+        str(path), _read_npz(path), survey.cycles, str(Path(survey.root) / MANIFEST)
     )
 
 
