@@ -585,7 +585,7 @@ def _lm(
         while lam <= 1e6:
             try:
                 y = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
-                step = -y if hold is None else cast(Array, -(hold @ y))
+                step = cast(Array, -y if hold is None else -(hold @ y))
             except np.linalg.LinAlgError:
                 break
             T_new = T @ _se3_exp(step)

@@ -295,7 +295,7 @@ class WindowJob:
     side: str
     idx: NDArray[np.int64]  # (S,) the cycle's frame indices
     sec: NDArray[np.int64]  # the window's sections, positions in idx
-    p_y: list[Array]  # the window's sections' points, in the order of sec
+    p_y: list[NDArray[np.floating]]  # the window's sections' points, in the order of sec
     qTp: Array  # (len(sec), 4, 4)
     direction: DirectionSettings
 
