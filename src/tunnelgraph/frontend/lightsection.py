@@ -161,7 +161,7 @@ def smooth_ring(pts: Array, phi: Array, plane: LaserPlane, window: int, gap: flo
     if closed and cuts.size == 0:
         # One closed loop: pad circularly.
         pad = np.concatenate([uv[-w:], uv, uv[:w]])
-        out = convolve1d(pad, _savgol_rows(w)[w // 2], axis=0, mode="constant")[w:-w]
+        out = _savgol_quadratic(pad, w)[w:-w]
     else:
         if closed:  # join the stretch across -pi/pi
             roll = cuts[-1]

@@ -289,14 +289,13 @@ class FrontendSettings:
 @dataclass(frozen=True)
 class WindowJob:
     """One joint window's travel-direction estimation (a task for a worker): the window's
-    sections only (`sec` indexes the cycle's frames)."""
+    sections only."""
 
     cycle: int
     side: str
-    idx: NDArray[np.int64]  # (S,) the cycle's frame indices
-    sec: NDArray[np.int64]  # the window's sections, positions in idx
-    p_y: list[NDArray[np.floating]]  # the window's sections' points, in the order of sec
-    qTp: Array  # (len(sec), 4, 4)
+    frames: NDArray[np.int64]  # (S,) the window's sections' frame indices, ascending
+    p_y: list[NDArray[np.floating]]  # their points
+    qTp: Array  # (S, 4, 4)
     direction: DirectionSettings
 
 
@@ -314,7 +313,7 @@ def _window_jobs(
             if sec.size > settings.max_pairs_per_window:
                 sec = sec[:: int(np.ceil(sec.size / settings.max_pairs_per_window))]
             p_y = [res.section(int(i)) for i in idx[sec]]
-            jobs.append(WindowJob(c.index, side, idx, sec, p_y, qTp[sec], ds))
+            jobs.append(WindowJob(c.index, side, idx[sec], p_y, qTp[sec], ds))
     return jobs
 
 
@@ -330,7 +329,7 @@ def window_direction(job: WindowJob) -> DirectionWindow:
         np.zeros(0, bool),
         np.full(3, np.nan),
     )
-    if job.sec.size < 2:
+    if job.frames.size < 2:
         return empty
     try:
         cd = cycle_directions(job.p_y, job.qTp, None, ds)
@@ -340,7 +339,7 @@ def window_direction(job: WindowJob) -> DirectionWindow:
     if cd.n < ds.min_pairs:
         return empty
     inl = knn_inliers(cd.d, ds.k, ds.max_angle_rad)
-    pairs = job.idx[job.sec[cd.pairs]]
+    pairs = job.frames[cd.pairs]
     return DirectionWindow(job.cycle, job.side, pairs, cd.d, cd.t, inl, mean_direction(cd.d, inl))
 
 
