@@ -96,3 +96,36 @@ def test_lag1_correlation_of_drift_and_of_white_noise():
         ar[t] = 0.9 * ar[t - 1] + rng.normal(size=2)
     assert lag1_correlation(white.ravel(), 2) < 0.05
     assert abs(lag1_correlation(ar.ravel(), 2) - 0.9) < 0.03
+
+
+def test_probe_signs_drawn_in_row_blocks_are_one_draws_signs(monkeypatch):
+    import tunnelgraph.backend.graph.variance as V
+
+    monkeypatch.setattr(V, "PROBE_ROWS", 97)  # blocks that do not divide the rows
+    Z = V.rademacher_signs(1000, 48, seed=5)
+    one = np.random.default_rng(5).choice(np.array([-1.0, 1.0]), size=(1000, 48))
+    assert Z.dtype == np.int8
+    assert np.array_equal(Z, one)
+
+
+def test_blocked_traces_equal_the_one_shot_hutchinson_estimate(monkeypatch):
+    """The probes solved a few at a time give the estimate of all of them solved at once
+    (the same probes), so the memory saving changes no result beyond rounding."""
+    import scipy.sparse.linalg as spla
+
+    import tunnelgraph.backend.graph.variance as V
+
+    _, fix, step = chain_data(300)
+    g, kinds, sol = chain_graph(fix, step, {})
+    A, _, row_factor = whitened_system(g, sol)
+    groups = np.array([0 if kinds[f] == "prior" else 1 for f in row_factor])
+    Z = np.random.default_rng(2).choice(np.array([-1.0, 1.0]), size=(A.shape[0], 20))
+    X = spla.splu((A.T @ A).tocsc()).solve(np.asarray(A.T @ Z))
+    one_shot = np.bincount(groups, weights=np.mean(Z * (A @ X), axis=1), minlength=2)
+    monkeypatch.setattr(V, "PROBE_ROWS", 50)
+    monkeypatch.setattr(V, "PROBE_COLUMNS", 3)  # 20 probes: blocks of 3, 3, ..., 2
+    blocked = hat_diagonal_traces(A, groups, 2, probes=20, seed=2)
+    assert np.allclose(blocked, one_shot, rtol=1e-12, atol=1e-9), (blocked, one_shot)
+    perm = V.fill_reducing_permutation(g, sol)
+    permuted = hat_diagonal_traces(A, groups, 2, probes=20, seed=2, perm=perm)
+    assert np.allclose(permuted, one_shot, rtol=1e-9, atol=1e-9), (permuted, one_shot)

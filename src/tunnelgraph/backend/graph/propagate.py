@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...records import Calibration
+from . import heap
 from .families import FAMILIES, Factors
 
 if TYPE_CHECKING:
@@ -225,6 +226,8 @@ def propagated_covariances(
         D = np.stack([p.localCoordinates(moved.atPose3(Xk(int(i)))) for p, i in pairs])
         add += D[:, :, None] * D[:, None, :]
         used += 1
+    del mover
+    heap.release()
     log.info(
         "graph: calibration uncertainty propagated into %d sections' marginals along %d "
         "directions (%.1f s)",

@@ -49,6 +49,7 @@ from ...records import (
     Solution,
 )
 from ..sequential import chain, compose, unadjusted_joints
+from . import heap
 from .factors import focal_sensitivity, registration_camera_params
 from .families import (
     CALIBRATION_FAMILIES,
@@ -239,6 +240,7 @@ def levenberg_marquardt(
     result = gtsam.Values(opt.optimize())
     its = int(opt.iterations())
     del opt
+    heap.release()
     return result, its
 
 
@@ -279,6 +281,7 @@ def gauss_newton(
         if decrease <= abs_tol or decrease <= rel_tol * (err + decrease):
             break
     del opt
+    heap.release()
     if not fallback:
         return best, its, "gauss_newton"
     log.info("gauss-newton: %s after %d iterations; Levenberg-Marquardt from there", fallback, its)
@@ -450,6 +453,7 @@ def marginals(
     poses = [marg.marginalCovariance(Xk(int(i))) for i in frames]
     pts = [marg.marginalCovariance(k) for k in points or []]
     del marg  # its Bayes tree, freed in this (large-stack) thread
+    heap.release()
     return (
         np.stack(poses) if poses else np.zeros((0, 6, 6)),
         np.stack(pts) if pts else np.zeros((0, 3, 3)),
@@ -823,6 +827,7 @@ def stage_marginals(
                 log.warning("marginals of GNC's inliers failed (%s); from every factor", first)
             else:
                 log.warning("marginals failed (%s): no sigma is written", first)
+        heap.release()  # what the failed factorisation had allocated
     return None, None
 
 

@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import heap
+
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
@@ -71,21 +73,28 @@ class KindStats:
 def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int64]]:
     """(A, b, row_factor): the whitened, robust-reweighted Jacobian (scipy CSR) and
     right-hand side of `graph` linearised at `values` (rows in factor order), and the factor
-    index of every row."""
+    index of every row. The triplets are narrowed and dropped as soon as they are read: at
+    300 m (29 M non-zeros) the triplet matrix alone is 0.7 GB."""
     import scipy.sparse as sp
 
     lin = graph.linearize(values)
     S = lin.sparseJacobian_()  # 3 x nnz: row, column (1-based), value; last column is b
-    i = S[0].astype(np.int64) - 1
-    j = S[1].astype(np.int64) - 1
+    del lin
+    heap.release()
+    i = S[0].astype(np.int32) - 1
+    j = S[1].astype(np.int32) - 1
+    v = S[2].copy()
+    del S
     dims = np.array([graph.at(k).dim() for k in range(graph.size())], np.int64)
     m = int(dims.sum())
     zero = values.zeroVectors()
     nb = int(sum(len(zero.at(k)) for k in values.keys()))  # the augmented column b
     on_b = j == nb
     b = np.zeros(m)
-    np.add.at(b, i[on_b], S[2][on_b])
-    A = sp.csr_matrix((S[2][~on_b], (i[~on_b], j[~on_b])), shape=(m, nb))
+    np.add.at(b, i[on_b], v[on_b])
+    keep = ~on_b
+    del on_b
+    A = sp.csr_matrix((v[keep], (i[keep], j[keep])), shape=(m, nb))
     row_factor = np.repeat(np.arange(graph.size(), dtype=np.int64), dims)
     return A, b, row_factor
 
@@ -106,6 +115,24 @@ def fill_reducing_permutation(graph: Any, values: Any) -> NDArray[np.int64]:
     return np.concatenate([np.arange(start[k], start[k] + dim[k]) for k in ks]).astype(np.int64)
 
 
+PROBE_ROWS = 1 << 16  # rows of the probes drawn at a time
+PROBE_COLUMNS = 8  # probes solved at a time
+
+
+def rademacher_signs(rows: int, probes: int, seed: int) -> NDArray[np.int8]:
+    """(rows, probes) random signs as int8, drawn `PROBE_ROWS` rows at a time: the same
+    signs, in the same places, as one `choice([-1.0, 1.0], size=(rows, probes))` of the same
+    seed (the generator's stream is consumed row-major either way, tested), in 1/8 of the
+    memory of that draw's floats."""
+    rng = np.random.default_rng(seed)
+    signs = np.array([-1, 1], np.int8)
+    Z = np.empty((rows, probes), np.int8)
+    for r0 in range(0, rows, PROBE_ROWS):
+        r1 = min(rows, r0 + PROBE_ROWS)
+        Z[r0:r1] = rng.choice(signs, size=(r1 - r0, probes))
+    return Z
+
+
 def hat_diagonal_traces(
     A: Any,
     groups: NDArray[np.int64],
@@ -116,7 +143,9 @@ def hat_diagonal_traces(
 ) -> Array:
     """tr(H_gg) for each row group g of H = A (A^T A)^-1 A^T, by Hutchinson's estimator with
     `probes` Rademacher vectors (deterministic for the seed); `perm`: a fill-reducing order
-    of A's columns."""
+    of A's columns. The probes are solved `PROBE_COLUMNS` at a time, so the memory beyond A
+    and the factor is a few row vectors of A, not `probes` of them (at 300 m, 48 probes as
+    floats were 1 GB per copy, and three copies were alive at once)."""
     import scipy.sparse.linalg as spla
 
     N = (A.T @ A).tocsc()
@@ -124,18 +153,24 @@ def hat_diagonal_traces(
         lu = spla.splu(N, permc_spec="COLAMD")
     else:
         Np = N[perm][:, perm].tocsc()
+        del N
         opts = {"SymmetricMode": True}
         lu = spla.splu(Np, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=opts)
-    rng = np.random.default_rng(seed)
-    Z = rng.choice(np.array([-1.0, 1.0]), size=(A.shape[0], probes))
-    B = np.asarray(A.T @ Z)
-    if perm is None:
-        X = lu.solve(B)
-    else:
-        X = np.empty_like(B)
-        X[perm] = lu.solve(B[perm])
-    per_row = np.mean(Z * (A @ X), axis=1)
-    return np.asarray(np.bincount(groups, weights=per_row, minlength=n_groups), float)
+        del Np
+    Z = rademacher_signs(A.shape[0], probes, seed)
+    total = np.zeros(n_groups)
+    for c0 in range(0, probes, PROBE_COLUMNS):
+        Zc = Z[:, c0 : c0 + PROBE_COLUMNS].astype(float)
+        B = np.asarray(A.T @ Zc)
+        if perm is None:
+            X = lu.solve(B)
+        else:
+            X = np.empty_like(B)
+            X[perm] = lu.solve(B[perm])
+        del B
+        per_row = np.einsum("ij,ij->i", Zc, A @ X)
+        total += np.bincount(groups, weights=per_row, minlength=n_groups)
+    return np.asarray(total / probes, float)
 
 
 def kind_statistics(
@@ -149,6 +184,7 @@ def kind_statistics(
     groups = kind_of_factor[row_factor]
     perm = fill_reducing_permutation(graph, values)
     traces = hat_diagonal_traces(A, groups, len(names), probes, seed, perm)
+    heap.release()  # SuperLU's factor
     out = {}
     for k, n in index.items():
         rows = groups == n
