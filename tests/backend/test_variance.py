@@ -129,3 +129,23 @@ def test_blocked_traces_equal_the_one_shot_hutchinson_estimate(monkeypatch):
     perm = V.fill_reducing_permutation(g, sol)
     permuted = hat_diagonal_traces(A, groups, 2, probes=20, seed=2, perm=perm)
     assert np.allclose(permuted, one_shot, rtol=1e-9, atol=1e-9), (permuted, one_shot)
+
+
+def test_the_whitened_system_linearised_in_runs_is_gtsams_whole_jacobian(monkeypatch):
+    """Runs of a few factors, each renumbered from its own keys' columns, give GTSAM's
+    Jacobian of the whole graph (columns the variables in key order) entry for entry."""
+    import tunnelgraph.backend.graph.variance as V
+
+    _, fix, step = chain_data(40)
+    g, _, sol = chain_graph(fix, step, {})
+    S = g.linearize(sol).sparseJacobian_()
+    i, j = S[0].astype(int) - 1, S[1].astype(int) - 1
+    n = 3 * 40
+    whole = np.zeros((int(i.max()) + 1, n + 1))
+    np.add.at(whole, (i, j), S[2])
+    monkeypatch.setattr(V, "LINEARISED_FACTORS", 7)  # runs that share keys with the next
+    A, b, row_factor = whitened_system(g, sol)
+    assert A.shape == (whole.shape[0], n)
+    assert np.array_equal(A.toarray(), whole[:, :n])
+    assert np.array_equal(b, whole[:, n])
+    assert np.array_equal(np.bincount(row_factor), [3] * g.size())

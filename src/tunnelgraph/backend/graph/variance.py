@@ -70,31 +70,63 @@ class KindStats:
         return self.omega / self.redundancy if self.redundancy > 0 else float("nan")
 
 
+LINEARISED_FACTORS = 1 << 14  # factors linearised at a time by `whitened_system`
+
+
 def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int64]]:
-    """(A, b, row_factor): the whitened, robust-reweighted Jacobian (scipy CSR) and
-    right-hand side of `graph` linearised at `values` (rows in factor order), and the factor
-    index of every row. The triplets are narrowed and dropped as soon as they are read: at
-    300 m (29 M non-zeros) the triplet matrix alone is 0.7 GB."""
+    """(A, b, row_factor): the whitened, robust-reweighted Jacobian (scipy CSR, columns the
+    variables in key order) and right-hand side of `graph` linearised at `values` (rows in
+    factor order), and the factor index of every row. Linearised `LINEARISED_FACTORS` factors
+    at a time, so neither the whole linear graph nor GTSAM's triplet matrix of it is ever in
+    memory (at 300 m the triplets alone were 0.7 GB): each run's triplets are renumbered from
+    its own keys' columns to the whole graph's and packed as CSR rows."""
+    import gtsam
     import scipy.sparse as sp
 
-    lin = graph.linearize(values)
-    S = lin.sparseJacobian_()  # 3 x nnz: row, column (1-based), value; last column is b
-    del lin
-    heap.release()
-    i = S[0].astype(np.int32) - 1
-    j = S[1].astype(np.int32) - 1
-    v = S[2].copy()
-    del S
+    zero = values.zeroVectors()
+    keys = np.array(sorted(values.keys()), np.uint64)
+    kdim = np.array([len(zero.at(int(k))) for k in keys], np.int64)
+    kstart = np.r_[0, np.cumsum(kdim)]
+    n = int(kstart[-1])
     dims = np.array([graph.at(k).dim() for k in range(graph.size())], np.int64)
     m = int(dims.sum())
-    zero = values.zeroVectors()
-    nb = int(sum(len(zero.at(k)) for k in values.keys()))  # the augmented column b
-    on_b = j == nb
     b = np.zeros(m)
-    np.add.at(b, i[on_b], v[on_b])
-    keep = ~on_b
-    del on_b
-    A = sp.csr_matrix((v[keep], (i[keep], j[keep])), shape=(m, nb))
+    indptr, indices, data = [np.zeros(1, np.int64)], [], []
+    row0, nnz = 0, 0
+    for f0 in range(0, graph.size(), LINEARISED_FACTORS):
+        sub = gtsam.NonlinearFactorGraph()
+        for k in range(f0, min(graph.size(), f0 + LINEARISED_FACTORS)):
+            sub.add(graph.at(k))
+        rows = int(dims[f0 : f0 + LINEARISED_FACTORS].sum())
+        at = np.searchsorted(keys, np.array(sub.keyVector(), np.uint64))  # its keys, sorted
+        local = np.r_[0, np.cumsum(kdim[at])]  # their columns in its own triplets
+        S = sub.linearize(values).sparseJacobian_()  # 3 x nnz: row, column (1-based), value
+        del sub
+        i = S[0].astype(np.int64) - 1
+        j = S[1].astype(np.int64) - 1
+        v = S[2].copy()
+        del S
+        on_b = j == local[-1]  # the augmented column: b
+        b[row0 + i[on_b]] += v[on_b]
+        i, j, v = i[~on_b], j[~on_b], v[~on_b]
+        block = np.searchsorted(local, j, side="right") - 1
+        col = kstart[at[block]] + (j - local[block])
+        run = sp.csr_matrix((v, (i, col)), shape=(rows, n))
+        run.sum_duplicates()
+        indptr.append(run.indptr[1:].astype(np.int64) + nnz)
+        indices.append(run.indices.astype(np.int32))
+        data.append(run.data)
+        nnz += run.nnz
+        row0 += rows
+    heap.release()  # the linear runs'
+    A = sp.csr_matrix(
+        (
+            np.concatenate(data) if data else np.zeros(0),
+            np.concatenate(indices) if indices else np.zeros(0, np.int32),
+            np.concatenate(indptr),
+        ),
+        shape=(m, n),
+    )
     row_factor = np.repeat(np.arange(graph.size(), dtype=np.int64), dims)
     return A, b, row_factor
 
