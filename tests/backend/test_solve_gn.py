@@ -293,3 +293,31 @@ def test_the_solve_thread_returns_and_raises_like_a_call():
 
     with pytest.raises(KeyError, match="inside"):
         with_stack(boom, 64 << 20)
+
+
+def test_running_out_of_memory_in_the_model_test_or_marginals_keeps_the_solution(
+    monkeypatch, caplog
+):
+    """A survey too large for the model test's factorisation (SciPy's SuperLU failed so on the
+    1 km tiled survey, after the whole solve) or for GTSAM's marginals: a warning, the
+    solution as without them, no crash. (Fault injection: the factorisations are replaced by
+    ones that raise.)"""
+    import tunnelgraph.backend.graph.solve as S
+    import tunnelgraph.backend.graph.variance as V
+
+    data, _ = survey(cycles=3)
+    plain = solve(data, marginals="none")
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError("Not enough memory to perform factorization.")
+
+    monkeypatch.setattr(V, "hat_diagonal_traces", no_memory)
+    monkeypatch.setattr(S, "marginals", no_memory)
+    with caplog.at_level("WARNING"):
+        sol = solve(data, noise={"self_check": True, "estimate": True})
+    assert np.array_equal(sol.poses, plain.poses)
+    assert sol.info["model_test"] == {}
+    assert sol.covariances is None
+    text = caplog.text
+    assert "model test skipped" in text and "noise model not estimated" in text
+    assert "marginals failed (Not enough memory" in text

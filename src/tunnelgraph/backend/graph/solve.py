@@ -614,6 +614,11 @@ def estimate_noise(
             log.warning("noise model not estimated: the normal equations are singular (%s)", exc)
             stats = None
             break
+        except MemoryError as exc:
+            heap.release()
+            log.warning("noise model not estimated: %s", _too_large(b, exc))
+            stats = None
+            break
         scales, change = update_scales(scales, stats, nc.min_redundancy, nc.correlated)
         history.append(
             {
@@ -648,6 +653,15 @@ def estimate_noise(
     return b, o, record, stats
 
 
+def _too_large(b: Built, exc: MemoryError) -> str:
+    """Why the residual statistics could not be computed when factorising the normal
+    equations ran out of memory."""
+    return (
+        f"the normal equations of {b.graph.size()} factors could not be factorised for the "
+        f"residual statistics ({str(exc).strip() or 'out of memory'})"
+    )
+
+
 def _fmt_scales(scales: dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.2f}" for k, v in sorted(scales.items()))
 
@@ -667,6 +681,14 @@ def self_check(
         tests = global_test(stats)
     except RuntimeError as exc:  # a graph with free directions (e.g. families switched off)
         log.info("model test skipped: the normal equations are singular (%s)", exc)
+        return {}
+    except MemoryError as exc:  # measured: SciPy's SuperLU on the 1 km tiled survey
+        heap.release()
+        log.warning(
+            "model test skipped: %s; the solution is unaffected (solve.graph.noise.self_check: "
+            "false skips the test up front)",
+            _too_large(b, exc),
+        )
         return {}
     for k, r in tests.items():
         if k in FIXED_KINDS or r.get("variance_factor") is None:
@@ -821,7 +843,7 @@ def stage_marginals(
         try:
             covs, corner_covs = marginals(g, o, picked, points)
             return section_covariances(g, picked, covs), corner_covs
-        except RuntimeError as exc:
+        except (RuntimeError, MemoryError) as exc:  # MemoryError: std::bad_alloc
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
             if g is not full:
                 log.warning("marginals of GNC's inliers failed (%s); from every factor", first)
