@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from tunnelgraph.backend.graph.variance import (
+    NormalSolver,
     global_test,
     hat_diagonal_traces,
     kind_statistics,
@@ -126,9 +127,28 @@ def test_blocked_traces_equal_the_one_shot_hutchinson_estimate(monkeypatch):
     monkeypatch.setattr(V, "PROBE_COLUMNS", 3)  # 20 probes: blocks of 3, 3, ..., 2
     blocked = hat_diagonal_traces(A, groups, 2, probes=20, seed=2)
     assert np.allclose(blocked, one_shot, rtol=1e-12, atol=1e-9), (blocked, one_shot)
-    perm = V.fill_reducing_permutation(g, sol)
-    permuted = hat_diagonal_traces(A, groups, 2, probes=20, seed=2, perm=perm)
-    assert np.allclose(permuted, one_shot, rtol=1e-9, atol=1e-9), (permuted, one_shot)
+    gtsams = hat_diagonal_traces(A, groups, 2, probes=20, seed=2, solve=NormalSolver(g, sol).solve)
+    assert np.allclose(gtsams, one_shot, rtol=1e-9, atol=1e-9), (gtsams, one_shot)
+
+
+def test_the_normal_solver_from_gtsams_elimination_inverts_a_t_a(monkeypatch):
+    """(A^T A)^-1 B from GTSAM's Cholesky factor packed in runs of conditionals: the dense
+    inverse's, for a block of right-hand sides, again on a second call (SciPy may write the
+    factor's diagonal in place), and for one vector."""
+    import tunnelgraph.backend.graph.variance as V
+
+    _, fix, step = chain_data(80)
+    g, _, sol = chain_graph(fix, step, {})
+    A, _, _ = whitened_system(g, sol)
+    N = (A.T @ A).toarray()
+    B = np.random.default_rng(4).normal(size=(A.shape[1], 5))
+    exact = np.linalg.solve(N, B)
+    monkeypatch.setattr(V, "LINEARISED_FACTORS", 9)  # several runs of conditionals
+    normal = NormalSolver(g, sol)
+    assert normal.U.shape == N.shape
+    for _ in range(2):
+        assert np.allclose(normal.solve(B), exact, rtol=1e-9, atol=1e-12)
+    assert np.allclose(normal.solve(B[:, 0]), exact[:, 0], rtol=1e-9, atol=1e-12)
 
 
 def test_the_whitened_system_linearised_in_runs_is_gtsams_whole_jacobian(monkeypatch):

@@ -14,7 +14,7 @@ of squared whitened residuals, n_k its residual dimensions and r_k its redundanc
 its n_k residuals not absorbed by the estimate). At convergence Omega_k / r_k = 1 for every
 kind: the configured sigmas are only starting values. tr(H_kk) of every kind at once comes
 from Hutchinson's estimator, E[z^T P_k H z] = tr(H_kk) for Rademacher z, with one sparse
-factorisation of A^T A (scipy's SuperLU) and `probes` solves.
+factorisation of A^T A (GTSAM's elimination, `NormalSolver`) and `probes` solves.
 
 Kinds whose redundancy is too small to estimate (`min_redundancy`) keep their sigmas; the
 printed marker size (a known print tolerance), the gauge and the calibration priors are never
@@ -24,6 +24,7 @@ estimated.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,38 +71,48 @@ class KindStats:
         return self.omega / self.redundancy if self.redundancy > 0 else float("nan")
 
 
-LINEARISED_FACTORS = 1 << 14  # factors linearised at a time by `whitened_system`
+LINEARISED_FACTORS = 1 << 14  # factors linearised (or conditionals packed) at a time
 
 
-def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int64]]:
-    """(A, b, row_factor): the whitened, robust-reweighted Jacobian (scipy CSR, columns the
-    variables in key order) and right-hand side of `graph` linearised at `values` (rows in
-    factor order), and the factor index of every row. Linearised `LINEARISED_FACTORS` factors
-    at a time, so neither the whole linear graph nor GTSAM's triplet matrix of it is ever in
-    memory (at 300 m the triplets alone were 0.7 GB): each run's triplets are renumbered from
-    its own keys' columns to the whole graph's and packed as CSR rows."""
-    import gtsam
+@dataclass(frozen=True)
+class Columns:
+    """The columns of a graph's variables: `keys` ascending, each variable's dimension and
+    its first column in key order (`start`, with the total at the end)."""
+
+    keys: NDArray[np.uint64]
+    dim: NDArray[np.int64]
+    start: NDArray[np.int64]
+
+    @staticmethod
+    def of(values: Any) -> Columns:
+        zero = values.zeroVectors()
+        keys = np.array(sorted(values.keys()), np.uint64)
+        dim = np.array([len(zero.at(int(k))) for k in keys], np.int64)
+        return Columns(keys, dim, np.r_[0, np.cumsum(dim)])
+
+    @property
+    def n(self) -> int:
+        return int(self.start[-1])
+
+
+def _packed_rows(
+    runs: Iterator[tuple[Any, int]], cols: Columns, first: NDArray[np.int64], n_rows: int
+) -> tuple[Any, Array]:
+    """(M, b): the rows of linear factor graphs `runs` ((gtsam.GaussianFactorGraph, its
+    number of rows), in row order) stacked as one CSR matrix whose column of variable
+    `cols.keys[i]` starts at `first[i]`, and their right-hand side. Each run's triplets
+    (`sparseJacobian_`, columns in its own sorted keys' order, the last one b) are
+    renumbered and packed, then dropped."""
     import scipy.sparse as sp
 
-    zero = values.zeroVectors()
-    keys = np.array(sorted(values.keys()), np.uint64)
-    kdim = np.array([len(zero.at(int(k))) for k in keys], np.int64)
-    kstart = np.r_[0, np.cumsum(kdim)]
-    n = int(kstart[-1])
-    dims = np.array([graph.at(k).dim() for k in range(graph.size())], np.int64)
-    m = int(dims.sum())
-    b = np.zeros(m)
+    b = np.zeros(n_rows)
     indptr, indices, data = [np.zeros(1, np.int64)], [], []
     row0, nnz = 0, 0
-    for f0 in range(0, graph.size(), LINEARISED_FACTORS):
-        sub = gtsam.NonlinearFactorGraph()
-        for k in range(f0, min(graph.size(), f0 + LINEARISED_FACTORS)):
-            sub.add(graph.at(k))
-        rows = int(dims[f0 : f0 + LINEARISED_FACTORS].sum())
-        at = np.searchsorted(keys, np.array(sub.keyVector(), np.uint64))  # its keys, sorted
-        local = np.r_[0, np.cumsum(kdim[at])]  # their columns in its own triplets
-        S = sub.linearize(values).sparseJacobian_()  # 3 x nnz: row, column (1-based), value
-        del sub
+    for g, rows in runs:
+        at = np.searchsorted(cols.keys, np.array(g.keyVector(), np.uint64))
+        local = np.r_[0, np.cumsum(cols.dim[at])]  # its columns in its own triplets
+        S = g.sparseJacobian_()  # 3 x nnz: row, column (1-based), value
+        del g
         i = S[0].astype(np.int64) - 1
         j = S[1].astype(np.int64) - 1
         v = S[2].copy()
@@ -110,8 +121,8 @@ def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int
         b[row0 + i[on_b]] += v[on_b]
         i, j, v = i[~on_b], j[~on_b], v[~on_b]
         block = np.searchsorted(local, j, side="right") - 1
-        col = kstart[at[block]] + (j - local[block])
-        run = sp.csr_matrix((v, (i, col)), shape=(rows, n))
+        col = first[at[block]] + (j - local[block])
+        run = sp.csr_matrix((v, (i, col)), shape=(rows, cols.n))
         run.sum_duplicates()
         indptr.append(run.indptr[1:].astype(np.int64) + nnz)
         indices.append(run.indices.astype(np.int32))
@@ -119,32 +130,114 @@ def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int
         nnz += run.nnz
         row0 += rows
     heap.release()  # the linear runs'
-    A = sp.csr_matrix(
+    if row0 != n_rows:
+        raise RuntimeError(f"packed {row0} rows, expected {n_rows}")
+    ptr = np.concatenate(indptr)
+    M = sp.csr_matrix(
         (
             np.concatenate(data) if data else np.zeros(0),
             np.concatenate(indices) if indices else np.zeros(0, np.int32),
-            np.concatenate(indptr),
+            ptr.astype(np.int32) if nnz < np.iinfo(np.int32).max else ptr,
         ),
-        shape=(m, n),
+        shape=(n_rows, cols.n),
     )
+    return M, b
+
+
+def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int64]]:
+    """(A, b, row_factor): the whitened, robust-reweighted Jacobian (scipy CSR, columns the
+    variables in key order) and right-hand side of `graph` linearised at `values` (rows in
+    factor order), and the factor index of every row. Linearised `LINEARISED_FACTORS` factors
+    at a time (`_packed_rows`), so neither the whole linear graph nor GTSAM's triplet matrix
+    of it is ever in memory (at 300 m the triplets alone were 0.7 GB)."""
+    import gtsam
+
+    cols = Columns.of(values)
+    dims = np.array([graph.at(k).dim() for k in range(graph.size())], np.int64)
+
+    def runs() -> Iterator[tuple[Any, int]]:
+        for f0 in range(0, graph.size(), LINEARISED_FACTORS):
+            f1 = min(graph.size(), f0 + LINEARISED_FACTORS)
+            sub = gtsam.NonlinearFactorGraph()
+            for k in range(f0, f1):
+                sub.add(graph.at(k))
+            yield sub.linearize(values), int(dims[f0:f1].sum())
+
+    A, b = _packed_rows(runs(), cols, cols.start[:-1], int(dims.sum()))
     row_factor = np.repeat(np.arange(graph.size(), dtype=np.int64), dims)
     return A, b, row_factor
 
 
-def fill_reducing_permutation(graph: Any, values: Any) -> NDArray[np.int64]:
-    """Columns of `whitened_system`'s A (the variables in key order) in GTSAM's COLAMD order
-    of the variables: A^T A factorises with little fill in that order (measured on the paper
-    survey: 0.4 s and 8 M non-zeros, against 8 s and 67 M with SuperLU's own COLAMD)."""
+def _conditional_runs(bn: Any) -> Iterator[tuple[Any, int]]:
+    """A Bayes net's conditionals, `LINEARISED_FACTORS` at a time, as linear factor graphs
+    with their numbers of rows."""
     import gtsam
 
-    zero = values.zeroVectors()
-    keys = sorted(values.keys())
-    dims = np.array([len(zero.at(k)) for k in keys], np.int64)
-    start = dict(zip(keys, np.r_[0, np.cumsum(dims)[:-1]], strict=True))
-    dim = dict(zip(keys, dims, strict=True))
-    order = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
-    ks = [order.at(i) for i in range(order.size())]
-    return np.concatenate([np.arange(start[k], start[k] + dim[k]) for k in ks]).astype(np.int64)
+    for c0 in range(0, bn.size(), LINEARISED_FACTORS):
+        g, rows = gtsam.GaussianFactorGraph(), 0
+        for k in range(c0, min(bn.size(), c0 + LINEARISED_FACTORS)):
+            c = bn.at(k)
+            g.push_back(c)
+            rows += int(c.rows())
+        yield g, rows
+
+
+class NormalSolver:
+    """B -> (A^T A)^-1 B for `whitened_system`'s A of `graph` at `values`, from GTSAM's
+    sequential elimination of the linearised graph in its COLAMD order (the factorisation
+    its optimiser makes): the conditionals' rows [R S] are packed as one sparse upper
+    triangular R in elimination order (R^T R = A^T A), scaled to a unit diagonal (R = D U),
+    and the Bayes net is freed; each solve is two sparse triangular solves. One factor of
+    12 bytes per non-zero stays in memory, where SciPy's SuperLU held both of L and U and
+    failed to factorise the 1 km tiled survey ("Not enough memory")."""
+
+    def __init__(self, graph: Any, values: Any) -> None:
+        import gtsam
+
+        cols = Columns.of(values)
+        lin = graph.linearize(values)
+        bn = lin.eliminateSequential(gtsam.Ordering.ColamdNonlinearFactorGraph(graph))
+        del lin  # RuntimeError above when the system is indeterminant
+        heap.release()
+        # the Bayes net's order (each conditional's parents come after it): its frontals
+        frontal = np.array([bn.at(k).firstFrontalKey() for k in range(bn.size())], np.uint64)
+        pos = np.searchsorted(cols.keys, frontal)
+        if pos.size != cols.keys.size or not np.array_equal(np.sort(pos), np.arange(pos.size)):
+            raise RuntimeError("the elimination did not give one conditional per variable")
+        first = np.empty(cols.keys.size, np.int64)  # each variable's column in that order
+        first[pos] = np.r_[0, np.cumsum(cols.dim[pos])][:-1]
+        # the key-order column of every column in that order
+        self.perm = np.concatenate([np.arange(cols.start[k], cols.start[k + 1]) for k in pos])
+        R, _ = _packed_rows(_conditional_runs(bn), cols, first, cols.n)
+        del bn
+        heap.release()
+        row = np.repeat(np.arange(R.shape[0], dtype=np.int32), np.diff(R.indptr))
+        if np.any(R.indices < row):
+            raise RuntimeError("the packed Cholesky factor is not upper triangular")
+        del row
+        d = R.diagonal()
+        if not np.all(np.isfinite(d)) or np.any(d == 0.0):
+            raise RuntimeError("the normal equations are singular")
+        R.data /= np.repeat(d, np.diff(R.indptr))  # rows scaled in place: U = D^-1 R
+        self.U, self.d2 = R, d * d  # CSR; its transpose is the CSC view of the same arrays
+
+    def solve(self, B: Array) -> Array:
+        import scipy.sparse.linalg as spla
+
+        Bp = np.ascontiguousarray(B[self.perm])
+        # R^T R x = b with R = D U: U^T w = b, then U x = D^-2 w. SciPy solves on CSC
+        # arrays: U^T is U's (CSR) arrays read as CSC, U goes as the transpose of that;
+        # overwrite_A lets it set the (unit, unused) diagonal in place instead of copying U
+        w = spla.spsolve_triangular(
+            self.U.T, Bp, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True
+        )
+        w /= self.d2.reshape(-1, *([1] * (w.ndim - 1)))
+        xp = spla.spsolve_triangular(
+            self.U, w, lower=False, unit_diagonal=True, overwrite_A=True, overwrite_b=True
+        )
+        X = np.empty_like(xp)
+        X[self.perm] = xp
+        return X
 
 
 PROBE_ROWS = 1 << 16  # rows of the probes drawn at a time
@@ -171,35 +264,23 @@ def hat_diagonal_traces(
     n_groups: int,
     probes: int,
     seed: int = 0,
-    perm: NDArray[np.int64] | None = None,
+    solve: Callable[[Array], Array] | None = None,
 ) -> Array:
     """tr(H_gg) for each row group g of H = A (A^T A)^-1 A^T, by Hutchinson's estimator with
-    `probes` Rademacher vectors (deterministic for the seed); `perm`: a fill-reducing order
-    of A's columns. The probes are solved `PROBE_COLUMNS` at a time, so the memory beyond A
-    and the factor is a few row vectors of A, not `probes` of them (at 300 m, 48 probes as
-    floats were 1 GB per copy, and three copies were alive at once)."""
-    import scipy.sparse.linalg as spla
+    `probes` Rademacher vectors (deterministic for the seed); `solve(B)` = (A^T A)^-1 B (a
+    `NormalSolver`'s), else SciPy's SuperLU of A^T A. The probes are solved `PROBE_COLUMNS`
+    at a time, so the memory beyond A and the factor is a few row vectors of A, not `probes`
+    of them (at 300 m, 48 probes as floats were 1 GB per copy, and three copies were alive
+    at once)."""
+    if solve is None:
+        import scipy.sparse.linalg as spla
 
-    N = (A.T @ A).tocsc()
-    if perm is None:
-        lu = spla.splu(N, permc_spec="COLAMD")
-    else:
-        Np = N[perm][:, perm].tocsc()
-        del N
-        opts = {"SymmetricMode": True}
-        lu = spla.splu(Np, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=opts)
-        del Np
+        solve = spla.splu((A.T @ A).tocsc(), permc_spec="COLAMD").solve
     Z = rademacher_signs(A.shape[0], probes, seed)
     total = np.zeros(n_groups)
     for c0 in range(0, probes, PROBE_COLUMNS):
         Zc = Z[:, c0 : c0 + PROBE_COLUMNS].astype(float)
-        B = np.asarray(A.T @ Zc)
-        if perm is None:
-            X = lu.solve(B)
-        else:
-            X = np.empty_like(B)
-            X[perm] = lu.solve(B[perm])
-        del B
+        X = solve(np.asarray(A.T @ Zc))
         per_row = np.einsum("ij,ij->i", Zc, A @ X)
         total += np.bincount(groups, weights=per_row, minlength=n_groups)
     return np.asarray(total / probes, float)
@@ -214,9 +295,10 @@ def kind_statistics(
     index = {k: n for n, k in enumerate(names)}
     kind_of_factor = np.array([index[k] for k in kinds], np.int64)
     groups = kind_of_factor[row_factor]
-    perm = fill_reducing_permutation(graph, values)
-    traces = hat_diagonal_traces(A, groups, len(names), probes, seed, perm)
-    heap.release()  # SuperLU's factor
+    normal = NormalSolver(graph, values)
+    traces = hat_diagonal_traces(A, groups, len(names), probes, seed, normal.solve)
+    del normal
+    heap.release()
     out = {}
     for k, n in index.items():
         rows = groups == n
