@@ -96,17 +96,24 @@ class Columns:
 
 
 def _packed_rows(
-    runs: Iterator[tuple[Any, int]], cols: Columns, first: NDArray[np.int64], n_rows: int
+    runs: Iterator[tuple[Any, int]],
+    cols: Columns,
+    first: NDArray[np.int64],
+    n_rows: int,
+    bound: int,
 ) -> tuple[Any, Array]:
     """(M, b): the rows of linear factor graphs `runs` ((gtsam.GaussianFactorGraph, its
     number of rows), in row order) stacked as one CSR matrix whose column of variable
     `cols.keys[i]` starts at `first[i]`, and their right-hand side. Each run's triplets
     (`sparseJacobian_`, columns in its own sorted keys' order, the last one b) are
-    renumbered and packed, then dropped."""
+    renumbered and written into arrays of `bound` entries (at least M's non-zeros: the
+    factors' dense blocks), shrunk in place at the end, so M is never held twice."""
     import scipy.sparse as sp
 
     b = np.zeros(n_rows)
-    indptr, indices, data = [np.zeros(1, np.int64)], [], []
+    data = np.empty(bound)
+    indices = np.empty(bound, np.int32)
+    indptr = np.zeros(n_rows + 1, np.int64)
     row0, nnz = 0, 0
     for g, rows in runs:
         at = np.searchsorted(cols.keys, np.array(g.keyVector(), np.uint64))
@@ -124,24 +131,20 @@ def _packed_rows(
         col = first[at[block]] + (j - local[block])
         run = sp.csr_matrix((v, (i, col)), shape=(rows, cols.n))
         run.sum_duplicates()
-        indptr.append(run.indptr[1:].astype(np.int64) + nnz)
-        indices.append(run.indices.astype(np.int32))
-        data.append(run.data)
+        if nnz + run.nnz > bound:
+            raise RuntimeError(f"more than the {bound} non-zeros bounded")
+        data[nnz : nnz + run.nnz] = run.data
+        indices[nnz : nnz + run.nnz] = run.indices
+        indptr[row0 + 1 : row0 + rows + 1] = run.indptr[1:] + nnz
         nnz += run.nnz
         row0 += rows
-    heap.release()  # the linear runs'
     if row0 != n_rows:
         raise RuntimeError(f"packed {row0} rows, expected {n_rows}")
-    ptr = np.concatenate(indptr)
-    M = sp.csr_matrix(
-        (
-            np.concatenate(data) if data else np.zeros(0),
-            np.concatenate(indices) if indices else np.zeros(0, np.int32),
-            ptr.astype(np.int32) if nnz < np.iinfo(np.int32).max else ptr,
-        ),
-        shape=(n_rows, cols.n),
-    )
-    return M, b
+    data.resize(nnz, refcheck=False)
+    indices.resize(nnz, refcheck=False)
+    heap.release()  # the linear runs'
+    ptr = indptr.astype(np.int32) if nnz < np.iinfo(np.int32).max else indptr
+    return sp.csr_matrix((data, indices, ptr), shape=(n_rows, cols.n)), b
 
 
 def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int64]]:
@@ -153,7 +156,13 @@ def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int
     import gtsam
 
     cols = Columns.of(values)
-    dims = np.array([graph.at(k).dim() for k in range(graph.size())], np.int64)
+    dims = np.zeros(graph.size(), np.int64)
+    kdim = dict(zip(cols.keys.tolist(), cols.dim.tolist(), strict=True))
+    bound = 0  # the factors' dense blocks
+    for k in range(graph.size()):
+        f = graph.at(k)
+        dims[k] = f.dim()
+        bound += int(dims[k]) * sum(kdim[x] for x in f.keys())
 
     def runs() -> Iterator[tuple[Any, int]]:
         for f0 in range(0, graph.size(), LINEARISED_FACTORS):
@@ -163,7 +172,7 @@ def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int
                 sub.add(graph.at(k))
             yield sub.linearize(values), int(dims[f0:f1].sum())
 
-    A, b = _packed_rows(runs(), cols, cols.start[:-1], int(dims.sum()))
+    A, b = _packed_rows(runs(), cols, cols.start[:-1], int(dims.sum()), bound)
     row_factor = np.repeat(np.arange(graph.size(), dtype=np.int64), dims)
     return A, b, row_factor
 
@@ -199,8 +208,15 @@ class NormalSolver:
         bn = lin.eliminateSequential(gtsam.Ordering.ColamdNonlinearFactorGraph(graph))
         del lin  # RuntimeError above when the system is indeterminant
         heap.release()
-        # the Bayes net's order (each conditional's parents come after it): its frontals
-        frontal = np.array([bn.at(k).firstFrontalKey() for k in range(bn.size())], np.uint64)
+        # the Bayes net's order (each conditional's parents come after it): its frontals,
+        # and the conditionals' dense blocks
+        kdim = dict(zip(cols.keys.tolist(), cols.dim.tolist(), strict=True))
+        frontal = np.zeros(bn.size(), np.uint64)
+        bound = 0
+        for k in range(bn.size()):
+            keys = bn.at(k).keys()
+            frontal[k] = keys[0]
+            bound += kdim[keys[0]] * sum(kdim[x] for x in keys)
         pos = np.searchsorted(cols.keys, frontal)
         if pos.size != cols.keys.size or not np.array_equal(np.sort(pos), np.arange(pos.size)):
             raise RuntimeError("the elimination did not give one conditional per variable")
@@ -208,7 +224,7 @@ class NormalSolver:
         first[pos] = np.r_[0, np.cumsum(cols.dim[pos])][:-1]
         # the key-order column of every column in that order
         self.perm = np.concatenate([np.arange(cols.start[k], cols.start[k + 1]) for k in pos])
-        R, _ = _packed_rows(_conditional_runs(bn), cols, first, cols.n)
+        R, _ = _packed_rows(_conditional_runs(bn), cols, first, cols.n, bound)
         del bn
         heap.release()
         row = np.repeat(np.arange(R.shape[0], dtype=np.int32), np.diff(R.indptr))
@@ -290,12 +306,12 @@ def kind_statistics(
     graph: Any, values: Any, kinds: list[str], probes: int = 48, seed: int = 0
 ) -> dict[str, KindStats]:
     """Residual statistics of every factor kind of `graph` at `values` (the solution)."""
+    normal = NormalSolver(graph, values)  # first: its elimination's peak without A beside it
     A, b, row_factor = whitened_system(graph, values)
     names = sorted(set(kinds))
     index = {k: n for n, k in enumerate(names)}
     kind_of_factor = np.array([index[k] for k in kinds], np.int64)
     groups = kind_of_factor[row_factor]
-    normal = NormalSolver(graph, values)
     traces = hat_diagonal_traces(A, groups, len(names), probes, seed, normal.solve)
     del normal
     heap.release()
