@@ -193,10 +193,11 @@ def _conditional_runs(bn: Any) -> Iterator[tuple[Any, int]]:
 
 class NormalSolver:
     """B -> (A^T A)^-1 B for `whitened_system`'s A of `graph` at `values`, from GTSAM's
-    sequential elimination of the linearised graph in its COLAMD order (the factorisation
+    sequential elimination of the linearised graph from a COLAMD ordering (the factorisation
     its optimiser makes): the conditionals' rows [R S] are packed as one sparse upper
-    triangular R in elimination order (R^T R = A^T A), scaled to a unit diagonal (R = D U),
-    and the Bayes net is freed; each solve is two sparse triangular solves. One factor of
+    triangular R in the Bayes net's order of its frontal variables (R^T R = A^T A; that order
+    is not the one passed in, measured), scaled to a unit diagonal (R = D U), and the Bayes
+    net is freed; each solve is two sparse triangular solves. One factor of
     12 bytes per non-zero stays in memory, where SciPy's SuperLU held both of L and U and
     failed to factorise the 1 km tiled survey ("Not enough memory")."""
 
