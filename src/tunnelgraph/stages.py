@@ -24,7 +24,14 @@ from .errors import SurveyFormatError, TunnelgraphError
 from .evaluation.metrics import EvaluationSettings, evaluate, merged_cloud
 from .io.measurements import direction_windows, load_measurement_arrays, results_from_arrays
 from .io.results import load_solution, write_metrics, write_solution
-from .io.survey import MEDIA_FRAMES, TRUTH_NPZ, load_media_frames, load_survey, load_truth
+from .io.survey import (
+    MEDIA_FRAMES,
+    MEDIA_RECORD,
+    TRUTH_NPZ,
+    load_media_frames,
+    load_survey,
+    load_truth,
+)
 from .records import (
     CycleInfo,
     FrontendResult,
@@ -198,7 +205,7 @@ def _frontend_locked(
         )
     resolved = cfg.model_copy(update={"survey": Path(survey.root)})
     write_measurements(survey.root, m, config_to_yaml(resolved))
-    media_yaml = Path(survey.root) / "frontend" / "media.yaml"
+    media_yaml = Path(survey.root) / MEDIA_RECORD
     media_frames = Path(survey.root) / MEDIA_FRAMES
     if record is not None:
         # the extracted pixels, for the relinearised passes (they re-run the front-end)
@@ -311,7 +318,7 @@ def fisheye_marker_bearings(survey: Survey) -> MarkerBearings | None:
     the survey's media (frontend/media.yaml): the detections in frames.npz are then the
     simulator's, not the frames', and a frames-only solve must not see them."""
     det = survey.fisheye_markers
-    if det is None or not len(det) or (Path(survey.root) / "frontend" / "media.yaml").is_file():
+    if det is None or not len(det) or (Path(survey.root) / MEDIA_RECORD).is_file():
         return None
     cam = survey.measurement_camera
     rays, dray = cam.unproject_jacobian(np.asarray(det.corners, float).reshape(-1, 2))
@@ -479,9 +486,7 @@ def solve_survey(
 def from_media(cfg: Config, root: str | Path) -> bool:
     """Whether the survey's measurements came from its media (`frontend.media.source: media`,
     or frontend/media.yaml written by the last front-end run)."""
-    return (
-        cfg.frontend.media.source == "media" or (Path(root) / "frontend" / "media.yaml").is_file()
-    )
+    return cfg.frontend.media.source == "media" or (Path(root) / MEDIA_RECORD).is_file()
 
 
 def relinearizable(cfg: Config, root: str | Path) -> bool:

@@ -54,6 +54,9 @@ TRUTH_NPZ = "ground_truth/truth.npz"
 # the frames' per-frame pixels as the front-end extracted them from the survey's media (the
 # frames.npz arrays; written by `stages.frontend_survey`, read by the relinearised passes)
 MEDIA_FRAMES = "frontend/media_frames.npz"
+# what the last front-end run on the survey's media found (written by
+# `stages.frontend_survey`); its presence says the measurements came from the media
+MEDIA_RECORD = "frontend/media.yaml"
 TRUTH_YAML = "ground_truth/truth.yaml"
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
