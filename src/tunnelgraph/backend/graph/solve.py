@@ -682,7 +682,7 @@ def self_check(
     except RuntimeError as exc:  # a graph with free directions (e.g. families switched off)
         log.info("model test skipped: the normal equations are singular (%s)", exc)
         return {}
-    except MemoryError as exc:  # measured: SciPy's SuperLU on the 1 km tiled survey
+    except MemoryError as exc:  # SciPy's SuperLU raised it at 1 km (before NormalSolver)
         heap.release()
         log.warning(
             "model test skipped: %s; the solution is unaffected (solve.graph.noise.self_check: "
