@@ -24,7 +24,7 @@ estimated.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,18 +77,29 @@ LINEARISED_FACTORS = 1 << 14  # factors linearised (or conditionals packed) at a
 @dataclass(frozen=True)
 class Columns:
     """The columns of a graph's variables: `keys` ascending, each variable's dimension and
-    its first column in key order (`start`, with the total at the end)."""
+    its first column in key order (`start`, with the total at the end); `dim_of` the
+    dimension by key."""
 
     keys: NDArray[np.uint64]
     dim: NDArray[np.int64]
     start: NDArray[np.int64]
+    dim_of: dict[int, int]
 
     @staticmethod
     def of(values: Any) -> Columns:
         zero = values.zeroVectors()
-        keys = np.array(sorted(values.keys()), np.uint64)
-        dim = np.array([len(zero.at(int(k))) for k in keys], np.int64)
-        return Columns(keys, dim, np.r_[0, np.cumsum(dim)])
+        keys = sorted(values.keys())
+        dim = [len(zero.at(k)) for k in keys]
+        return Columns(
+            np.array(keys, np.uint64),
+            np.array(dim, np.int64),
+            np.r_[0, np.cumsum(dim, dtype=np.int64)],
+            dict(zip(keys, dim, strict=True)),
+        )
+
+    def width(self, keys: Iterable[int]) -> int:
+        """The number of columns of the variables `keys` together (a dense block's width)."""
+        return sum(self.dim_of[k] for k in keys)
 
     @property
     def n(self) -> int:
@@ -157,12 +168,11 @@ def whitened_system(graph: Any, values: Any) -> tuple[Any, Array, NDArray[np.int
 
     cols = Columns.of(values)
     dims = np.zeros(graph.size(), np.int64)
-    kdim = dict(zip(cols.keys.tolist(), cols.dim.tolist(), strict=True))
     bound = 0  # the factors' dense blocks
     for k in range(graph.size()):
         f = graph.at(k)
         dims[k] = f.dim()
-        bound += int(dims[k]) * sum(kdim[x] for x in f.keys())
+        bound += int(dims[k]) * cols.width(f.keys())
 
     def runs() -> Iterator[tuple[Any, int]]:
         for f0 in range(0, graph.size(), LINEARISED_FACTORS):
@@ -211,13 +221,12 @@ class NormalSolver:
         heap.release()
         # the Bayes net's order (each conditional's parents come after it): its frontals,
         # and the conditionals' dense blocks
-        kdim = dict(zip(cols.keys.tolist(), cols.dim.tolist(), strict=True))
         frontal = np.zeros(bn.size(), np.uint64)
         bound = 0
         for k in range(bn.size()):
             keys = bn.at(k).keys()
             frontal[k] = keys[0]
-            bound += kdim[keys[0]] * sum(kdim[x] for x in keys)
+            bound += cols.dim_of[keys[0]] * cols.width(keys)
         pos = np.searchsorted(cols.keys, frontal)
         if pos.size != cols.keys.size or not np.array_equal(np.sort(pos), np.arange(pos.size)):
             raise RuntimeError("the elimination did not give one conditional per variable")
