@@ -57,7 +57,7 @@ def test_hutchinson_traces_match_the_exact_hat_matrix():
     H = Ad @ np.linalg.solve(Ad.T @ Ad, Ad.T)
     groups = np.array([0 if kinds[f] == "prior" else 1 for f in row_factor])
     exact = [np.trace(H[groups == k][:, groups == k]) for k in (0, 1)]
-    est = hat_diagonal_traces(A, groups, 2, probes=2000, seed=1)
+    est = hat_diagonal_traces(A, groups, 2, probes=2000, solve=NormalSolver(g, sol).solve, seed=1)
     assert np.allclose(est, exact, rtol=0.05), (est, exact)
     assert abs(sum(exact) - A.shape[1]) < 1e-6  # tr(H) = number of unknowns
 
@@ -121,11 +121,12 @@ def test_blocked_traces_equal_the_one_shot_hutchinson_estimate(monkeypatch):
     A, _, row_factor = whitened_system(g, sol)
     groups = np.array([0 if kinds[f] == "prior" else 1 for f in row_factor])
     Z = np.random.default_rng(2).choice(np.array([-1.0, 1.0]), size=(A.shape[0], 20))
-    X = spla.splu((A.T @ A).tocsc()).solve(np.asarray(A.T @ Z))
+    X = spla.splu((A.T @ A).tocsc()).solve(np.asarray(A.T @ Z))  # one solve of all probes
     one_shot = np.bincount(groups, weights=np.mean(Z * (A @ X), axis=1), minlength=2)
     monkeypatch.setattr(V, "PROBE_ROWS", 50)
     monkeypatch.setattr(V, "PROBE_COLUMNS", 3)  # 20 probes: blocks of 3, 3, ..., 2
-    blocked = hat_diagonal_traces(A, groups, 2, probes=20, seed=2)
+    lu = spla.splu((A.T @ A).tocsc())
+    blocked = hat_diagonal_traces(A, groups, 2, probes=20, solve=lu.solve, seed=2)
     assert np.allclose(blocked, one_shot, rtol=1e-12, atol=1e-9), (blocked, one_shot)
     gtsams = hat_diagonal_traces(A, groups, 2, probes=20, seed=2, solve=NormalSolver(g, sol).solve)
     assert np.allclose(gtsams, one_shot, rtol=1e-9, atol=1e-9), (gtsams, one_shot)

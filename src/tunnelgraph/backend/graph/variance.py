@@ -289,19 +289,14 @@ def hat_diagonal_traces(
     groups: NDArray[np.int64],
     n_groups: int,
     probes: int,
+    solve: Callable[[Array], Array],
     seed: int = 0,
-    solve: Callable[[Array], Array] | None = None,
 ) -> Array:
     """tr(H_gg) for each row group g of H = A (A^T A)^-1 A^T, by Hutchinson's estimator with
     `probes` Rademacher vectors (deterministic for the seed); `solve(B)` = (A^T A)^-1 B (a
-    `NormalSolver`'s), else SciPy's SuperLU of A^T A. The probes are solved `PROBE_COLUMNS`
-    at a time, so the memory beyond A and the factor is a few row vectors of A, not `probes`
-    of them (at 300 m, 48 probes as floats were 1 GB per copy, and three copies were alive
-    at once)."""
-    if solve is None:
-        import scipy.sparse.linalg as spla
-
-        solve = spla.splu((A.T @ A).tocsc(), permc_spec="COLAMD").solve
+    `NormalSolver`'s). The probes are solved `PROBE_COLUMNS` at a time, so the memory beyond
+    A and the factor is a few row vectors of A, not `probes` of them (at 300 m, 48 probes as
+    floats were 1 GB per copy, and three copies were alive at once)."""
     Z = rademacher_signs(A.shape[0], probes, seed)
     total = np.zeros(n_groups)
     for c0 in range(0, probes, PROBE_COLUMNS):
@@ -322,7 +317,7 @@ def kind_statistics(
     index = {k: n for n, k in enumerate(names)}
     kind_of_factor = np.array([index[k] for k in kinds], np.int64)
     groups = kind_of_factor[row_factor]
-    traces = hat_diagonal_traces(A, groups, len(names), probes, seed, normal.solve)
+    traces = hat_diagonal_traces(A, groups, len(names), probes, normal.solve, seed)
     del normal
     heap.release()
     out = {}
