@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from tunnelgraph import geometry as geo
 
@@ -31,3 +32,18 @@ def test_so3_exp_log():
     assert np.allclose(geo.log_so3(R), w, atol=1e-9)
     assert np.allclose(geo.rotation_angle(R), np.linalg.norm(w, axis=1), atol=1e-9)
     assert np.allclose(geo.exp_so3(np.zeros(3)), np.eye(3))
+
+
+def test_se3_log_is_gtsams():
+    """log_se3 equals gtsam's Pose3.Logmap (its chart of BetweenFactor errors), for large
+    rotations, small ones and none."""
+    gtsam = pytest.importorskip("gtsam")
+    rng = np.random.default_rng(5)
+    xi = rng.normal(size=(40, 6))
+    xi[:, :3] *= (rng.uniform(0, 3.0, 40) / np.linalg.norm(xi[:, :3], axis=1))[:, None]
+    xi[:10, :3] *= 1e-7  # small rotations
+    xi[10, :3] = 0.0
+    T = np.array([gtsam.Pose3.Expmap(x).matrix() for x in xi])
+    want = np.array([gtsam.Pose3.Logmap(gtsam.Pose3(t)) for t in T])
+    assert np.allclose(geo.log_se3(T), want, atol=1e-9)
+    assert np.allclose(want, xi, atol=1e-9)

@@ -113,6 +113,24 @@ def log_so3(R: ArrayLike) -> Array:
     return factor[..., None] * v
 
 
+def log_se3(T: ArrayLike) -> Array:
+    """GTSAM's Pose3 Logmap of poses (..., 4, 4): tangent vectors (..., 6) = (omega, u), the
+    rotation vector and the translation through the inverse left Jacobian (rotation angles
+    below pi)."""
+    T = np.asarray(T, dtype=float)
+    w = log_so3(T[..., :3, :3])
+    t = T[..., :3, 3]
+    theta = np.linalg.norm(w, axis=-1)
+    small = theta < 1e-10
+    safe = np.where(small, 1.0, theta)
+    W = skew(w / safe[..., None])
+    Wt = np.einsum("...ij,...j->...i", W, t)
+    WWt = np.einsum("...ij,...j->...i", W, Wt)
+    c = 1.0 - safe / (2.0 * np.tan(0.5 * safe))
+    u = t - (0.5 * safe)[..., None] * Wt + c[..., None] * WWt
+    return np.concatenate([w, np.where(small[..., None], t, u)], axis=-1)
+
+
 def rotation_angle(R: ArrayLike) -> Array:
     """Angle (rad) of rotation matrices (..., 3, 3)."""
     R = np.asarray(R, dtype=float)

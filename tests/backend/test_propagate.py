@@ -139,3 +139,31 @@ def test_travel_directions_are_rebuilt_with_the_calibration():
     extra = on.covariances - off.covariances
     assert np.all(np.linalg.eigvalsh(0.5 * (extra + extra.transpose(0, 2, 1))) > -1e-12)
     assert np.trace(extra[:, 3:, 3:], axis1=1, axis2=2).min() > 0
+
+
+def test_the_moved_residuals_are_gtsams():
+    """The first-order moves read the factors as GTSAM whitens them: at the calibration the
+    graph was built with, the registrations' and odometry's residuals computed in numpy
+    (Logmap of z^-1 h(x), square-root information, Huber's weight) are GTSAM's right-hand
+    side, and nothing moves; one sigma of scale moves every registration."""
+    from tunnelgraph.backend.graph.propagate import BETWEEN, _Moves
+
+    data, _ = scaled_survey(3)
+    cfg = config(True).model_copy(update={"robust": GraphConfig().robust})  # Huber
+    cal, cov = stage_one(data, cfg)
+    data2, stage2 = calibrated_input(data, cal, cfg)
+    _, b2, o2 = run_stage(data2, stage2, 30.0)
+    m = _Moves(b2, data, cal, cfg, o2.result)
+    assert len(m.kinds) == sum(k in BETWEEN for k in b2.kinds) > 0
+    gtsam_b = m.b0[m.between_rows]
+    factors = [b2.graph.at(i) for i, k in enumerate(b2.kinds) if k in BETWEEN]
+    R = np.array([f.noiseModel().noise().R() for f in factors])
+    weight = np.linalg.norm(m.W, axis=(1, 2)) / np.linalg.norm(R, axis=(1, 2))
+    assert weight.max() == pytest.approx(1.0) and weight.min() < 0.9  # Huber's, read
+    assert np.allclose(-np.einsum("fij,fj->fi", m.W, m.e_ref), gtsam_b, atol=1e-9)
+    assert np.array_equal(m.db(cal), np.zeros(m.rows))
+    d = np.zeros(cov.shape[0])
+    d[6] = np.sqrt(cov[6, 6])
+    moved = m.db(perturbed(cal, d))[m.between_rows]
+    reg = m.kinds == "registration"
+    assert np.all(np.linalg.norm(moved[reg], axis=1) > 0)

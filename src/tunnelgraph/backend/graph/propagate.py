@@ -13,10 +13,12 @@ joint marginal covariance of c (tangent space: B's rotation and translation, the
 fisheye's intrinsics correction, then each k) and S = ∂x̂/∂c the sensitivity of the second
 stage's solution, each section's covariance becomes Σ_x + S Σ_c Sᵀ. S is taken along the
 eigenvectors of Σ_c: the calibration moved by one standard deviation along eigenvector j
-(`perturbed`), the factors that read it remade (`_Mover`: registrations, odometry, travel
-directions; the others are the same objects), and one Gauss-Newton step from the second
-stage's optimum gives the solution's first-order move D_j; then S Σ_c Sᵀ = Σ_j D_j D_jᵀ. The
-stage-2 information about c itself is not counted again: the calibration's σ is the
+(`perturbed`) changes the whitened residuals of the factors that read it (`_Moves`:
+registrations, odometry, marker corners when the registration camera is refined, travel
+directions) by Δb_j, their Jacobians held, and one Gauss-Newton step from the second stage's
+optimum gives the solution's first-order move D_j = (AᵀA)⁻¹ Aᵀ Δb_j, all directions from one
+factorisation of the normal equations (`variance.NormalSolver`); then S Σ_c Sᵀ = Σ_j D_j D_jᵀ.
+The stage-2 information about c itself is not counted again: the calibration's σ is the
 calibration stage's.
 """
 
@@ -30,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ... import geometry as geo
 from ...records import Calibration
 from . import heap
 from .families import FAMILIES, Factors
@@ -113,18 +116,34 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
 
 
 MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")
+BETWEEN = ("registration", "odometry_measurement", "odometry_registration")
 
 
-class _Mover:
-    """b's graph (built from `data` calibrated with `cal0`), linearised at `x_hat`, as another
-    calibration would have built it (`linear`): the factors that do not read the calibration
-    are linearised once; each registration factor's measurement is recalibrated, each odometry
-    factor's translation rescaled (a composed relative motion's translation scales with every
-    step's), with `focal` (the registration camera's intrinsics refined) each marker corner
-    view re-imaged through the other camera, every factor keeping its noise model (the
-    odometry covariance's 1/k scaling, a fraction of a percent, is left); the travel
-    directions, which read the sections, are rebuilt from the recalibrated input (`cfg` the
-    whole graph config)."""
+def _whitening(noise: Any, e: Array) -> Array:
+    """The matrix a factor's noise model whitens its error `e` with, at that error: the
+    square-root information, times the robust loss's square-root weight there (GTSAM's
+    `Robust::WhitenSystem`)."""
+    import gtsam
+
+    if not isinstance(noise, gtsam.noiseModel.Robust):
+        return np.asarray(noise.R(), np.float64)
+    base: Any = noise.noise()
+    loss: Any = noise.robust()
+    R = np.asarray(base.R(), np.float64)
+    return np.sqrt(float(loss.weight(float(np.linalg.norm(R @ e))))) * R
+
+
+class _Moves:
+    """b's graph (built from `data` calibrated with `cal0`) at `x_hat`, as another calibration
+    would have built it, to first order: the factors that read the calibration keep their
+    Jacobians (A, `whitened_system` of them alone) and their whitened residuals move (`db`,
+    the change of the right-hand side): each registration's measurement is recalibrated,
+    each odometry factor's translation rescaled (a composed relative motion's translation
+    scales with every step's), with `focal` (the registration camera's intrinsics refined)
+    each marker corner view re-imaged through the other camera; every factor keeps its noise
+    model and its robust weight at `x_hat` (the odometry covariance's 1/k scaling, a fraction
+    of a percent, is left). The travel directions, which read the sections, are rebuilt from
+    the recalibrated input (`cfg` the whole graph config) and linearised at `x_hat`."""
 
     def __init__(
         self,
@@ -137,62 +156,105 @@ class _Mover:
     ) -> None:
         import gtsam
 
+        from .variance import whitened_system
+
         self.b, self.data, self.cal0, self.cfg, self.x_hat = b, data, cal0, cfg, x_hat
-        fixed = gtsam.NonlinearFactorGraph()
-        self.moved: list[tuple[str, int, int, int, Array, Any]] = []
-        self.corners: list[tuple[int, int, Array, Any]] = []
+        graph = gtsam.NonlinearFactorGraph()
+        between: list[int] = []  # positions in `graph`
+        corners: list[int] = []
+        self.travel: list[int] = []
+        self.travel_keys: list[tuple[int, ...]] = []
+        kinds: list[str] = []
+        frames: list[int] = []
+        z: list[Array] = []
+        hx: list[Array] = []
+        noise: list[Any] = []
+        uv: list[Array] = []
+        corner_W: list[Array] = []
         for i, kind in enumerate(b.kinds):
             f = b.graph.at(i)
-            if kind == "landmark_corners" and focal:
+            if kind in BETWEEN:
                 ka, kb = f.keys()
-                self.corners.append((ka, kb, np.asarray(f.measured(), float), f.noiseModel()))
-            elif kind not in MOVED:
-                fixed.add(f)
-            elif kind != "travel":
-                ka, kb = f.keys()
-                frame = gtsam.Symbol(kb).index()
-                self.moved.append((kind, ka, kb, frame, f.measured().matrix(), f.noiseModel()))
-        self.fixed = fixed.linearize(x_hat)
-        self.ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(b.graph)  # one for all steps
+                between.append(graph.size())
+                kinds.append(kind)
+                frames.append(gtsam.Symbol(kb).index())
+                z.append(f.measured().matrix())
+                hx.append(x_hat.atPose3(ka).between(x_hat.atPose3(kb)).matrix())
+                noise.append(f.noiseModel())
+            elif kind == "landmark_corners" and focal:
+                corners.append(graph.size())
+                uv.append(np.asarray(f.measured(), float))
+                corner_W.append(_whitening(f.noiseModel(), f.unwhitenedError(x_hat)))
+            elif kind == "travel":
+                self.travel.append(graph.size())
+                self.travel_keys.append(tuple(f.keys()))
+            else:
+                continue
+            graph.add(f)
+        self.A, b0, row_factor = whitened_system(graph, x_hat)
+        self.b0 = b0
+        self.rows = row_factor.size
+        first = np.searchsorted(row_factor, np.arange(graph.size()))
+        self.between_rows = first[between][:, None] + np.arange(6)
+        self.kinds = np.array(kinds)
+        self.frames = np.array(frames, np.int64)
+        self.z0 = np.array(z).reshape(-1, 4, 4)
+        self.hx = np.array(hx).reshape(-1, 4, 4)
+        e0 = geo.log_se3(geo.invert_pose(self.z0) @ self.hx)
+        self.W = np.array([_whitening(n, e) for n, e in zip(noise, e0, strict=True)])
+        self.W = self.W.reshape(-1, 6, 6)
+        self.e_ref = self._between_errors(cal0)
+        self.corner_rows = first[corners][:, None] + np.arange(2)
+        self.uv0 = np.array(uv).reshape(-1, 2)
+        self.corner_W = np.array(corner_W).reshape(-1, 2, 2)
+        self.travel_rows = np.flatnonzero(np.isin(row_factor, self.travel))
 
-    def linear(self, cal: Calibration) -> Any:
+    def _between_errors(self, cal: Calibration) -> Array:
+        """(F, 6) the between factors' errors at x_hat with their measurements as `cal`
+        gives them (GTSAM's Logmap of z^-1 h(x))."""
+        from .solve import calibrated_registrations
+
+        z = self.z0.copy()
+        reg = self.kinds == "registration"
+        if reg.any():
+            z[reg] = calibrated_registrations(self.data.res, cal)[self.frames[reg]]
+        k0 = self.cal0.odometry_scale
+        for u in k0:
+            on = self.kinds == f"odometry_{u}"
+            z[on, :3, 3] *= k0[u] / cal.odometry_scale.get(u, 1.0)
+        return geo.log_se3(geo.invert_pose(z) @ self.hx)
+
+    def db(self, cal: Calibration) -> Array:
+        """The change of the moved factors' whitened right-hand side (rows of A) when `cal`
+        replaces the calibration they were built with."""
         import gtsam
 
         from .solve import (
             calibrated_input,
-            calibrated_registrations,
             registration_camera_distort,
             registration_camera_undistort,
         )
+        from .variance import whitened_system
 
-        qTp = calibrated_registrations(self.data.res, cal)
-        k0 = self.cal0.odometry_scale
-        ratio = {f"odometry_{u}": k0[u] / cal.odometry_scale.get(u, 1.0) for u in k0}
-        graph = gtsam.NonlinearFactorGraph()
-        for kind, ka, kb, frame, z, n in self.moved:
-            if kind == "registration":
-                z = qTp[frame]
-            else:
-                z = z.copy()
-                z[:3, 3] *= ratio[kind]
-            graph.add(gtsam.BetweenFactorPose3(ka, kb, gtsam.Pose3(z), n))
-        K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
-        if self.corners:  # back to the camera's measurement, then through `cal`'s camera
-            c0, c1 = self.cal0, cal
-            uv = np.array([c[2] for c in self.corners])
-            m = registration_camera_distort(uv, c0.registration_focal, c0.registration_k1)
-            uv = registration_camera_undistort(m, c1.registration_focal, c1.registration_k1)
-            for (ka, kb, _, n), z in zip(self.corners, uv, strict=True):
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(z, n, ka, kb, K))
-        if self.cfg.travel.enabled:
+        out = np.zeros(self.rows)
+        de = self._between_errors(cal) - self.e_ref
+        out[self.between_rows] = -np.einsum("fij,fj->fi", self.W, de)
+        if self.uv0.size:  # back to the camera's measurement, then through `cal`'s camera
+            c0 = self.cal0
+            m = registration_camera_distort(self.uv0, c0.registration_focal, c0.registration_k1)
+            uv = registration_camera_undistort(m, cal.registration_focal, cal.registration_k1)
+            ref = registration_camera_undistort(m, c0.registration_focal, c0.registration_k1)
+            out[self.corner_rows] = np.einsum("fij,fj->fi", self.corner_W, uv - ref)
+        if self.travel:
             data_j, stage2 = calibrated_input(self.data, cal, self.cfg)
             fresh = Factors()
-            ctx = replace(self.b.ctx, data=data_j)
-            FAMILIES["travel"](fresh, gtsam.Values(), ctx, stage2)
-            graph.push_back(fresh.graph)
-        lin = self.fixed.clone()
-        lin.push_back(graph.linearize(self.x_hat))
-        return lin
+            FAMILIES["travel"](fresh, gtsam.Values(), replace(self.b.ctx, data=data_j), stage2)
+            keys = [tuple(fresh.graph.at(i).keys()) for i in range(fresh.graph.size())]
+            if keys != self.travel_keys:
+                raise RuntimeError("the recalibrated travel directions are other factors")
+            _, bt, _ = whitened_system(fresh.graph, self.x_hat)
+            out[self.travel_rows] = bt - self.b0[self.travel_rows]
+        return out
 
 
 def propagated_covariances(
@@ -210,29 +272,30 @@ def propagated_covariances(
     (module doc)."""
     from gtsam.symbol_shorthand import X as Xk
 
+    from .variance import Columns, NormalSolver
+
     t0 = time.perf_counter()
     w, U = np.linalg.eigh(0.5 * (cal_cov + cal_cov.T))
     x_hat = o.result
-    poses = [x_hat.atPose3(Xk(int(i))) for i in frames]
-    add = np.zeros((len(frames), 6, 6))
-    used = 0
     focal = cal_cov.shape[0] > 11 + len(cal.odometry_scale)
-    mover = _Mover(b, data, cal, cfg, x_hat, focal)
-    for j in np.flatnonzero(w > 0):
-        d = np.sqrt(w[j]) * U[:, j]
-        step = mover.linear(perturbed(cal, d)).optimize(mover.ordering)
-        moved = x_hat.retract(step)
-        pairs = zip(poses, frames, strict=True)
-        D = np.stack([p.localCoordinates(moved.atPose3(Xk(int(i)))) for p, i in pairs])
-        add += D[:, :, None] * D[:, None, :]
-        used += 1
+    mover = _Moves(b, data, cal, cfg, x_hat, focal)
+    used = np.flatnonzero(w > 0)
+    db = np.stack([mover.db(perturbed(cal, np.sqrt(w[j]) * U[:, j])) for j in used], axis=1)
+    g = mover.A.T @ db  # (A^T A) D = A^T db: one Gauss-Newton step per direction
     del mover
+    heap.release()
+    step = NormalSolver(b.graph, x_hat).solve(g)
+    cols = Columns.of(x_hat)
+    keys = np.array([Xk(int(i)) for i in frames], np.uint64)
+    at = cols.start[np.searchsorted(cols.keys, keys)]
+    D = step[at[:, None] + np.arange(6)]  # (K, 6, directions): Pose3's chart, its retract's
+    add = np.einsum("kid,kjd->kij", D, D)
     heap.release()
     log.info(
         "graph: calibration uncertainty propagated into %d sections' marginals along %d "
         "directions (%.1f s)",
         len(frames),
-        used,
+        used.size,
         time.perf_counter() - t0,
     )
     return add
