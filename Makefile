@@ -23,7 +23,7 @@ demo: $(STAMP)
 
 # What CI runs: lint, types, then the whole suite.
 test: lint typecheck
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 -q --durations=25
 
 # The fast loop: everything but the tests marked slow (full pipeline runs, rendering).
 test-fast: $(STAMP)

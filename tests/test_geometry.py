@@ -35,8 +35,8 @@ def test_so3_exp_log():
 
 
 def test_se3_log_is_gtsams():
-    """log_se3 equals gtsam's Pose3.Logmap (its chart of BetweenFactor errors), for large
-    rotations, small ones and none."""
+    """log_se3 and exp_se3 equal gtsam's Pose3.Logmap and Expmap (the chart of BetweenFactor
+    errors and of Pose3's retract), for large rotations, small ones and none."""
     gtsam = pytest.importorskip("gtsam")
     rng = np.random.default_rng(5)
     xi = rng.normal(size=(40, 6))
@@ -47,3 +47,5 @@ def test_se3_log_is_gtsams():
     want = np.array([gtsam.Pose3.Logmap(gtsam.Pose3(t)) for t in T])
     assert np.allclose(geo.log_se3(T), want, atol=1e-9)
     assert np.allclose(want, xi, atol=1e-9)
+    assert np.allclose(geo.exp_se3(xi), T, atol=1e-12)
+    assert np.allclose(geo.exp_se3(xi.reshape(4, 10, 6)), T.reshape(4, 10, 4, 4), atol=1e-12)

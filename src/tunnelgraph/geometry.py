@@ -113,6 +113,26 @@ def log_so3(R: ArrayLike) -> Array:
     return factor[..., None] * v
 
 
+def exp_se3(xi: ArrayLike) -> Array:
+    """GTSAM's Pose3 Expmap of tangent vectors (..., 6) = (omega, v): poses (..., 4, 4) with
+    rotation Exp(omega) and translation J(omega) v, J the left Jacobian of SO(3)."""
+    xi = np.asarray(xi, dtype=float)
+    w, v = xi[..., :3], xi[..., 3:]
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = skew(w)
+    K2 = K @ K
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    c = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (safe - np.sin(safe)) / safe**3)
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = np.eye(3) + a * K + b * K2
+    T[..., :3, 3] = v + np.einsum("...ij,...j->...i", b * K + c * K2, v)
+    T[..., 3, 3] = 1.0
+    return T
+
+
 def log_se3(T: ArrayLike) -> Array:
     """GTSAM's Pose3 Logmap of poses (..., 4, 4): tangent vectors (..., 6) = (omega, u), the
     rotation vector and the translation through the inverse left Jacobian (rotation angles

@@ -12,7 +12,7 @@ from test_solve_gn import survey
 
 from tunnelgraph import geometry as geo
 from tunnelgraph.backend.graph import solve_graph
-from tunnelgraph.backend.graph.solve import apply_calibration, exp_se3
+from tunnelgraph.backend.graph.solve import apply_calibration
 from tunnelgraph.config import GraphConfig
 from tunnelgraph.records import FISHEYE_KEYS
 
@@ -54,7 +54,7 @@ def injected():
     data, q1Tp = survey(cycles=6, sections=10, seed=7)
     res = data.res
     S = sensitivities(res.qTp)
-    seen = res.qTp @ exp_se3(-(S @ C_TRUE))  # the registrations of the uncorrected camera
+    seen = res.qTp @ geo.exp_se3(-(S @ C_TRUE))  # the registrations of the uncorrected camera
     bad = replace(data, res=replace(res, qTp=seen, qTp_dcam=S))
     on = solve_graph(bad, GraphConfig(**GRAPH))
     held = solve_graph(bad, GraphConfig(**{**GRAPH, "fisheye": {"enabled": False}}))

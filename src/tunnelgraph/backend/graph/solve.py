@@ -922,7 +922,7 @@ def apply_calibration(
     if kappa and Sk is not None:
         xi += np.nan_to_num(kappa * np.asarray(Sk, float)[..., 0])
     if np.any(xi != 0):
-        out = out @ exp_se3(xi)
+        out = out @ geo.exp_se3(xi)
     out[..., :3, 3] /= s
     return out @ geo.invert_pose(B)
 
@@ -940,13 +940,6 @@ def calibrated_registrations(res: FrontendResult, cal: Calibration) -> Array:
         res.qTp_dqcam,
         cal.registration_k1,
     )
-
-
-def exp_se3(xi: Array) -> Array:
-    """(F, 4, 4) GTSAM's Pose3 Expmap of tangent vectors xi (F, 6) = (omega, v)."""
-    import gtsam
-
-    return np.array([gtsam.Pose3.Expmap(np.asarray(x, float)).matrix() for x in xi])
 
 
 def scale_odometry(od: Odometry, k: float) -> Odometry:
