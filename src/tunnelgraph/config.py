@@ -1030,8 +1030,8 @@ class CalibrationStageConfig(Model):
         True,
         description="add the calibration's uncertainty to every section's marginal: the "
         "stage's joint covariance of the calibration through the second stage's first-order "
-        "sensitivity (backend/graph/propagate.py; one linear solve per calibration parameter, "
-        "~4 s on the paper survey). On by default, decided on the tuning seeds 7-9 "
+        "sensitivity (backend/graph/propagate.py; one factorisation, one solve per direction "
+        "of the calibration's covariance). On by default, decided on the tuning seeds 7-9 "
         "(tools/tune_noise.py --variants defaults propagate): NEES 391 / 843 / 1034 -> 79 / "
         "124 / 123, no axis's 3-sigma coverage lower on any seed, the poses unchanged",
     )
