@@ -167,3 +167,28 @@ def test_the_moved_residuals_are_gtsams():
     moved = m.db(perturbed(cal, d))[m.between_rows]
     reg = m.kinds == "registration"
     assert np.all(np.linalg.norm(moved[reg], axis=1) > 0)
+
+
+def test_the_propagation_and_the_model_test_share_one_factorisation(monkeypatch):
+    """The second stage factorises its normal equations once for the propagation and the
+    model test together, and the model test's statistics are those of its own factorisation."""
+    from tunnelgraph.backend.graph import variance
+
+    data, _ = scaled_survey(3)
+    graph = {**GRAPH, "noise": {"self_check": True}}
+    cfg = GraphConfig(**graph, calibration={**STAGE, "propagate": True})
+    made = []
+    real = variance.NormalSolver
+
+    def counted(*a, **k):
+        made.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(variance, "NormalSolver", counted)
+    shared = solve_graph(data, cfg)
+    assert len(made) == 1  # stage 1 (calibrating) runs neither
+    monkeypatch.setattr(variance.SharedNormal, "get", lambda self: counted(self.graph, self.values))
+    apart = solve_graph(data, cfg)
+    assert len(made) == 3
+    assert shared.info["model_test"] and shared.info["model_test"] == apart.info["model_test"]
+    assert np.array_equal(shared.covariances, apart.covariances)

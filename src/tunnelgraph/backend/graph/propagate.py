@@ -41,6 +41,7 @@ if TYPE_CHECKING:
     from ...config import GraphConfig
     from .families import GraphInput
     from .solve import Built, Optimized
+    from .variance import SharedNormal
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -265,11 +266,13 @@ def propagated_covariances(
     b: Built,
     o: Optimized,
     frames: NDArray[np.int64],
+    shared: SharedNormal | None = None,
 ) -> Array:
     """(K, 6, 6) S Σ_c Sᵀ for the sections X(frames) of the second stage (`b`, solved in `o`,
     built from the survey's input `data` calibrated with `cal`; `cfg` the whole graph config):
     the covariance the calibration's uncertainty `cal_cov` adds to each section's marginal
-    (module doc)."""
+    (module doc). `shared`: the factorisation of b's normal equations at o, kept for the
+    model test (made here when absent)."""
     from gtsam.symbol_shorthand import X as Xk
 
     from .variance import Columns, NormalSolver
@@ -284,7 +287,9 @@ def propagated_covariances(
     g = mover.A.T @ db  # (A^T A) D = A^T db: one Gauss-Newton step per direction
     del mover
     heap.release()
-    step = NormalSolver(b.graph, x_hat).solve(g)
+    normal = shared.get() if shared is not None else NormalSolver(b.graph, x_hat)
+    step = normal.solve(g)
+    del normal
     cols = Columns.of(x_hat)
     keys = np.array([Xk(int(i)) for i in frames], np.uint64)
     at = cols.start[np.searchsorted(cols.keys, keys)]

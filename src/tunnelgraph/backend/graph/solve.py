@@ -66,7 +66,7 @@ from .families import (
     fisheye_on,
     in_cycle,
 )
-from .variance import KindStats
+from .variance import KindStats, SharedNormal
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -667,17 +667,22 @@ def _fmt_scales(scales: dict[str, float]) -> str:
 
 
 def self_check(
-    b: Built, o: Optimized, probes: int, stats: dict[str, KindStats] | None = None
+    b: Built,
+    o: Optimized,
+    probes: int,
+    stats: dict[str, KindStats] | None = None,
+    shared: SharedNormal | None = None,
 ) -> dict[str, dict[str, Any]]:
     """The global model test per factor kind and data snooping (`variance.global_test`):
     a warning for every kind whose residuals exceed its sigmas (the configured noise is too
     optimistic) and for every suspected blunder; residuals smaller than their sigmas are
     logged only (pessimistic sigmas lose precision, not correctness). `stats`: the residual
-    statistics of this very solution, when already computed (the noise model's last pass)."""
+    statistics of this very solution, when already computed (the noise model's last pass);
+    `shared`: the factorisation of its normal equations, shared with the propagation."""
     from .variance import FIXED_KINDS, global_test, kind_statistics
 
     try:
-        stats = stats or kind_statistics(b.graph, o.result, b.kinds, probes)
+        stats = stats or kind_statistics(b.graph, o.result, b.kinds, probes, shared=shared)
         tests = global_test(stats)
     except RuntimeError as exc:  # a graph with free directions (e.g. families switched off)
         log.info("model test skipped: the normal equations are singular (%s)", exc)
@@ -769,7 +774,7 @@ def solve_stage(
     return run_stage(data, cfg, fps, checkpoint_frames)[0]
 
 
-ExtraCovariance = Callable[[Built, Optimized, NDArray[np.int64]], Array]
+ExtraCovariance = Callable[[Built, Optimized, NDArray[np.int64], SharedNormal | None], Array]
 
 
 def run_stage(
@@ -791,37 +796,47 @@ def run_stage(
     if cfg.noise.estimate and not b.ctx.calibrating:
         b, o, noise, stats = estimate_noise(data, cfg, fps, b, o)
     covs, corner_covs, t_marg = None, None, 0.0
-    if cfg.marginals != "none":
-        t2 = time.perf_counter()
-        covs, corner_covs = stage_marginals(full, b, o, cfg, checkpoint_frames)
-        covs = with_extra_covariance(covs, extra_covariance, b, o)
-        t_marg = time.perf_counter() - t2
-    sol = to_solution(b, o, covs, t_marg, corner_covs)
-    if o.weights is not None:
-        sol = replace(sol, info={**sol.info, "gnc": gnc})
-    if noise is not None:
-        sol = replace(sol, info={**sol.info, "noise_model": noise})
-    if cfg.noise.self_check and not b.ctx.calibrating:
-        t3 = time.perf_counter()
-        test = self_check(b, o, cfg.noise.probes, stats)
-        info = {
-            **sol.info,
-            "model_test": test,
-            "seconds_model_test": round(time.perf_counter() - t3, 3),
-        }
-        sol = replace(sol, info=info)
+    shared = SharedNormal(b.graph, o.result)  # the propagation's and the model test's
+    try:
+        if cfg.marginals != "none":
+            t2 = time.perf_counter()
+            covs, corner_covs = stage_marginals(full, b, o, cfg, checkpoint_frames)
+            covs = with_extra_covariance(covs, extra_covariance, b, o, shared)
+            t_marg = time.perf_counter() - t2
+        sol = to_solution(b, o, covs, t_marg, corner_covs)
+        if o.weights is not None:
+            sol = replace(sol, info={**sol.info, "gnc": gnc})
+        if noise is not None:
+            sol = replace(sol, info={**sol.info, "noise_model": noise})
+        if cfg.noise.self_check and not b.ctx.calibrating:
+            t3 = time.perf_counter()
+            test = self_check(b, o, cfg.noise.probes, stats, shared)
+            info = {
+                **sol.info,
+                "model_test": test,
+                "seconds_model_test": round(time.perf_counter() - t3, 3),
+            }
+            sol = replace(sol, info=info)
+    finally:
+        shared.release()
     return sol, b, o
 
 
 def with_extra_covariance(
-    covs: Array | None, extra: ExtraCovariance | None, b: Built, o: Optimized
+    covs: Array | None,
+    extra: ExtraCovariance | None,
+    b: Built,
+    o: Optimized,
+    shared: SharedNormal | None = None,
 ) -> Array | None:
-    """The section covariances `covs` plus `extra(b, o, frames)` where they are finite."""
+    """The section covariances `covs` plus `extra(b, o, frames, shared)` where they are
+    finite (`shared`: the factorisation of b's normal equations at o, for the model test
+    after)."""
     if covs is None or extra is None:
         return covs
     ok = np.isfinite(covs).all(axis=(1, 2))
     covs = covs.copy()
-    covs[ok] += extra(b, o, sections(b)[ok])
+    covs[ok] += extra(b, o, sections(b)[ok], shared)
     return covs
 
 
@@ -870,8 +885,10 @@ def calibration_uncertainty(
         log.warning("calibration covariance failed (%s): not propagated", exc)
         return None, {}
 
-    def extra(b: Built, o: Optimized, frames: NDArray[np.int64]) -> Array:
-        return propagated_covariances(data, cal, cal_cov, cfg, b, o, frames)
+    def extra(
+        b: Built, o: Optimized, frames: NDArray[np.int64], shared: SharedNormal | None
+    ) -> Array:
+        return propagated_covariances(data, cal, cal_cov, cfg, b, o, frames, shared)
 
     return extra, calibration_sigma(cal_cov, sorted(cal.odometry_scale))
 

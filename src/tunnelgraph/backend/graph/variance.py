@@ -266,6 +266,26 @@ class NormalSolver:
         return X
 
 
+class SharedNormal:
+    """One `NormalSolver` of `graph` at `values`, made at the first `get()` and kept for the
+    next: the propagated calibration uncertainty and the model test factorise the same
+    normal equations of the same solution. `release()` frees it."""
+
+    def __init__(self, graph: Any, values: Any) -> None:
+        self.graph, self.values = graph, values
+        self._solver: NormalSolver | None = None
+
+    def get(self) -> NormalSolver:
+        if self._solver is None:
+            self._solver = NormalSolver(self.graph, self.values)
+        return self._solver
+
+    def release(self) -> None:
+        if self._solver is not None:
+            self._solver = None
+            heap.release()
+
+
 PROBE_ROWS = 1 << 16  # rows of the probes drawn at a time
 PROBE_COLUMNS = 8  # probes solved at a time
 
@@ -308,10 +328,17 @@ def hat_diagonal_traces(
 
 
 def kind_statistics(
-    graph: Any, values: Any, kinds: list[str], probes: int = 48, seed: int = 0
+    graph: Any,
+    values: Any,
+    kinds: list[str],
+    probes: int = 48,
+    seed: int = 0,
+    shared: SharedNormal | None = None,
 ) -> dict[str, KindStats]:
-    """Residual statistics of every factor kind of `graph` at `values` (the solution)."""
-    normal = NormalSolver(graph, values)  # first: its elimination's peak without A beside it
+    """Residual statistics of every factor kind of `graph` at `values` (the solution);
+    `shared`: its normal equations' factorisation, when another stage made or will use it."""
+    # first: the elimination's peak without A beside it
+    normal = shared.get() if shared is not None else NormalSolver(graph, values)
     A, b, row_factor = whitened_system(graph, values)
     names = sorted(set(kinds))
     index = {k: n for n, k in enumerate(names)}
