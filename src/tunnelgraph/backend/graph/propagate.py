@@ -116,7 +116,6 @@ def perturbed(cal: Calibration, d: Array) -> Calibration:
     return Calibration(np.ascontiguousarray(B), s, odo, fish, e, kappa)
 
 
-MOVED = ("registration", "odometry_measurement", "odometry_registration", "travel")
 BETWEEN = ("registration", "odometry_measurement", "odometry_registration")
 
 
