@@ -381,14 +381,10 @@ def paper_checkpoints_or_none(
 def tangent_errors(est_wTp: Array, true_wTp: Array) -> Array:
     """Pose errors (K, 6) Log(true^-1 est) in GTSAM's Pose3 tangent [rotation, translation]
     (right perturbation, the convention of the graph's marginals)."""
-    import gtsam
-
-    return np.stack(
-        [
-            gtsam.Pose3.Logmap(gtsam.Pose3(geo.invert_pose(t) @ e))
-            for e, t in zip(est_wTp, true_wTp, strict=True)
-        ]
-    ).reshape(-1, 6)
+    est, true = np.asarray(est_wTp, float), np.asarray(true_wTp, float)
+    if est.shape != true.shape:
+        raise ValueError(f"{est.shape[0]} estimated poses against {true.shape[0]} true ones")
+    return geo.log_se3(geo.invert_pose(true) @ est).reshape(-1, 6)
 
 
 def nees(xi: Array, cov: Array) -> tuple[Array, Array]:

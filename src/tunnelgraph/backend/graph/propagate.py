@@ -156,6 +156,7 @@ class _Moves:
     ) -> None:
         import gtsam
 
+        from .solve import registration_camera_distort, registration_camera_undistort
         from .variance import whitened_system
 
         self.b, self.data, self.cal0, self.cfg, self.x_hat = b, data, cal0, cfg, x_hat
@@ -205,8 +206,15 @@ class _Moves:
         self.W = self.W.reshape(-1, 6, 6)
         self.e_ref = self._between_errors(cal0)
         self.corner_rows = first[corners][:, None] + np.arange(2)
-        self.uv0 = np.array(uv).reshape(-1, 2)
         self.corner_W = np.array(corner_W).reshape(-1, 2, 2)
+        # the corner views back as the camera measured them, and through cal0's camera again
+        # (the reference the moves are taken from, with the round trip's roundoff)
+        c0 = cal0
+        uv0 = np.array(uv).reshape(-1, 2)
+        self.measured = registration_camera_distort(uv0, c0.registration_focal, c0.registration_k1)
+        self.uv_ref = registration_camera_undistort(
+            self.measured, c0.registration_focal, c0.registration_k1
+        )
         self.travel_rows = np.flatnonzero(np.isin(row_factor, self.travel))
 
     def _between_errors(self, cal: Calibration) -> Array:
@@ -229,22 +237,17 @@ class _Moves:
         replaces the calibration they were built with."""
         import gtsam
 
-        from .solve import (
-            calibrated_input,
-            registration_camera_distort,
-            registration_camera_undistort,
-        )
+        from .solve import calibrated_input, registration_camera_undistort
         from .variance import whitened_system
 
         out = np.zeros(self.rows)
         de = self._between_errors(cal) - self.e_ref
         out[self.between_rows] = -np.einsum("fij,fj->fi", self.W, de)
-        if self.uv0.size:  # back to the camera's measurement, then through `cal`'s camera
-            c0 = self.cal0
-            m = registration_camera_distort(self.uv0, c0.registration_focal, c0.registration_k1)
-            uv = registration_camera_undistort(m, cal.registration_focal, cal.registration_k1)
-            ref = registration_camera_undistort(m, c0.registration_focal, c0.registration_k1)
-            out[self.corner_rows] = np.einsum("fij,fj->fi", self.corner_W, uv - ref)
+        if self.measured.size:  # the camera's measurement through `cal`'s camera
+            uv = registration_camera_undistort(
+                self.measured, cal.registration_focal, cal.registration_k1
+            )
+            out[self.corner_rows] = np.einsum("fij,fj->fi", self.corner_W, uv - self.uv_ref)
         if self.travel:
             data_j, stage2 = calibrated_input(self.data, cal, self.cfg)
             fresh = Factors()
