@@ -190,6 +190,25 @@ def build_cases(base: Config) -> dict[str, Case]:
     )
     cases.append(
         Case(
+            "circular_6m_planned",
+            "circular_6m flown as `tunnelgraph plan` plans it for this profile and camera "
+            "(added in session 41, after circular_6m missed): registration standoff, cycle "
+            "length, landmark angles and `ahead_m` all `auto`, i.e. the plan's (standoff 7.4 m, "
+            "cycle 4.9 m, landmarks on the walls at 0 / 180 deg, 4.3 m ahead of a hover point, "
+            "so that each is seen from both hover points of its hand-off)",
+            {
+                "tunnel": {"profile": {"kind": "circular", "diameter": 6.0}},
+                "flight": {
+                    "measurement": {"height_m": 3.0},
+                    "registration": {"height_m": 3.0, "standoff_m": "auto"},
+                    "cycle_length_m": "auto",
+                },
+                "landmarks": {"angles_deg": "auto", "ahead_m": "auto"},
+            },
+        )
+    )
+    cases.append(
+        Case(
             "maoliling",
             "the Maoliling design profile (16.3 m x 10.2 m, tests/data/tunnel_profiles/"
             "maoliling_design_first_lining.txt; its '#' lines are GBK comments, which the "
