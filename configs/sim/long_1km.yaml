@@ -22,3 +22,8 @@ simulation:
   landmarks: {per_cycle: 2, dictionary: DICT_4X4_1000, size_m: 0.4, ahead_m: 6.5, angles_deg: [-15.0, 195.0]}
   # a checkpoint section every 50 m (the paper's 7 sections x 4 markers are over 30 m)
   checkpoints: {start_m: 0.0, spacing_m: 50.0, count: 20}
+solve:
+  graph:
+    # the relinearised fisheye passes (2 by default) each re-run the whole front-end: ~1.5 h
+    # per pass on 2 cores at this length, so this survey is solved without them
+    calibration: {relinearize: {passes: 0}}
