@@ -1181,6 +1181,14 @@ class GraphConfig(Model):
     robust: RobustConfig = Field(default_factory=RobustConfig)
     noise: NoiseModelConfig = Field(default_factory=NoiseModelConfig)
     frame_stride: int = Field(1, ge=1, description="solve every n-th usable frame")
+    keyframe_every: int = Field(
+        1,
+        ge=1,
+        description="keyframes (backend/graph/recover.py): the global graph holds every n-th "
+        "solved frame (and each cycle's first and last); every other section is recovered "
+        "after it from its registration, odometry, hover and hand-off factors with the "
+        "keyframes held fixed, so no section is lost (1 = every section in the global graph)",
+    )
     max_iterations: int = Field(
         100, ge=1, description="optimiser iterations (Gauss-Newton and its LM fallback together)"
     )

@@ -771,7 +771,26 @@ def solve_stage(
     """One graph: build, initial values (`cfg.init`), optimise, the noise model estimated
     (with `cfg.noise.estimate`, not in the calibration stage), marginals (`cfg.marginals`:
     `marginal_frames`, NaN for the sections left out, None with none), solution."""
-    return run_stage(data, cfg, fps, checkpoint_frames)[0]
+    return keyframe_stage(data, cfg, fps, checkpoint_frames)
+
+
+def keyframe_stage(
+    data: GraphInput,
+    cfg: GraphConfig,
+    fps: float,
+    checkpoint_frames: NDArray[np.int64] | None = None,
+    extra_covariance: ExtraCovariance | None = None,
+) -> Solution:
+    """`run_stage`'s solution; with `cfg.keyframe_every` > 1 on the keyframes only (every
+    `keyframe_every`-th solved frame), the sections between them recovered after
+    (`recover.recover_sections`)."""
+    if cfg.keyframe_every <= 1:
+        return run_stage(data, cfg, fps, checkpoint_frames, extra_covariance)[0]
+    from .recover import recover_sections
+
+    kcfg = cfg.model_copy(update={"frame_stride": cfg.frame_stride * cfg.keyframe_every})
+    sol, b, o = run_stage(data, kcfg, fps, checkpoint_frames, extra_covariance)
+    return recover_sections(data, kcfg, fps, b, o, sol, cfg.frame_stride)
 
 
 ExtraCovariance = Callable[[Built, Optimized, NDArray[np.int64], SharedNormal | None], Array]
@@ -1199,7 +1218,7 @@ def _solve_graph(
     t_cal = time.perf_counter() - t0
     data2, stage2 = calibrated_input(data, st.calibration, cfg)
     cal, extra, cal_sigma, screened = st.calibration, st.extra, st.sigma, st.screened
-    sol = run_stage(data2, stage2, fps, checkpoint_frames, extra)[0]
+    sol = keyframe_stage(data2, stage2, fps, checkpoint_frames, extra)
     info = dict(sol.info)
     if cal_sigma:
         info["calibration_sigma"] = cal_sigma
