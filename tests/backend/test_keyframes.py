@@ -1,10 +1,13 @@
 """`solve.graph.keyframe_every` (backend/graph/recover.py): the global graph on keyframes, every
 other section recovered from its chain factors with the keyframes held fixed."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_solve_gn import NATIVE, TIGHT, survey
 
+from tunnelgraph import geometry as geo
 from tunnelgraph.backend.graph import solve_graph
 from tunnelgraph.backend.graph.recover import CHAIN_FAMILIES, recover_sections, recovery_config
 from tunnelgraph.backend.graph.solve import build, run_stage
@@ -64,11 +67,7 @@ def test_given_the_full_rate_keyframes_the_recovery_is_the_full_rate_solution(da
     bk = build(d, kcfg, 30.0)  # the keyframes' context; values from the full-rate optimum
     keep = np.isin(sol.frames, bk.ctx.frames)
     assert 0 < keep.sum() < keep.size
-    sol_k = type(sol)(
-        **{**sol.__dict__, "frames": sol.frames[keep], "poses": sol.poses[keep]}
-        | {"covariances": sol.covariances[keep]}
-    )
-    rec = recover_sections(d, kcfg, 30.0, bk, o, sol_k)
+    rec = recover_sections(d, kcfg, 30.0, bk, o, _restricted(sol, keep))
     assert np.array_equal(rec.frames, sol.frames)
     assert np.allclose(rec.poses, sol.poses, atol=1e-7)
     assert rec.info["keyframes"]["recovery_error_final"] <= (
@@ -93,3 +92,71 @@ def test_keyframe_every_one_is_the_full_rate_solve(data):
 def test_keyframe_every_must_be_positive():
     with pytest.raises(ValueError, match="keyframe_every"):
         GraphConfig(keyframe_every=0)
+
+
+def _restricted(sol, keep, covs=None):
+    """`sol` on the sections `keep` only (their covariances, or `covs`)."""
+    c = sol.covariances[keep] if covs is None else covs
+    return replace(sol, frames=sol.frames[keep], poses=sol.poses[keep], covariances=c)
+
+
+def test_the_recovery_keeps_the_huber_weights_of_a_gross_registration(data):
+    """A gross registration between keyframes: the full-rate optimum (Huber) is recovered from
+    its own keyframes, so the recovery down-weights it exactly as the graph does."""
+    d, _ = data
+    qTp = d.res.qTp.copy()
+    bad = 17  # a section between keyframes (K = 4: 16 and 20 are keyframes)
+    qTp[bad] = qTp[bad] @ geo.make_pose(geo.rot_x(0.05), [0.2, 0.0, 0.0])
+    d = replace(d, res=replace(d.res, qTp=qTp))
+    cfg = config()
+    sol, b, o = run_stage(d, cfg, 30.0)
+    kcfg = cfg.model_copy(update={"frame_stride": K})
+    bk = build(d, kcfg, 30.0)
+    assert bad not in set(bk.ctx.frames.tolist())
+    rec = recover_sections(
+        d, kcfg, 30.0, bk, o, _restricted(sol, np.isin(sol.frames, bk.ctx.frames))
+    )
+    assert np.allclose(rec.poses, sol.poses, atol=1e-7)
+    # without the robust loss the bad registration pulls its section far more
+    plain = config(robust={"loss": "none"})
+    sol_p, _, o_p = run_stage(d, plain, 30.0)
+    row = int(np.flatnonzero(sol.frames == bad)[0])
+    moved = np.linalg.norm(sol_p.poses[row, :3, 3] - sol.poses[row, :3, 3])
+    assert moved > 0.01
+
+
+def test_the_conditional_covariance_is_gtsams_with_the_keyframes_fixed(data):
+    """Keyframe marginals set to zero: a recovered section's covariance is then its conditional
+    one given the keyframes, which GTSAM's marginals of the chain factors with the keyframes
+    held (priors of 1e-9) give too."""
+    import gtsam
+    from gtsam.symbol_shorthand import R as Rk
+    from gtsam.symbol_shorthand import X as Xk
+
+    d, _ = data
+    cfg = config()
+    sol, b, o = run_stage(d, cfg, 30.0)
+    kcfg = cfg.model_copy(update={"frame_stride": K})
+    bk = build(d, kcfg, 30.0)
+    keep = np.isin(sol.frames, bk.ctx.frames)
+    zero = np.zeros((int(keep.sum()), 6, 6))
+    rec = recover_sections(d, kcfg, 30.0, bk, o, _restricted(sol, keep, zero))
+    # GTSAM: the full-rate chain graph at the recovered optimum, keyframes held by priors
+    full = build(d, recovery_config(cfg, 1), 30.0)
+    g = gtsam.NonlinearFactorGraph()
+    for j, kind in enumerate(full.kinds):
+        if kind != "gauge":
+            g.add(full.graph.at(j))
+    held = gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)
+    for i in bk.ctx.frames:
+        for key in (Xk(int(i)), Rk(int(i))):
+            g.add(gtsam.PriorFactorPose3(key, o.result.atPose3(key), held))
+    m = gtsam.Marginals(g, o.result)  # the full-rate optimum is the recovery's (test above)
+    new = np.setdiff1d(rec.frames, sol.frames[keep])
+    assert new.size > 10
+    for i in new:
+        row = int(np.flatnonzero(rec.frames == i)[0])
+        want = m.marginalCovariance(Xk(int(i)))
+        # Jr^-1 to first order: an error of |e|^2 ~ 1e-5 (residuals ~3 mm, 2 mrad) in the
+        # Jacobians, so 1e-4 of the covariance's largest element
+        assert np.abs(rec.covariances[row] - want).max() <= 1e-4 * np.abs(want).max()

@@ -307,18 +307,6 @@ def _sample(points: NDArray[np.float32], n: int) -> Array:
     return subsample(points.astype(float), n)
 
 
-def _add_still(  # type: ignore[no-untyped-def]
-    g: Factors, kind: str, key, frames, sig_rot: Array, sig_m: Array
-) -> None:
-    """Identity `BetweenFactorPose3` between consecutive `frames`, step k with sigmas
-    (sig_rot[k] rad, sig_m[k] m): a camera that (nearly) holds still."""
-    import gtsam
-
-    for a, b, sr, sm in zip(frames[:-1], frames[1:], sig_rot, sig_m, strict=True):
-        n = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sr), np.full(3, sm)])
-        g.add(kind, gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(), n))
-
-
 # --- calibration variables -------------------------------------------------------------------
 
 
@@ -397,48 +385,181 @@ def add_odometry_scale_priors(g: Factors, v: Any, ctx: Context, cfg: GraphConfig
         g.add("odometry_scale_prior", gtsam.PriorFactorVector(kk, np.array([1.0]), n1))
 
 
+# --- the chain families as arrays ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Betweens:
+    """Between factors of one kind as arrays (the chain families without the calibration's
+    custom factors): e = Log(T^-1 A^-1 B) with A = `sym_a`(a), B = `sym_b`(b) ("R" or "X"),
+    noise of covariance `cov` (sigma multipliers applied) under the configured robust loss,
+    or, with `cov` None, of diagonal `sigmas` [rotation rad x3, translation m x3] without
+    one. `_add_betweens` makes them GTSAM factors; the keyframe recovery linearises them in
+    numpy (`recover.py`)."""
+
+    kind: str
+    sym_a: str
+    sym_b: str
+    a: NDArray[np.int64]
+    b: NDArray[np.int64]
+    T: Array  # (n, 4, 4)
+    cov: Array | None  # (n, 6, 6), robust
+    sigmas: Array | None = None  # (n, 6), not robust
+
+    def __len__(self) -> int:
+        return int(self.a.size)
+
+
+def _add_betweens(g: Factors, bw: Betweens, cfg: GraphConfig) -> None:
+    """`bw` as `BetweenFactorPose3`s, in its order."""
+    import gtsam
+
+    sym = {"R": gtsam.symbol_shorthand.R, "X": gtsam.symbol_shorthand.X}
+    ka, kb = sym[bw.sym_a], sym[bw.sym_b]
+    for j in range(len(bw)):
+        if bw.cov is not None:
+            n = noise(bw.cov[j], cfg.robust, 1.0)
+        else:
+            assert bw.sigmas is not None
+            n = gtsam.noiseModel.Diagonal.Sigmas(bw.sigmas[j])
+        T = gtsam.Pose3(bw.T[j])
+        g.add(bw.kind, gtsam.BetweenFactorPose3(ka(int(bw.a[j])), kb(int(bw.b[j])), T, n))
+
+
+def registration_betweens(ctx: Context, cfg: GraphConfig) -> Betweens:
+    """The registration R(i) -> X(i) of every solved frame with a finite covariance."""
+    res = ctx.data.res
+    scale = cfg.registration.sigma_scale * ctx.sigma("registration")
+    f = ctx.frames[np.isfinite(res.qTp_cov[ctx.frames]).all(axis=(1, 2))]
+    return Betweens("registration", "R", "X", f, f, res.qTp[f], res.qTp_cov[f] * scale**2)
+
+
+def odometry_betweens(ctx: Context, cfg: GraphConfig, uav: str) -> Betweens | None:
+    """The UAV's autopilot odometry between consecutive solved frames (composed over the
+    frames between them; none across a gap); None without its odometry."""
+    od = ctx.data.odometry.get(uav)
+    if od is None:
+        return None
+    kind = f"odometry_{uav}"
+    scale = cfg.telemetry_odometry.sigma_scale * ctx.sigma(kind)
+    a_, b_, T, C = [], [], [], []
+    for a, b in zip(ctx.frames[:-1], ctx.frames[1:], strict=True):
+        rel = compose_relative(od, int(a), int(b))
+        if rel is None:
+            continue
+        a_.append(int(a))
+        b_.append(int(b))
+        T.append(rel[0])
+        C.append(rel[1] * scale**2)
+    sym = "X" if uav == "measurement" else "R"
+    return Betweens(kind, sym, sym, _ints(a_), _ints(b_), _poses(T), np.reshape(C, (-1, 6, 6)))
+
+
+def _ints(x: list[int]) -> NDArray[np.int64]:
+    return np.asarray(x, dtype=np.int64).reshape(-1)
+
+
+def _poses(x: list[Array]) -> Array:
+    return np.reshape(np.asarray(x, float), (-1, 4, 4))
+
+
+def _still(
+    kind: str, sym: str, frames: NDArray[np.int64], sig_rot: Array, sig_m: Array
+) -> Betweens:
+    """Identity steps between consecutive `frames`, step k with sigmas (sig_rot[k] rad,
+    sig_m[k] m): a camera that (nearly) holds still."""
+    n = max(frames.size - 1, 0)
+    sig = np.concatenate([np.repeat(sig_rot[:n, None], 3, 1), np.repeat(sig_m[:n, None], 3, 1)], 1)
+    eye = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    return Betweens(kind, sym, sym, frames[:-1].copy(), frames[1:].copy(), eye, None, sig)
+
+
+def hover_betweens(ctx: Context, cfg: GraphConfig) -> list[Betweens]:
+    """Random walk of the hovering registration camera between consecutive solved frames of
+    each cycle: sigma grows with sqrt(time)."""
+    s = ctx.sigma("hover")
+    out = []
+    for c in ctx.data.cycles:
+        fc = ctx.in_cycle(c)
+        w = np.sqrt(np.diff(fc) / ctx.fps)
+        rot = np.radians(cfg.hover.sigma_deg_per_sqrt_s) * s * w
+        m = cfg.hover.sigma_m_per_sqrt_s * s * w
+        out.append(_still("hover", "R", fc, rot, m))
+    return out
+
+
+def handoff_betweens(ctx: Context, cfg: GraphConfig) -> list[Betweens]:
+    """The measurement camera holding still across each hand-off: the hover wander's sigmas,
+    split over the steps from a to b."""
+    frames, s = ctx.frames, ctx.sigma("handoff")
+    out = []
+    for a, b in ctx.joint_ab:
+        fh = frames[(frames >= a) & (frames <= b)]
+        w = np.sqrt(np.diff(fh) / max(b - a, 1))
+        rot, m = np.radians(cfg.handoff.sigma_deg) * s * w, cfg.handoff.sigma_m * s * w
+        out.append(_still("handoff", "X", fh, rot, m))
+    return out
+
+
+def chain_betweens(ctx: Context, cfg: GraphConfig) -> list[Betweens]:
+    """Every enabled chain family's factors (registration, each UAV's odometry, hover,
+    hand-off) as arrays, in build order; a graph without the calibration variables only."""
+    if ctx.calibrating:
+        raise ValueError("chain_betweens: the calibration's factors are custom, not between")
+    out: list[Betweens | None] = []
+    if cfg.registration.enabled:
+        out.append(registration_betweens(ctx, cfg))
+    if cfg.telemetry_odometry.enabled:
+        out += [odometry_betweens(ctx, cfg, u) for u in ("measurement", "registration")]
+    if cfg.hover.enabled:
+        out += hover_betweens(ctx, cfg)
+    if cfg.handoff.enabled:
+        out += handoff_betweens(ctx, cfg)
+    return [bw for bw in out if bw is not None and len(bw)]
+
+
 # --- factor families (build order) ------------------------------------------------------------
 
 
 def add_registration(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """One registration factor R(i) -> X(i) per solved frame with a finite covariance."""
-    import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
-    res = ctx.data.res
+    if not ctx.calibrating:
+        _add_betweens(g, registration_betweens(ctx, cfg), cfg)
+        return
+    res, k = ctx.data.res, ctx.keys
     scale = cfg.registration.sigma_scale * ctx.sigma("registration")
     for i in ctx.frames:
         cov = res.qTp_cov[i]
         if not np.all(np.isfinite(cov)):
             continue
         n = noise(cov, cfg.robust, scale)
-        if ctx.calibrating:
-            k = ctx.keys
-            S = None if res.qTp_dcam is None else res.qTp_dcam[i]
-            kc = k.fisheye if ctx.fisheye and S is not None and np.all(np.isfinite(S)) else None
-            kf = k.registration_focal if ctx.registration_focal else None
-            Sk = None
-            if ctx.registration_distortion:
-                assert res.qTp_dqcam is not None  # `distortion_on`
-                Sk = res.qTp_dqcam[i]
-            f = calibrated_factor(
-                n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S, kf, Sk
-            )
-        else:
-            f = gtsam.BetweenFactorPose3(Rk(int(i)), Xk(int(i)), gtsam.Pose3(res.qTp[i]), n)
+        S = None if res.qTp_dcam is None else res.qTp_dcam[i]
+        kc = k.fisheye if ctx.fisheye and S is not None and np.all(np.isfinite(S)) else None
+        kf = k.registration_focal if ctx.registration_focal else None
+        Sk = None
+        if ctx.registration_distortion:
+            assert res.qTp_dqcam is not None  # `distortion_on`
+            Sk = res.qTp_dqcam[i]
+        f = calibrated_factor(n, Rk(int(i)), Xk(int(i)), k.bias, k.scale, res.qTp[i], kc, S, kf, Sk)
         g.add("registration", f)
 
 
 def add_telemetry_odometry(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Each UAV's autopilot odometry between consecutive solved frames (composed over the
     frames between them; none across a gap)."""
-    import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
     frames = ctx.frames
     for uav, key in (("measurement", Xk), ("registration", Rk)):
+        if not ctx.calibrating:
+            bw = odometry_betweens(ctx, cfg, uav)
+            if bw is not None:
+                _add_betweens(g, bw, cfg)
+            continue
         od = ctx.data.odometry.get(uav)
         if od is None:
             continue
@@ -449,38 +570,21 @@ def add_telemetry_odometry(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -
             if rel is None:
                 continue
             n = noise(rel[1], cfg.robust, scale)
-            if ctx.calibrating:
-                kk = ctx.keys.odometry_scale[uav]
-                f = scaled_odometry_factor(n, key(int(a)), key(int(b)), kk, rel[0])
-            else:
-                f = gtsam.BetweenFactorPose3(key(int(a)), key(int(b)), gtsam.Pose3(rel[0]), n)
-            g.add(kind, f)
+            kk = ctx.keys.odometry_scale[uav]
+            g.add(kind, scaled_odometry_factor(n, key(int(a)), key(int(b)), kk, rel[0]))
 
 
 def add_hover(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """Random walk of the hovering registration camera: sigma grows with sqrt(time)."""
-    from gtsam.symbol_shorthand import R as Rk
-
-    s = ctx.sigma("hover")
-    for c in ctx.data.cycles:
-        fc = ctx.in_cycle(c)
-        w = np.sqrt(np.diff(fc) / ctx.fps)
-        rot = np.radians(cfg.hover.sigma_deg_per_sqrt_s) * s * w
-        m = cfg.hover.sigma_m_per_sqrt_s * s * w
-        _add_still(g, "hover", Rk, fc, rot, m)
+    for bw in hover_betweens(ctx, cfg):
+        _add_betweens(g, bw, cfg)
 
 
 def add_handoff(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:
     """The measurement camera holds still across each hand-off: the hover wander's sigmas,
     split over the steps from a to b."""
-    from gtsam.symbol_shorthand import X as Xk
-
-    frames, s = ctx.frames, ctx.sigma("handoff")
-    for a, b in ctx.joint_ab:
-        fh = frames[(frames >= a) & (frames <= b)]
-        w = np.sqrt(np.diff(fh) / max(b - a, 1))
-        rot, m = np.radians(cfg.handoff.sigma_deg) * s * w, cfg.handoff.sigma_m * s * w
-        _add_still(g, "handoff", Xk, fh, rot, m)
+    for bw in handoff_betweens(ctx, cfg):
+        _add_betweens(g, bw, cfg)
 
 
 def add_gravity(g: Factors, v: Any, ctx: Context, cfg: GraphConfig) -> None:

@@ -1,38 +1,48 @@
 """Keyframes (`solve.graph.keyframe_every`, issue 15 item 2): the global graph holds every
 K-th usable frame (and each cycle's first and last, `solved_frames`), and every other section
 is recovered afterwards from the factors that tie it to its neighbours: its registration, each
-UAV's odometry, the hover's random walk and the hand-off's stillness (`CHAIN_FAMILIES`, the
-same factors with the same noise models and robust loss the full-rate graph would give it),
-with the solved keyframes held fixed.
+UAV's odometry, the hover's random walk and the hand-off's stillness (`CHAIN_FAMILIES`: the
+same factors, noise models and robust loss the full-rate graph would give it,
+`families.chain_betweens`), with the solved keyframes held fixed.
 
 Given the keyframes, the sections between two of them form a chain that depends on nothing
-else, so the recovery is one small least-squares problem per gap, solved here as one GTSAM
-graph of independent chains (each keyframe held by a prior of 1e-6, the gauge's sigma).
-Factors the full-rate graph has and the recovery has not: landmark views and gravity on
-the sections between keyframes (the keyframe graph carries each family's information on its
-own frames: landmark views on every solved frame that sees a marker, gravity with its sigma
-grown with the square root of the views it stands for), the travel and joint-linearity
-families (off by default).
+else, so the recovery is one small least-squares problem per gap (12 unknowns per frame: the
+registration camera's and the measurement camera's pose), solved here in numpy for all gaps at
+once: Gauss-Newton with the robust loss's weights recomputed at every step (iteratively
+reweighted, as GTSAM's robust noise models do), each gap's normal equations dense (at most
+12 (K - 1) unknowns), from poses interpolated along the geodesic between the keyframes either
+side. Each between factor e = Log(T^-1 A^-1 B) is linearised with right perturbations,
+d e / d B = Jr^-1(e), d e / d A = -Jr^-1(e) Ad(B^-1 A), and Jr^-1(e) = I + ad(e) / 2 (its
+first order: the residuals here are millimetres and milliradians, and the neglected term moves
+the optimum by |e|^2 relative).
+
+Factors the full-rate graph has and the recovery has not: landmark views and gravity on the
+sections between keyframes (the keyframe graph carries each family's information on its own
+frames: landmark views on every solved frame that sees a marker, gravity with its sigma grown
+with the square root of the views it stands for), the travel and joint-linearity families (off
+by default).
 
 Covariance of a recovered section i (with `marginals` asked): its conditional covariance given
-the keyframes (the recovery graph's marginal) plus the nearest keyframe a's marginal moved to
-i, Ad(T_ai^-1) S_a Ad(T_ai^-1)^T (right perturbations; exact if the two keyframes around i were
-perfectly correlated, which sections a few centimetres apart on one stiff chain nearly are).
+the keyframes (the inverse of its gap's normal matrix at the optimum) plus the nearest
+keyframe a's marginal moved to i, Ad(T_ai^-1) S_a Ad(T_ai^-1)^T (right perturbations; exact if
+the two keyframes around i were perfectly correlated, which sections a few centimetres apart on
+one stiff chain nearly are).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ... import geometry as geo
-from ...config import GraphConfig
+from ...config import GraphConfig, RobustConfig
 from ...records import Solution
+from .families import Betweens, chain_betweens
 
 if TYPE_CHECKING:
     from .solve import Built, GraphInput, Optimized
@@ -40,17 +50,19 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 # the families whose factors join consecutive frames (`families.FAMILIES`)
 CHAIN_FAMILIES = ("registration", "telemetry_odometry", "hover", "handoff")
-FIXED_SIGMA = 1e-6  # a keyframe's prior in the recovery graph (the gauge's)
+PART = {"R": 0, "X": 6}  # each frame's 12 unknowns: [R (rotation, translation), X (...)]
+GAPS_PER_BATCH = 1024  # gaps whose dense normal equations are solved at once
 
 
 def recovery_config(cfg: GraphConfig, stride: int) -> GraphConfig:
-    """`cfg` for the recovery graph: every `stride`-th usable frame (the solve's own
+    """`cfg` for the recovery: every `stride`-th usable frame (the solve's own
     `frame_stride`), only the chain families (every other family with an `enabled` switch off,
-    the calibration families included: the recovery runs on calibrated input), chained initial
-    values, no marginals (the recovery takes its own), no noise estimation or model test."""
+    the calibration families included: the recovery runs on calibrated input), no marginals
+    (the recovery takes its own), no noise estimation or model test."""
     update: dict[str, Any] = {"frame_stride": stride, "marginals": "none", "init": "chain"}
     for name in type(cfg).model_fields:
         fam = getattr(cfg, name)
@@ -58,6 +70,206 @@ def recovery_config(cfg: GraphConfig, stride: int) -> GraphConfig:
             update[name] = fam.model_copy(update={"enabled": False})
     update["noise"] = cfg.noise.model_copy(update={"estimate": False, "self_check": False})
     return cfg.model_copy(update=update)
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """One `Betweens` restricted to the factors that touch a recovered frame: its ends'
+    positions in the frame list, each end's unknown index (-1: a fixed keyframe), its
+    measurements, square-root informations (n, 6, 6) and whether the robust loss applies."""
+
+    sym_a: str
+    sym_b: str
+    pa: IntArray
+    pb: IntArray
+    va: IntArray
+    vb: IntArray
+    Tinv: Array
+    L: Array
+    robust: bool
+
+
+def _chains(bws: list[Betweens], frames: IntArray, var: IntArray) -> list[_Chain]:
+    """`bws` restricted to the factors with at least one end among the unknowns (`var`: the
+    unknown index of each of `frames`, -1 for a keyframe)."""
+    out = []
+    for bw in bws:
+        pa, pb = np.searchsorted(frames, bw.a), np.searchsorted(frames, bw.b)
+        keep = (var[pa] >= 0) | (var[pb] >= 0)
+        if not keep.any():
+            continue
+        if bw.cov is not None:
+            C = np.linalg.cholesky(bw.cov[keep])  # cov = C C^T: L = C^-1, L^T L = cov^-1
+            L = np.linalg.inv(C)
+        else:
+            assert bw.sigmas is not None
+            L = np.einsum("ni,ij->nij", 1.0 / bw.sigmas[keep], np.eye(6))
+        out.append(
+            _Chain(
+                bw.sym_a,
+                bw.sym_b,
+                pa[keep],
+                pb[keep],
+                var[pa[keep]],
+                var[pb[keep]],
+                geo.invert_pose(bw.T[keep]),
+                L,
+                bw.cov is not None,
+            )
+        )
+    return out
+
+
+def _ad(xi: Array) -> Array:
+    """ad(xi) (..., 6, 6) of tangent vectors [omega, v] (GTSAM's order)."""
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    W = geo.skew(xi[..., :3])
+    out[..., :3, :3] = W
+    out[..., 3:, :3] = geo.skew(xi[..., 3:])
+    out[..., 3:, 3:] = W
+    return out
+
+
+def _Ad(T: Array) -> Array:
+    """Adjoint (..., 6, 6) of poses (..., 4, 4) in GTSAM's [rotation, translation] order."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    out = np.zeros(T.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., 3:, :3] = geo.skew(t) @ R
+    return out
+
+
+def _loss(x: Array, robust: bool, cfg: RobustConfig) -> tuple[Array, Array]:
+    """(cost, weight) of whitened error norms `x` under the configured loss (GTSAM's Huber
+    and Cauchy; least squares without `robust` or with loss none / gnc)."""
+    k = cfg.k
+    if robust and cfg.loss == "huber":
+        small = x <= k
+        return np.where(small, 0.5 * x**2, k * x - 0.5 * k**2), np.where(
+            small, 1.0, k / np.maximum(x, 1e-300)
+        )
+    if robust and cfg.loss == "cauchy":
+        return 0.5 * k**2 * np.log1p((x / k) ** 2), 1.0 / (1.0 + (x / k) ** 2)
+    return 0.5 * x**2, np.ones_like(x)
+
+
+def _linearise(
+    chains: list[_Chain], P: dict[str, Array], cfg: RobustConfig
+) -> tuple[float, list[tuple[_Chain, Array, Array, Array]]]:
+    """(total cost, per chain (its chain, whitened residual rw (n, 6), whitened Jacobians
+    by its first and second end (n, 6, 6))) at the poses P ("R", "X": (F, 4, 4))."""
+    total, out = 0.0, []
+    for c in chains:
+        A, B = P[c.sym_a][c.pa], P[c.sym_b][c.pb]
+        e = geo.log_se3(c.Tinv @ geo.invert_pose(A) @ B)
+        Jinv = np.eye(6) + 0.5 * _ad(e)
+        JB = Jinv
+        JA = -Jinv @ _Ad(geo.invert_pose(B) @ A)
+        r = np.einsum("nij,nj->ni", c.L, e)
+        cost, w = _loss(np.linalg.norm(r, axis=1), c.robust, cfg)
+        total += float(cost.sum())
+        sw = np.sqrt(w)[:, None]
+        out.append((c, sw * r, sw[:, :, None] * (c.L @ JA), sw[:, :, None] * (c.L @ JB)))
+    return total, out
+
+
+def _normal_equations(
+    lin: list[tuple[_Chain, Array, Array, Array]], gap: IntArray, slot: IntArray, g0: int, n: int
+) -> tuple[Array, Array]:
+    """(H (n, D, D), g (n, D)) of the gaps g0 .. g0 + n - 1 (D = 12 x the longest gap): J^T J
+    and J^T r of their factors, summed by `np.bincount` on flat indices; slots no frame uses
+    get an identity diagonal."""
+    D = 12 * (int(slot.max()) + 1)
+    six = np.arange(6)
+    hi, hv, gi, gv = [], [], [], []
+    for c, r, JA, JB in lin:
+        g_of = gap[np.where(c.va >= 0, c.va, c.vb)]
+        here = (g_of >= g0) & (g_of < g0 + n)
+        if not here.any():
+            continue
+        base = (g_of[here] - g0) * D  # the gap's first row
+        ends = []
+        for v, sym, J in ((c.va[here], c.sym_a, JA[here]), (c.vb[here], c.sym_b, JB[here])):
+            ends.append((v >= 0, 12 * slot[np.maximum(v, 0)] + PART[sym], J))
+        for ma, oa, Ja in ends:
+            if not ma.any():
+                continue
+            rows = base[ma][:, None] + oa[ma][:, None] + six  # (m, 6) rows of the stacked H
+            gi.append(rows.ravel())
+            gv.append((np.swapaxes(Ja[ma], 1, 2) @ r[here][ma][:, :, None]).ravel())
+            for mb, ob, Jb in ends:
+                both = ma & mb
+                if not both.any():
+                    continue
+                rr = base[both][:, None] + oa[both][:, None] + six
+                cols = ob[both][:, None] + six
+                hi.append((rr[:, :, None] * D + cols[:, None, :]).ravel())
+                hv.append((np.swapaxes(Ja[both], 1, 2) @ Jb[both]).ravel())
+    H = _summed(hi, hv, n * D * D).reshape(n, D, D)
+    g = _summed(gi, gv, n * D).reshape(n, D)
+    unused: NDArray[np.bool_] = np.logical_not(H.any(axis=2))
+    H[unused[..., None] & np.eye(D, dtype=bool)] = 1.0
+    return H, g
+
+
+def _summed(idx: list[IntArray], val: list[Array], size: int) -> Array:
+    """The values summed into a flat array of `size` at their indices (zeros without any)."""
+    if not idx:
+        return np.zeros(size)
+    return np.asarray(np.bincount(np.concatenate(idx), np.concatenate(val), size), float)
+
+
+def _gauss_newton(
+    chains: list[_Chain],
+    P: dict[str, Array],
+    pos: IntArray,
+    gap: IntArray,
+    slot: IntArray,
+    cfg: GraphConfig,
+) -> tuple[dict[str, Array], int, float, float, list[Array]]:
+    """(poses, iterations, initial and final cost, per gap batch the inverse normal matrices
+    at the optimum) of reweighted Gauss-Newton on the unknowns (frames `pos` of P), stopping
+    on `cfg.relative_tolerance` of the cost or `cfg.max_iterations`; a step that raises the
+    cost is halved (up to 10 times)."""
+    G = int(gap.max()) + 1
+    cost, lin = _linearise(chains, P, cfg.robust)
+    cost0, its = cost, 0
+    while its < cfg.max_iterations:
+        step = np.zeros((pos.size, 12))
+        for g0 in range(0, G, GAPS_PER_BATCH):
+            n = min(GAPS_PER_BATCH, G - g0)
+            H, g = _normal_equations(lin, gap, slot, g0, n)
+            d = -np.linalg.solve(H, g[..., None])[..., 0]
+            mine = (gap >= g0) & (gap < g0 + n)
+            idx = 12 * slot[mine][:, None] + np.arange(12)
+            step[mine] = d[gap[mine] - g0][np.arange(mine.sum())[:, None], idx]
+        its += 1
+        for _ in range(11):
+            Q = _moved(P, pos, step)
+            new, lin_new = _linearise(chains, Q, cfg.robust)
+            if new <= cost:
+                break
+            step *= 0.5
+        else:
+            break  # no decrease along the step: at the optimum to rounding
+        decrease = cost - new
+        P, cost, lin = Q, new, lin_new
+        if decrease <= cfg.relative_tolerance * (cost + decrease):
+            break
+    inv = []
+    for g0 in range(0, G, GAPS_PER_BATCH):
+        n = min(GAPS_PER_BATCH, G - g0)
+        inv.append(np.asarray(np.linalg.inv(_normal_equations(lin, gap, slot, g0, n)[0]), float))
+    return P, its, cost0, cost, inv
+
+
+def _moved(P: dict[str, Array], pos: IntArray, step: Array) -> dict[str, Array]:
+    """P with the unknowns' poses (frames `pos`) moved by their steps (n, 12), right."""
+    Q = {k: v.copy() for k, v in P.items()}
+    for sym, o in PART.items():
+        Q[sym][pos] = P[sym][pos] @ geo.exp_se3(step[:, o : o + 6])
+    return Q
 
 
 def recover_sections(
@@ -73,93 +285,86 @@ def recover_sections(
     added (module doc); `cfg` the keyframe stage's config, `stride` the solve's own
     `frame_stride` (the frames recovered are every `stride`-th usable one). The keyframes'
     poses and covariances are kept as they are."""
-    import gtsam
     from gtsam.symbol_shorthand import R as Rk
     from gtsam.symbol_shorthand import X as Xk
 
-    from .solve import build, marginals, run_optimizer, sections
+    from .families import in_cycle
+    from .solve import context
 
     t0 = time.perf_counter()
-    full = build(data, recovery_config(cfg, stride), fps, b.ctx.scales)
-    kf = b.ctx.frames
-    frames = full.ctx.frames
+    rcfg = recovery_config(cfg, stride)
+    ctx = context(data, rcfg, fps, b.ctx.scales)
+    frames, kf = ctx.frames, b.ctx.frames
     missing = np.setdiff1d(frames, kf)
     if missing.size == 0:
         return sol
-    miss = set(int(i) for i in missing)
-    want = {Xk(i) for i in miss} | {Rk(i) for i in miss}
-    graph = gtsam.NonlinearFactorGraph()
-    kinds: list[str] = []
-    touched: set[int] = set()
-    for j, kind in enumerate(full.kinds):
-        f = full.graph.at(j)
-        keys = list(f.keys())
-        if kind == "gauge" or not any(k in want for k in keys):
-            continue
-        graph.add(f)
-        kinds.append(kind)
-        touched.update(k for k in keys if k not in want)
-    values = gtsam.Values()
-    fixed = gtsam.noiseModel.Isotropic.Sigma(6, FIXED_SIGMA)
-    for k in sorted(touched):
-        pose = o.result.atPose3(k)
-        values.insert(k, pose)
-        graph.add(gtsam.PriorFactorPose3(k, pose, fixed))
-        kinds.append("keyframe")
-    # the start: each UAV's pose interpolated along the geodesic between the solved keyframes
-    # either side, by frame index (frames[0] and frames[-1], cycle ends, are keyframes)
+    pos = np.searchsorted(frames, missing)
+    var = np.full(frames.size, -1, np.int64)
+    var[pos] = np.arange(missing.size)
+    start = np.r_[True, np.diff(pos) > 1]  # a new gap after a keyframe
+    gap = np.cumsum(start) - 1
+    slot = np.arange(missing.size) - np.flatnonzero(start)[gap]
+    chains = _chains(chain_betweens(ctx, rcfg), frames, var)
+
+    # keyframes at their solved poses; the others interpolated along the geodesic between the
+    # keyframes either side, by frame index (frames[0] and frames[-1], cycle ends, are keyframes)
+    P: dict[str, Array] = {}
+    kpos = np.searchsorted(frames, kf)
     nxt = np.searchsorted(kf, missing)
     before, after = kf[nxt - 1], kf[nxt]
     t = ((missing - before) / (after - before))[:, None]
-    for sym in (Xk, Rk):
-        A = np.stack([o.result.atPose3(sym(int(i))).matrix() for i in before])
-        C = np.stack([o.result.atPose3(sym(int(i))).matrix() for i in after])
-        P = A @ geo.exp_se3(t * geo.log_se3(geo.invert_pose(A) @ C))
-        for i, pose in zip(missing, P, strict=True):
-            values.insert(sym(int(i)), gtsam.Pose3(pose))
-    error0 = float(graph.error(values))
-    result, its, _ = run_optimizer(graph, values, cfg)
-    error1 = float(graph.error(result))
+    for sym, key in (("X", Xk), ("R", Rk)):
+        arr = np.zeros((frames.size, 4, 4))
+        arr[kpos] = np.stack([o.result.atPose3(key(int(i))).matrix() for i in kf])
+        A, C = arr[np.searchsorted(frames, before)], arr[np.searchsorted(frames, after)]
+        arr[pos] = A @ geo.exp_se3(t * geo.log_se3(geo.invert_pose(A) @ C))
+        P[sym] = arr
+    from threadpoolctl import threadpool_limits
+
+    # thousands of small dense systems: one BLAS thread (measured: with a thread per core on a
+    # loaded 2-core machine one batched solve of 186 108x108 systems took 12 s, 0.02 s on one)
+    with threadpool_limits(1):
+        P, its, cost0, cost1, inv = _gauss_newton(chains, P, pos, gap, slot, rcfg)
 
     # the recovered cycle sections (hand-off frames are not sections) in Q_1
     q1_w = geo.invert_pose(o.result.atPose3(Rk(b.first)).matrix())
-    all_sec = sections(full)
-    new = np.setdiff1d(all_sec, sol.frames)
-    poses_new = np.stack([q1_w @ result.atPose3(Xk(int(i))).matrix() for i in new])
+    cycle_frames = np.concatenate([in_cycle(frames, c) for c in data.cycles])
+    new = np.setdiff1d(cycle_frames, sol.frames)
+    X_new = P["X"][np.searchsorted(frames, new)]
     covs_new = None
     if sol.covariances is not None:
         covs_new = np.full((new.size, 6, 6), np.nan)
         have = np.isfinite(sol.covariances).all(axis=(1, 2))
         if have.any():
-            from .solve import Built as BuiltCls
-
-            rec = BuiltCls(graph, result, full.ctx, b.first, kinds, 0.0)
-            rec_o = replace(o, result=result)
-            cond, _ = marginals(rec, rec_o, new)
+            v = var[np.searchsorted(frames, new)]
+            cond = np.empty((new.size, 6, 6))
+            for n, (g_, s_) in enumerate(zip(gap[v], slot[v], strict=True)):
+                o6 = 12 * int(s_) + PART["X"]
+                blk = inv[int(g_) // GAPS_PER_BATCH][int(g_) % GAPS_PER_BATCH]
+                cond[n] = blk[o6 : o6 + 6, o6 : o6 + 6]
             kf_sec, kf_cov = sol.frames[have], sol.covariances[have]
             near = _nearest(kf_sec, new)
-            for n, (i, a) in enumerate(zip(new, kf_sec[near], strict=True)):
-                T_ai = geo.invert_pose(result.atPose3(Xk(int(a))).matrix())
-                T_ai = T_ai @ result.atPose3(Xk(int(i))).matrix()
-                Ad = gtsam.Pose3(geo.invert_pose(T_ai)).AdjointMap()
-                covs_new[n] = Ad @ kf_cov[near[n]] @ Ad.T + cond[n]
-    order = np.argsort(np.concatenate([sol.frames, new]), kind="stable")
-    frames_out = np.concatenate([sol.frames, new])[order]
-    poses = np.concatenate([sol.poses, poses_new])[order]
+            X_a = P["X"][np.searchsorted(frames, kf_sec[near])]
+            Ad = _Ad(geo.invert_pose(X_new) @ X_a)  # Ad(T_ai^-1), T_ai = X_a^-1 X_i
+            covs_new = Ad @ kf_cov[near] @ np.swapaxes(Ad, 1, 2) + cond
+    frames_out = np.concatenate([sol.frames, new])
+    order = np.argsort(frames_out, kind="stable")
+    poses = np.concatenate([sol.poses, q1_w @ X_new])[order]
     covs = None
     if sol.covariances is not None and covs_new is not None:
         covs = np.concatenate([sol.covariances, covs_new])[order]
     seconds = time.perf_counter() - t0
+    every = cfg.frame_stride // max(1, stride)
     info = {
         **sol.info,
         "keyframes": {
-            "every": int(cfg.frame_stride // max(1, stride)),
+            "every": int(every),
             "keyframe_sections": int(sol.frames.size),
             "recovered_sections": int(new.size),
-            "recovery_factors": int(graph.size()),
+            "recovery_factors": int(sum(c.pa.size for c in chains)),
             "recovery_iterations": int(its),
-            "recovery_error_initial": error0,
-            "recovery_error_final": error1,
+            "recovery_error_initial": cost0,
+            "recovery_error_final": cost1,
             "seconds": round(seconds, 3),
         },
     }
@@ -168,16 +373,16 @@ def recover_sections(
         "error %.4g -> %.4g in %d iterations",
         new.size,
         sol.frames.size,
-        cfg.frame_stride // max(1, stride),
+        every,
         seconds,
-        error0,
-        error1,
+        cost0,
+        cost1,
         its,
     )
-    return replace(sol, frames=frames_out, poses=poses, covariances=covs, info=info)
+    return replace(sol, frames=frames_out[order], poses=poses, covariances=covs, info=info)
 
 
-def _nearest(sorted_frames: NDArray[np.int64], frames: NDArray[np.int64]) -> NDArray[np.int64]:
+def _nearest(sorted_frames: IntArray, frames: IntArray) -> IntArray:
     """Index into `sorted_frames` (ascending, non-empty) of the nearest to each of `frames`
     (the earlier on ties)."""
     j = np.searchsorted(sorted_frames, frames)

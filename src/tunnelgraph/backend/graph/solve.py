@@ -139,6 +139,36 @@ class Built:
         return count_kinds(self.kinds, skip=("gauge", "calibration_prior", "odometry_scale_prior"))
 
 
+def context(
+    data: GraphInput, cfg: GraphConfig, fps: float, scales: dict[str, float] | None = None
+) -> Context:
+    """What every family builder reads (`families.Context`): the solved frames
+    (`solved_frames`), their initial values chained from the registrations (eq. 1, 3), the
+    joints, the keys and switches. TunnelgraphError without a usable registration."""
+    res, cycles = data.res, data.cycles
+    frames = solved_frames(res, cycles, cfg.frame_stride)
+    if frames.size == 0:
+        raise TunnelgraphError("no usable registration: nothing to solve")
+    rel, joint_ab = chain(res.qTp, res.ok, cycles)
+    X0, R0 = initial_values(res, cycles, frames, compose(rel))
+    dist = distortion_on(data, cfg)
+    focal = (cfg.calibrating and cfg.registration_focal.enabled) or dist
+    return Context(
+        data,
+        frames,
+        X0,
+        R0,
+        joint_ab,
+        fps,
+        cfg.calibrating,
+        Keys.make(),
+        dict(scales or {}),
+        fisheye_on(data, cfg),
+        focal,
+        dist,
+    )
+
+
 def build(
     data: GraphInput, cfg: GraphConfig, fps: float, scales: dict[str, float] | None = None
 ) -> Built:
@@ -150,30 +180,8 @@ def build(
     from gtsam.symbol_shorthand import X as Xk
 
     t0 = time.perf_counter()
-    res, cycles = data.res, data.cycles
-    frames = solved_frames(res, cycles, cfg.frame_stride)
-    if frames.size == 0:
-        raise TunnelgraphError("no usable registration: nothing to solve")
-    rel, joint_ab = chain(res.qTp, res.ok, cycles)
-    X0, R0 = initial_values(res, cycles, frames, compose(rel))
-    keys = Keys.make()
-    fish = fisheye_on(data, cfg)
-    dist = distortion_on(data, cfg)
-    focal = (cfg.calibrating and cfg.registration_focal.enabled) or dist
-    ctx = Context(
-        data,
-        frames,
-        X0,
-        R0,
-        joint_ab,
-        fps,
-        cfg.calibrating,
-        keys,
-        dict(scales or {}),
-        fish,
-        focal,
-        dist,
-    )
+    ctx = context(data, cfg, fps, scales)
+    frames, cycles, X0, R0 = ctx.frames, data.cycles, ctx.X0, ctx.R0
     g = Factors()
     v = gtsam.Values()
     for i in frames:
