@@ -186,6 +186,7 @@ def test_with_the_calibration_stage_first_the_final_result_is_the_batch_result()
     [
         ({"robust": {"loss": "gnc"}, "joint_linearity": {"enabled": False}}, "gnc"),
         ({"noise": {"estimate": True}}, "noise.estimate"),
+        ({"keyframe_every": 10}, "keyframe_every"),
     ],
 )
 def test_batch_only_settings_are_refused(graph, match):
