@@ -304,7 +304,6 @@ def recover_sections(
     start = np.r_[True, np.diff(pos) > 1]  # a new gap after a keyframe
     gap = np.cumsum(start) - 1
     slot = np.arange(missing.size) - np.flatnonzero(start)[gap]
-    chains = _chains(chain_betweens(ctx, rcfg), frames, var)
 
     # keyframes at their solved poses; the others interpolated along the geodesic between the
     # keyframes either side, by frame index (frames[0] and frames[-1], cycle ends, are keyframes)
@@ -324,6 +323,7 @@ def recover_sections(
     # thousands of small dense systems: one BLAS thread (measured: with a thread per core on a
     # loaded 2-core machine one batched solve of 186 108x108 systems took 12 s, 0.02 s on one)
     with threadpool_limits(1):
+        chains = _chains(chain_betweens(ctx, rcfg), frames, var)
         P, its, cost0, cost1, inv = _gauss_newton(chains, P, pos, gap, slot, rcfg)
 
     # the recovered cycle sections (hand-off frames are not sections) in Q_1
