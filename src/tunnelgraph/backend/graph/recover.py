@@ -9,12 +9,13 @@ Given the keyframes, the sections between two of them form a chain that depends 
 else, so the recovery is one small least-squares problem per gap (12 unknowns per frame: the
 registration camera's and the measurement camera's pose), solved here in numpy for all gaps at
 once: Gauss-Newton with the robust loss's weights recomputed at every step (iteratively
-reweighted, as GTSAM's robust noise models do), each gap's normal equations dense (at most
-12 (K - 1) unknowns), from poses interpolated along the geodesic between the keyframes either
-side. Each between factor e = Log(T^-1 A^-1 B) is linearised with right perturbations,
-d e / d B = Jr^-1(e), d e / d A = -Jr^-1(e) Ad(B^-1 A), and Jr^-1(e) = I + ad(e) / 2 (its
-first order: the residuals here are millimetres and milliradians, and the neglected term moves
-the optimum by |e|^2 relative).
+reweighted, as GTSAM's robust noise models do), each gap's normal equations block tridiagonal
+in the frames' 12 unknowns and solved by forward and backward Schur complements (which give the
+diagonal blocks of the inverse too), from poses interpolated along the geodesic between the
+keyframes either side. Each between factor e = Log(T^-1 A^-1 B) is linearised with right
+perturbations, d e / d B = Jr^-1(e), d e / d A = -Jr^-1(e) Ad(B^-1 A), and Jr^-1(e) =
+I + ad(e) / 2 (its first order: the residuals here are millimetres and milliradians, and the
+neglected term moves the optimum by |e|^2 relative).
 
 Factors the full-rate graph has and the recovery has not: landmark views and gravity on the
 sections between keyframes (the keyframe graph carries each family's information on its own
@@ -55,7 +56,6 @@ IntArray = NDArray[np.int64]
 # the families whose factors join consecutive frames (`families.FAMILIES`)
 CHAIN_FAMILIES = ("registration", "telemetry_odometry", "hover", "handoff")
 PART = {"R": 0, "X": 6}  # each frame's 12 unknowns: [R (rotation, translation), X (...)]
-GAPS_PER_BATCH = 1024  # gaps whose dense normal equations are solved at once
 
 
 def recovery_config(cfg: GraphConfig, stride: int) -> GraphConfig:
@@ -174,76 +174,100 @@ def _linearise(
     return total, out
 
 
-def _normal_equations(
-    lin: list[tuple[_Chain, Array, Array, Array]], gap: IntArray, slot: IntArray, g0: int, n: int
-) -> tuple[Array, Array]:
-    """(H (n, D, D), g (n, D)) of the gaps g0 .. g0 + n - 1 (D = 12 x the longest gap): J^T J
-    and J^T r of their factors, summed by `np.bincount` on flat indices; slots no frame uses
-    get an identity diagonal."""
-    D = 12 * (int(slot.max()) + 1)
-    six = np.arange(6)
-    hi, hv, gi, gv = [], [], [], []
+@dataclass(frozen=True)
+class _Blocks:
+    """The normal equations of every gap at once, block tridiagonal in the frames' 12-blocks:
+    `diag` (N, 12, 12) each unknown's block, `low` (N, 12, 12) the block between unknown v (rows)
+    and v - 1 (columns; zero at a gap's first slot), `grad` (N, 12) J^T r."""
+
+    diag: Array
+    low: Array
+    grad: Array
+
+
+def _add(view: Array, rows: IntArray, values: Array) -> None:
+    """view[rows] += values, rows may repeat (`view` a slice of the array to add into)."""
+    if np.unique(rows).size == rows.size:
+        view[rows] += values
+    else:
+        np.add.at(view, rows, values)
+
+
+def _normal_equations(lin: list[tuple[_Chain, Array, Array, Array]], n: int) -> _Blocks:
+    """J^T J and J^T r of every factor in `_Blocks` form. A factor's ends are one frame (a
+    registration: R and X of one 12-block) or consecutive frames of one gap, or one end is a
+    fixed keyframe."""
+    diag, low, grad = np.zeros((n, 12, 12)), np.zeros((n, 12, 12)), np.zeros((n, 12))
     for c, r, JA, JB in lin:
-        g_of = gap[np.where(c.va >= 0, c.va, c.vb)]
-        here = (g_of >= g0) & (g_of < g0 + n)
-        if not here.any():
+        oa, ob = PART[c.sym_a], PART[c.sym_b]
+        for v, o, J in ((c.va, oa, JA), (c.vb, ob, JB)):
+            m = v >= 0
+            if m.any():
+                Jt = np.swapaxes(J[m], 1, 2)
+                _add(diag[:, o : o + 6, o : o + 6], v[m], Jt @ J[m])
+                _add(grad[:, o : o + 6], v[m], (Jt @ r[m][:, :, None])[..., 0])
+        both = (c.va >= 0) & (c.vb >= 0)
+        if not both.any():
             continue
-        base = (g_of[here] - g0) * D  # the gap's first row
-        ends = []
-        for v, sym, J in ((c.va[here], c.sym_a, JA[here]), (c.vb[here], c.sym_b, JB[here])):
-            ends.append((v >= 0, 12 * slot[np.maximum(v, 0)] + PART[sym], J))
-        for ma, oa, Ja in ends:
-            if not ma.any():
-                continue
-            rows = base[ma][:, None] + oa[ma][:, None] + six  # (m, 6) rows of the stacked H
-            gi.append(rows.ravel())
-            gv.append((np.swapaxes(Ja[ma], 1, 2) @ r[here][ma][:, :, None]).ravel())
-            for mb, ob, Jb in ends:
-                both = ma & mb
-                if not both.any():
-                    continue
-                rr = base[both][:, None] + oa[both][:, None] + six
-                cols = ob[both][:, None] + six
-                hi.append((rr[:, :, None] * D + cols[:, None, :]).ravel())
-                hv.append((np.swapaxes(Ja[both], 1, 2) @ Jb[both]).ravel())
-    H = _summed(hi, hv, n * D * D).reshape(n, D, D)
-    g = _summed(gi, gv, n * D).reshape(n, D)
-    unused: NDArray[np.bool_] = np.logical_not(H.any(axis=2))
-    H[unused[..., None] & np.eye(D, dtype=bool)] = 1.0
-    return H, g
+        va, vb = c.va[both], c.vb[both]
+        ab = np.swapaxes(JA[both], 1, 2) @ JB[both]  # rows a, columns b
+        ba = np.swapaxes(ab, 1, 2)
+        same, up, down = va == vb, vb == va + 1, va == vb + 1
+        if not (same | up | down).all():
+            raise ValueError("recover: a factor joins frames that are not consecutive")
+        _add(diag[:, oa : oa + 6, ob : ob + 6], va[same], ab[same])
+        _add(diag[:, ob : ob + 6, oa : oa + 6], va[same], ba[same])
+        _add(low[:, ob : ob + 6, oa : oa + 6], vb[up], ba[up])  # rows b (later), columns a
+        _add(low[:, oa : oa + 6, ob : ob + 6], va[down], ab[down])  # rows a (later), columns b
+    return _Blocks(diag, low, grad)
 
 
-def _summed(idx: list[IntArray], val: list[Array], size: int) -> Array:
-    """The values summed into a flat array of `size` at their indices (zeros without any)."""
-    if not idx:
-        return np.zeros(size)
-    return np.asarray(np.bincount(np.concatenate(idx), np.concatenate(val), size), float)
+def _sweeps(bl: _Blocks, first: IntArray, length: IntArray) -> tuple[Array, Array]:
+    """(the solution x (N, 12) of H x = -grad, the diagonal blocks (N, 12, 12) of H^-1) of the
+    block-tridiagonal systems of every gap (gap g: unknowns first[g] .. first[g] + length[g] -
+    1), by forward and backward Schur complements, all gaps at once per slot."""
+    N = bl.diag.shape[0]
+    S, y = np.zeros((N, 12, 12)), np.zeros((N, 12))
+    T = np.zeros((N, 12, 12))
+    x = np.zeros((N, 12))
+    m = int(length.max())
+    for s in range(m):  # forward: S_s = D_s - C_s S_(s-1)^-1 C_s^T, y likewise
+        v = first[length > s] + s
+        S[v], y[v] = bl.diag[v], -bl.grad[v]
+        if s:
+            C = bl.low[v]
+            W = np.linalg.solve(S[v - 1], np.swapaxes(C, 1, 2))  # S_(s-1)^-1 C^T
+            S[v] -= C @ W
+            y[v] -= (np.swapaxes(W, 1, 2) @ y[v - 1][:, :, None])[..., 0]
+    for s in range(m - 1, -1, -1):  # backward: x_s and T_s = D_s - C_(s+1)^T T_(s+1)^-1 C_(s+1)
+        v = first[length > s] + s
+        rhs, T[v] = y[v].copy(), bl.diag[v]
+        nxt = length[length > s] > s + 1  # these gaps have a slot s + 1
+        if nxt.any():
+            w, u = v[nxt], v[nxt] + 1
+            C = bl.low[u]  # rows s + 1, columns s
+            rhs[nxt] -= (np.swapaxes(C, 1, 2) @ x[u][:, :, None])[..., 0]
+            T[w] -= np.swapaxes(C, 1, 2) @ np.linalg.solve(T[u], C)
+        x[v] = np.linalg.solve(S[v], rhs[:, :, None])[..., 0]
+    return x, np.asarray(np.linalg.inv(S + T - bl.diag), float)
 
 
 def _gauss_newton(
     chains: list[_Chain],
     P: dict[str, Array],
     pos: IntArray,
-    gap: IntArray,
-    slot: IntArray,
+    first: IntArray,
+    length: IntArray,
     cfg: GraphConfig,
-) -> tuple[dict[str, Array], int, float, float, list[Array]]:
-    """(poses, iterations, initial and final cost, per gap batch the inverse normal matrices
-    at the optimum) of reweighted Gauss-Newton on the unknowns (frames `pos` of P), stopping
-    on `cfg.relative_tolerance` of the cost or `cfg.max_iterations`; a step that raises the
-    cost is halved (up to 10 times)."""
-    G = int(gap.max()) + 1
+) -> tuple[dict[str, Array], int, float, float, Array]:
+    """(poses, iterations, initial and final cost, each unknown's conditional covariance (N,
+    12, 12) at the optimum) of reweighted Gauss-Newton on the unknowns (frames `pos` of P),
+    stopping on `cfg.relative_tolerance` of the cost or `cfg.max_iterations`; a step that
+    raises the cost is halved (up to 10 times)."""
     cost, lin = _linearise(chains, P, cfg.robust)
     cost0, its = cost, 0
     while its < cfg.max_iterations:
-        step = np.zeros((pos.size, 12))
-        for g0 in range(0, G, GAPS_PER_BATCH):
-            n = min(GAPS_PER_BATCH, G - g0)
-            H, g = _normal_equations(lin, gap, slot, g0, n)
-            d = -np.linalg.solve(H, g[..., None])[..., 0]
-            mine = (gap >= g0) & (gap < g0 + n)
-            idx = 12 * slot[mine][:, None] + np.arange(12)
-            step[mine] = d[gap[mine] - g0][np.arange(mine.sum())[:, None], idx]
+        step, _ = _sweeps(_normal_equations(lin, pos.size), first, length)
         its += 1
         for _ in range(11):
             Q = _moved(P, pos, step)
@@ -257,11 +281,8 @@ def _gauss_newton(
         P, cost, lin = Q, new, lin_new
         if decrease <= cfg.relative_tolerance * (cost + decrease):
             break
-    inv = []
-    for g0 in range(0, G, GAPS_PER_BATCH):
-        n = min(GAPS_PER_BATCH, G - g0)
-        inv.append(np.asarray(np.linalg.inv(_normal_equations(lin, gap, slot, g0, n)[0]), float))
-    return P, its, cost0, cost, inv
+    _, cov = _sweeps(_normal_equations(lin, pos.size), first, length)
+    return P, its, cost0, cost, cov
 
 
 def _moved(P: dict[str, Array], pos: IntArray, step: Array) -> dict[str, Array]:
@@ -302,8 +323,8 @@ def recover_sections(
     var = np.full(frames.size, -1, np.int64)
     var[pos] = np.arange(missing.size)
     start = np.r_[True, np.diff(pos) > 1]  # a new gap after a keyframe
-    gap = np.cumsum(start) - 1
-    slot = np.arange(missing.size) - np.flatnonzero(start)[gap]
+    first = np.flatnonzero(start)
+    length = np.diff(np.r_[first, missing.size])
 
     # keyframes at their solved poses; the others interpolated along the geodesic between the
     # keyframes either side, by frame index (frames[0] and frames[-1], cycle ends, are keyframes)
@@ -324,7 +345,7 @@ def recover_sections(
     # loaded 2-core machine one batched solve of 186 108x108 systems took 12 s, 0.02 s on one)
     with threadpool_limits(1):
         chains = _chains(chain_betweens(ctx, rcfg), frames, var)
-        P, its, cost0, cost1, inv = _gauss_newton(chains, P, pos, gap, slot, rcfg)
+        P, its, cost0, cost1, cov12 = _gauss_newton(chains, P, pos, first, length, rcfg)
 
     # the recovered cycle sections (hand-off frames are not sections) in Q_1
     q1_w = geo.invert_pose(o.result.atPose3(Rk(b.first)).matrix())
@@ -336,12 +357,8 @@ def recover_sections(
         covs_new = np.full((new.size, 6, 6), np.nan)
         have = np.isfinite(sol.covariances).all(axis=(1, 2))
         if have.any():
-            v = var[np.searchsorted(frames, new)]
-            cond = np.empty((new.size, 6, 6))
-            for n, (g_, s_) in enumerate(zip(gap[v], slot[v], strict=True)):
-                o6 = 12 * int(s_) + PART["X"]
-                blk = inv[int(g_) // GAPS_PER_BATCH][int(g_) % GAPS_PER_BATCH]
-                cond[n] = blk[o6 : o6 + 6, o6 : o6 + 6]
+            o6 = PART["X"]
+            cond = cov12[var[np.searchsorted(frames, new)], o6 : o6 + 6, o6 : o6 + 6]
             kf_sec, kf_cov = sol.frames[have], sol.covariances[have]
             near = _nearest(kf_sec, new)
             X_a = P["X"][np.searchsorted(frames, kf_sec[near])]
