@@ -12,8 +12,10 @@ ids are renamed per copy, frames outside the cycles dropped). 1, 10 and 33 copie
 survey are ~30 m, 300 m and 1 km. Each length and solver variant runs in its own process
 (peak RSS per run). Variants (`VARIANTS`): chain+lm = chained initial values and
 Levenberg-Marquardt (the defaults), chunked+gn = chunked initial values and Gauss-Newton with
-its LM fallback (`solve.graph.init`, `optimizer`); "final cost" is the full-rate graph's error
-at the solution, comparable between variants of one length.
+its LM fallback (`solve.graph.init`, `optimizer`), chunked+lm+kf10 = chunked+lm on every 10th
+frame, the sections between recovered after (`solve.graph.keyframe_every`; its recovery's
+seconds are in the total, its "final cost" is the keyframe graph's); "final cost" is otherwise
+the full-rate graph's error at the solution, comparable between variants of one length.
 Accuracy is not evaluated on the tiled surveys (their truth is not a tunnel). The ablation
 switches one family at a time (`compare.ablation_variants`) and evaluates every variant.
 """
@@ -109,10 +111,11 @@ def tile_input(data: SolveInput, copies: int) -> SolveInput:
 
 
 # name -> solve.graph overrides
-VARIANTS: dict[str, dict[str, str]] = {
+VARIANTS: dict[str, dict[str, object]] = {
     "chain+lm": {"init": "chain", "optimizer": "lm"},
     "chunked+gn": {"init": "chunked", "optimizer": "gauss_newton"},
     "chunked+lm": {"init": "chunked", "optimizer": "lm"},
+    "chunked+lm+kf10": {"init": "chunked", "optimizer": "lm", "keyframe_every": 10},
 }
 
 
@@ -142,6 +145,7 @@ def length_run(survey_dir: str, copies: int, variant: str = "chain+lm") -> dict:
         "marginals": i["seconds_marginals"],
         "sigma_sections": i.get("marginal_sections", 0),
         "calibration": i.get("calibration_seconds", 0.0),
+        "recovery": (i.get("keyframes") or {}).get("seconds", 0.0),  # type: ignore[union-attr]
         "total": round(total, 2),
         "wall": round(time.perf_counter() - t0, 2),
         "rss_mb": round(peak_rss_mb()),
@@ -170,9 +174,10 @@ def main() -> None:
     print(
         "| copies | ~length m | variant | cycles | frames | variables | factors | calibration "
         "stage s | build s | init s (iterations) | optimise s | iterations | optimiser | "
-        "marginals s (sections with sigma) | total s | peak RSS MB | final cost |"
+        "marginals s (sections with sigma) | keyframe recovery s | total s | peak RSS MB | "
+        "final cost |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for k in args.copies:
         for v in args.variants:
             cmd = [sys.executable, __file__, "--survey", args.survey, "--one", str(k)]
@@ -189,7 +194,7 @@ def main() -> None:
                 f"{r['variables']} | {r['factors']} | {r['calibration']:.1f} | {r['build']:.1f} | "
                 f"{r['init']:.1f} ({r['init_iterations']}) | {r['optimise']:.1f} | "
                 f"{r['iterations']} | {r['optimizer']} | {r['marginals']:.1f} "
-                f"({r['sigma_sections']}) | "
+                f"({r['sigma_sections']}) | {r['recovery']:.1f} | "
                 f"{r['total']:.1f} | {r['rss_mb']} | {r['error_final']:.7g} |",
                 flush=True,
             )
