@@ -442,25 +442,16 @@ def odometry_betweens(ctx: Context, cfg: GraphConfig, uav: str) -> Betweens | No
         return None
     kind = f"odometry_{uav}"
     scale = cfg.telemetry_odometry.sigma_scale * ctx.sigma(kind)
-    a_, b_, T, C = [], [], [], []
-    for a, b in zip(ctx.frames[:-1], ctx.frames[1:], strict=True):
-        rel = compose_relative(od, int(a), int(b))
-        if rel is None:
-            continue
-        a_.append(int(a))
-        b_.append(int(b))
-        T.append(rel[0])
-        C.append(rel[1] * scale**2)
+    a, b = ctx.frames[:-1], ctx.frames[1:]
+    T, C = od.T[a].copy(), od.cov[a] * scale**2  # consecutive frames: the prior itself
+    keep = od.valid[a].copy()
+    for j in np.flatnonzero(b - a > 1):  # composed over the frames between (none on a gap)
+        rel = compose_relative(od, int(a[j]), int(b[j]))
+        keep[j] = rel is not None
+        if rel is not None:
+            T[j], C[j] = rel[0], rel[1] * scale**2
     sym = "X" if uav == "measurement" else "R"
-    return Betweens(kind, sym, sym, _ints(a_), _ints(b_), _poses(T), np.reshape(C, (-1, 6, 6)))
-
-
-def _ints(x: list[int]) -> NDArray[np.int64]:
-    return np.asarray(x, dtype=np.int64).reshape(-1)
-
-
-def _poses(x: list[Array]) -> Array:
-    return np.reshape(np.asarray(x, float), (-1, 4, 4))
+    return Betweens(kind, sym, sym, a[keep], b[keep], T[keep], C[keep])
 
 
 def _still(

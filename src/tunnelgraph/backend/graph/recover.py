@@ -186,8 +186,9 @@ class _Blocks:
 
 
 def _add(view: Array, rows: IntArray, values: Array) -> None:
-    """view[rows] += values, rows may repeat (`view` a slice of the array to add into)."""
-    if np.unique(rows).size == rows.size:
+    """view[rows] += values, rows may repeat (`view` a slice of the array to add into; rows
+    strictly ascending, as every family gives them, take the fast path)."""
+    if rows.size < 2 or bool((np.diff(rows) > 0).all()):
         view[rows] += values
     else:
         np.add.at(view, rows, values)
@@ -222,33 +223,46 @@ def _normal_equations(lin: list[tuple[_Chain, Array, Array, Array]], n: int) -> 
     return _Blocks(diag, low, grad)
 
 
-def _sweeps(bl: _Blocks, first: IntArray, length: IntArray) -> tuple[Array, Array]:
-    """(the solution x (N, 12) of H x = -grad, the diagonal blocks (N, 12, 12) of H^-1) of the
-    block-tridiagonal systems of every gap (gap g: unknowns first[g] .. first[g] + length[g] -
-    1), by forward and backward Schur complements, all gaps at once per slot."""
+def _sweeps(
+    bl: _Blocks, first: IntArray, length: IntArray, covariance: bool = False
+) -> tuple[Array, Array | None]:
+    """(the solution x (N, 12) of H x = -grad, with `covariance` the diagonal blocks (N, 12, 12)
+    of H^-1) of the block-tridiagonal systems of every gap (gap g: unknowns first[g] ..
+    first[g] + length[g] - 1), by forward and backward Schur complements, all gaps at once per
+    slot: S_s = D_s - C_s S_(s-1)^-1 C_s^T forward, T_s = D_s - C_(s+1)^T T_(s+1)^-1 C_(s+1)
+    backward, and (H^-1)_ss = (S_s + T_s - D_s)^-1 (C_s = `low` of slot s)."""
     N = bl.diag.shape[0]
-    S, y = np.zeros((N, 12, 12)), np.zeros((N, 12))
-    T = np.zeros((N, 12, 12))
-    x = np.zeros((N, 12))
+    Sinv, y, x = np.zeros((N, 12, 12)), np.zeros((N, 12)), np.zeros((N, 12))
     m = int(length.max())
-    for s in range(m):  # forward: S_s = D_s - C_s S_(s-1)^-1 C_s^T, y likewise
-        v = first[length > s] + s
-        S[v], y[v] = bl.diag[v], -bl.grad[v]
+    slots = [first[length > s] + s for s in range(m)]
+    S = bl.diag.copy() if covariance else None
+    for s, v in enumerate(slots):  # forward
+        Sv, yv = bl.diag[v].copy(), -bl.grad[v]
         if s:
             C = bl.low[v]
-            W = np.linalg.solve(S[v - 1], np.swapaxes(C, 1, 2))  # S_(s-1)^-1 C^T
-            S[v] -= C @ W
-            y[v] -= (np.swapaxes(W, 1, 2) @ y[v - 1][:, :, None])[..., 0]
-    for s in range(m - 1, -1, -1):  # backward: x_s and T_s = D_s - C_(s+1)^T T_(s+1)^-1 C_(s+1)
-        v = first[length > s] + s
-        rhs, T[v] = y[v].copy(), bl.diag[v]
+            CS = C @ Sinv[v - 1]  # C_s S_(s-1)^-1
+            Sv -= CS @ np.swapaxes(C, 1, 2)
+            yv -= (CS @ y[v - 1][:, :, None])[..., 0]
+        if S is not None:
+            S[v] = Sv
+        Sinv[v], y[v] = np.linalg.inv(Sv), yv
+    Tinv = np.zeros((N, 12, 12)) if covariance else None
+    T = bl.diag.copy() if covariance else None
+    for s in range(m - 1, -1, -1):  # backward
+        v = slots[s]
+        rhs = y[v].copy()
         nxt = length[length > s] > s + 1  # these gaps have a slot s + 1
         if nxt.any():
-            w, u = v[nxt], v[nxt] + 1
-            C = bl.low[u]  # rows s + 1, columns s
-            rhs[nxt] -= (np.swapaxes(C, 1, 2) @ x[u][:, :, None])[..., 0]
-            T[w] -= np.swapaxes(C, 1, 2) @ np.linalg.solve(T[u], C)
-        x[v] = np.linalg.solve(S[v], rhs[:, :, None])[..., 0]
+            u = v[nxt] + 1
+            Ct = np.swapaxes(bl.low[u], 1, 2)  # C_(s+1)^T: rows s, columns s + 1
+            rhs[nxt] -= (Ct @ x[u][:, :, None])[..., 0]
+            if T is not None and Tinv is not None:
+                T[v[nxt]] -= Ct @ Tinv[u] @ bl.low[u]
+        x[v] = (Sinv[v] @ rhs[:, :, None])[..., 0]
+        if T is not None and Tinv is not None:
+            Tinv[v] = np.linalg.inv(T[v])
+    if S is None or T is None:
+        return x, None
     return x, np.asarray(np.linalg.inv(S + T - bl.diag), float)
 
 
@@ -267,7 +281,7 @@ def _gauss_newton(
     cost, lin = _linearise(chains, P, cfg.robust)
     cost0, its = cost, 0
     while its < cfg.max_iterations:
-        step, _ = _sweeps(_normal_equations(lin, pos.size), first, length)
+        step = _sweeps(_normal_equations(lin, pos.size), first, length)[0]
         its += 1
         for _ in range(11):
             Q = _moved(P, pos, step)
@@ -281,7 +295,8 @@ def _gauss_newton(
         P, cost, lin = Q, new, lin_new
         if decrease <= cfg.relative_tolerance * (cost + decrease):
             break
-    _, cov = _sweeps(_normal_equations(lin, pos.size), first, length)
+    cov = _sweeps(_normal_equations(lin, pos.size), first, length, covariance=True)[1]
+    assert cov is not None
     return P, its, cost0, cost, cov
 
 
