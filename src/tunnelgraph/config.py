@@ -1187,7 +1187,10 @@ class GraphConfig(Model):
         description="keyframes (backend/graph/recover.py): the global graph holds every n-th "
         "solved frame (and each cycle's first and last); every other section is recovered "
         "after it from its registration, odometry, hover and hand-off factors with the "
-        "keyframes held fixed, so no section is lost (1 = every section in the global graph)",
+        "keyframes held fixed, so no section is lost (1 = every section in the global graph). "
+        "10 (the landmark family's step) passed rule R41-1 on the tuning seeds 8 and 9 (every "
+        "axis within 1 mm of full rate, NEES lower; docs/bench_s41/keyframes.md); not the "
+        "default yet: the robust loss gnc does not reach the recovered sections",
     )
     max_iterations: int = Field(
         100, ge=1, description="optimiser iterations (Gauss-Newton and its LM fallback together)"

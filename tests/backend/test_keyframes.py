@@ -24,7 +24,8 @@ def data():
 
 
 def config(**graph):
-    return GraphConfig(**{**NATIVE, **TIGHT, **graph})
+    """The test graph at full rate unless `keyframe_every` is given."""
+    return GraphConfig(**{**NATIVE, **TIGHT, "keyframe_every": 1, **graph})
 
 
 def test_no_section_is_lost_and_the_keyframes_are_the_keyframe_graphs(data):
@@ -85,7 +86,8 @@ def test_the_recovery_graph_holds_only_the_chain_families():
 
 def test_keyframe_every_one_is_the_full_rate_solve(data):
     d, _ = data
-    a, b = solve_graph(d, config()), solve_graph(d, config(keyframe_every=1))
+    a = solve_graph(d, config(frame_stride=1))
+    b = solve_graph(d, config(keyframe_every=1))
     assert np.array_equal(a.poses, b.poses) and "keyframes" not in b.info
 
 

@@ -301,10 +301,11 @@ def _check(cfg: GraphConfig) -> None:
         raise TunnelgraphError(
             "--incremental: solve.graph.noise.estimate re-solves the whole graph (switch it off)"
         )
-    if cfg.keyframe_every > 1:
+    if cfg.keyframe_every > 1 and "keyframe_every" in cfg.model_fields_set:
         raise TunnelgraphError(
             "--incremental: solve.graph.keyframe_every recovers the sections between keyframes "
-            "after the whole graph is solved, a batch step (set it to 1)"
+            "after the whole graph is solved, a batch step (leave it out or set it to 1; live "
+            "mode solves every section)"
         )
 
 
