@@ -70,6 +70,7 @@ solve:
     noise: {estimate: false, iterations: 6, tolerance: 0.05, probes: 48, min_redundancy: 20.0, self_check: true,
       correlated: false}
     frame_stride: 1
+    keyframe_every: 1
     max_iterations: 100
     relative_tolerance: 0.0001
     optimizer: lm
