@@ -49,3 +49,15 @@ def test_se3_log_is_gtsams():
     assert np.allclose(want, xi, atol=1e-9)
     assert np.allclose(geo.exp_se3(xi), T, atol=1e-12)
     assert np.allclose(geo.exp_se3(xi.reshape(4, 10, 6)), T.reshape(4, 10, 4, 4), atol=1e-12)
+
+
+def test_se3_adjoints_are_gtsams():
+    """adjoint_se3 and ad_se3 equal gtsam's Pose3.AdjointMap and Pose3.adjointMap, batched
+    and for one pose."""
+    gtsam = pytest.importorskip("gtsam")
+    rng = np.random.default_rng(6)
+    xi = rng.normal(size=(20, 6))
+    T = geo.exp_se3(xi)
+    assert np.allclose(geo.adjoint_se3(T), [gtsam.Pose3(t).AdjointMap() for t in T], atol=1e-12)
+    assert np.allclose(geo.adjoint_se3(T[3]), gtsam.Pose3(T[3]).AdjointMap(), atol=1e-12)
+    assert np.allclose(geo.ad_se3(xi), [gtsam.Pose3.adjointMap(x) for x in xi], atol=1e-12)

@@ -151,6 +151,30 @@ def log_se3(T: ArrayLike) -> Array:
     return np.concatenate([w, np.where(small[..., None], t, u)], axis=-1)
 
 
+def adjoint_se3(T: ArrayLike) -> Array:
+    """GTSAM's Pose3 AdjointMap (..., 6, 6) of poses (..., 4, 4), [rotation, translation]
+    tangents: [[R, 0], [skew(t) R, R]]."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    out = np.zeros(T.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., 3:, :3] = skew(t) @ R
+    return out
+
+
+def ad_se3(xi: ArrayLike) -> Array:
+    """GTSAM's Pose3 adjointMap (..., 6, 6) of tangent vectors (..., 6) = (omega, v):
+    [[skew(omega), 0], [skew(v), skew(omega)]]."""
+    xi = np.asarray(xi, dtype=float)
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    W = skew(xi[..., :3])
+    out[..., :3, :3] = W
+    out[..., 3:, :3] = skew(xi[..., 3:])
+    out[..., 3:, 3:] = W
+    return out
+
+
 def rotation_angle(R: ArrayLike) -> Array:
     """Angle (rad) of rotation matrices (..., 3, 3)."""
     R = np.asarray(R, dtype=float)

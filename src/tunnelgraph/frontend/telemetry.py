@@ -520,16 +520,6 @@ def _euler_jacobian(roll: Array, pitch: Array) -> Array:
     return J
 
 
-def _adjoint(T: Array) -> Array:
-    """GTSAM Pose3 adjoint (6, 6) for [rotation, translation] tangents."""
-    R, t = T[:3, :3], T[:3, 3]
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[3:, 3:] = R
-    Ad[3:, :3] = geo.skew(t) @ R
-    return Ad
-
-
 def _floor(cov: Array) -> Array:
     """Add the diagonal floor that keeps covariances invertible."""
     n = cov.shape[-1]
@@ -621,7 +611,7 @@ def relative_motion_priors(
 
     cTb = geo.invert_pose(bTc)
     ciTcj = cTb @ biTbj @ bTc
-    Ad = _adjoint(cTb)
+    Ad = geo.adjoint_se3(cTb)
     cov_c = _floor(Ad @ (cov_b - _COV_FLOOR * np.eye(6)) @ Ad.T)
 
     for arr in (biTbj, ciTcj, cov_b, cov_c):

@@ -120,26 +120,6 @@ def _chains(bws: list[Betweens], frames: IntArray, var: IntArray) -> list[_Chain
     return out
 
 
-def _ad(xi: Array) -> Array:
-    """ad(xi) (..., 6, 6) of tangent vectors [omega, v] (GTSAM's order)."""
-    out = np.zeros(xi.shape[:-1] + (6, 6))
-    W = geo.skew(xi[..., :3])
-    out[..., :3, :3] = W
-    out[..., 3:, :3] = geo.skew(xi[..., 3:])
-    out[..., 3:, 3:] = W
-    return out
-
-
-def _Ad(T: Array) -> Array:
-    """Adjoint (..., 6, 6) of poses (..., 4, 4) in GTSAM's [rotation, translation] order."""
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    out = np.zeros(T.shape[:-2] + (6, 6))
-    out[..., :3, :3] = R
-    out[..., 3:, 3:] = R
-    out[..., 3:, :3] = geo.skew(t) @ R
-    return out
-
-
 def _loss(x: Array, robust: bool, cfg: RobustConfig) -> tuple[Array, Array]:
     """(cost, weight) of whitened error norms `x` under the configured loss (GTSAM's Huber
     and Cauchy; least squares without `robust` or with loss none / gnc)."""
@@ -163,9 +143,9 @@ def _linearise(
     for c in chains:
         A, B = P[c.sym_a][c.pa], P[c.sym_b][c.pb]
         e = geo.log_se3(c.Tinv @ geo.invert_pose(A) @ B)
-        Jinv = np.eye(6) + 0.5 * _ad(e)
+        Jinv = np.eye(6) + 0.5 * geo.ad_se3(e)
         JB = Jinv
-        JA = -Jinv @ _Ad(geo.invert_pose(B) @ A)
+        JA = -Jinv @ geo.adjoint_se3(geo.invert_pose(B) @ A)
         r = np.einsum("nij,nj->ni", c.L, e)
         cost, w = _loss(np.linalg.norm(r, axis=1), c.robust, cfg)
         total += float(cost.sum())
@@ -377,7 +357,7 @@ def recover_sections(
             kf_sec, kf_cov = sol.frames[have], sol.covariances[have]
             near = _nearest(kf_sec, new)
             X_a = P["X"][np.searchsorted(frames, kf_sec[near])]
-            Ad = _Ad(geo.invert_pose(X_new) @ X_a)  # Ad(T_ai^-1), T_ai = X_a^-1 X_i
+            Ad = geo.adjoint_se3(geo.invert_pose(X_new) @ X_a)  # Ad(T_ai^-1), T_ai = X_a^-1 X_i
             covs_new = Ad @ kf_cov[near] @ np.swapaxes(Ad, 1, 2) + cond
     frames_out = np.concatenate([sol.frames, new])
     order = np.argsort(frames_out, kind="stable")
